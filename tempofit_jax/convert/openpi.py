@@ -1,0 +1,131 @@
+"""openpi orbax checkpoints <-> our params (a nested dict, openpi's pure-dict layout).
+
+Two on-disk layouts are read, told apart from the checkpoint metadata:
+  * ``openpi``: released ``.../params`` checkpoints, ``{"params": pure_dict}``;
+  * ``openpi-nnx``: training checkpoints saved from an ``nnx.State``, where every key path ends
+    in an extra ``value`` entry (``params/.../w/value``).
+``save_openpi_params`` writes the released layout, which openpi's ``restore_params`` reads.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import orbax.checkpoint as ocp
+
+from tempofit_jax.convert.atomic import atomic_path
+from tempofit_jax.convert.dtypes import cast_leaf, resolve_dtype
+from tempofit_jax.convert.tree import ConversionError, flatten, unflatten
+
+OpenpiLayout = Literal["openpi", "openpi-nnx"]
+_ROOT = "params"
+_NNX_SUFFIX = "value"
+
+
+def resolve_checkpoint_dir(path: str | os.PathLike) -> Path:
+    """The orbax directory for ``path``: ``path`` itself, or ``path/params`` (an openpi step dir)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"openpi checkpoint {path} does not exist")
+    if (path / "_METADATA").is_file():
+        return path
+    if (path / _ROOT / "_METADATA").is_file():
+        return path / _ROOT
+    raise ConversionError(f"{path} is not an orbax PyTree checkpoint: no _METADATA file in it "
+                          f"or in {path / _ROOT} (truncated or not a checkpoint?)")
+
+
+def _metadata_tree(ckpt_dir: Path) -> dict[str, Any]:
+    try:
+        meta = ocp.PyTreeCheckpointer().metadata(ckpt_dir)
+        tree = getattr(meta, "item_metadata", meta)
+        tree = getattr(tree, "tree", tree)
+        if not isinstance(tree, dict) and hasattr(tree, "keys"):
+            tree = {k: tree[k] for k in tree.keys()}
+    except Exception as e:  # orbax raises assorted errors for damaged metadata
+        raise ConversionError(f"cannot read the orbax metadata of {ckpt_dir}: {type(e).__name__}: {e}") from e
+    if not isinstance(tree, dict) or _ROOT not in tree:
+        keys = sorted(tree) if isinstance(tree, dict) else type(tree).__name__
+        raise ConversionError(f"{ckpt_dir}: expected top-level item {_ROOT!r} in the checkpoint, found {keys}")
+    return tree
+
+
+def _layout_of(flat_keys: list[str], where: Path) -> OpenpiLayout:
+    ends = [k.rsplit("/", 1)[-1] == _NNX_SUFFIX for k in flat_keys]
+    if all(ends):
+        return "openpi-nnx"
+    if any(ends):
+        bad = [k for k, e in zip(flat_keys, ends) if e][:3]
+        raise ConversionError(f"{where}: some but not all paths end in {_NNX_SUFFIX!r} (e.g. {bad}); "
+                              "neither the pure-dict nor the nnx.State layout")
+    return "openpi"
+
+
+def openpi_layout(path: str | os.PathLike) -> OpenpiLayout:
+    """Which of the two openpi layouts the checkpoint at ``path`` uses (from metadata only)."""
+    ckpt_dir = resolve_checkpoint_dir(path)
+    return _layout_of(list(flatten(_metadata_tree(ckpt_dir)[_ROOT])), ckpt_dir)
+
+
+def openpi_param_shapes(path: str | os.PathLike) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Flat ``{path: (shape, dtype)}`` of the params (no root, no ``value`` suffix) without reading data."""
+    ckpt_dir = resolve_checkpoint_dir(path)
+    flat = flatten(_metadata_tree(ckpt_dir)[_ROOT])
+    strip = _layout_of(list(flat), ckpt_dir) == "openpi-nnx"
+    return {(k.rsplit("/", 1)[0] if strip else k): (tuple(m.shape), np.dtype(m.dtype)) for k, m in flat.items()}
+
+
+def load_openpi_params(path: str | os.PathLike, *, dtype: str | None = None) -> dict[str, Any]:
+    """Read an openpi orbax checkpoint (either layout, autodetected) as our nested param dict.
+
+    Args:
+      path: the orbax directory (``.../params``) or its parent step directory.
+      dtype: ``"float32"`` / ``"bfloat16"`` to cast while reading, or None to keep the stored dtype.
+
+    Returns:
+      nested dict of ``np.ndarray`` without the ``params`` root and without the nnx ``value``
+      suffix, e.g. ``out["PaliGemma"]["llm"]["layers"]["attn"]["q_einsum"]["w"]`` ``[L,N,D,H]``.
+
+    Peak memory: one copy of the params in the output dtype (orbax reads and casts array by array).
+    """
+    ckpt_dir = resolve_checkpoint_dir(path)
+    meta = _metadata_tree(ckpt_dir)
+    item = {_ROOT: meta[_ROOT]}
+    flat_meta = flatten(meta[_ROOT])
+    layout = _layout_of(list(flat_meta), ckpt_dir)
+    target = resolve_dtype(dtype)
+    restore_args = unflatten({k: ocp.RestoreArgs(restore_type=np.ndarray, dtype=target) for k in flat_meta})
+    try:
+        restored = ocp.PyTreeCheckpointer().restore(
+            ckpt_dir, args=ocp.args.PyTreeRestore(item=item, restore_args={_ROOT: restore_args}))
+    except Exception as e:  # tensorstore / orbax errors for missing or corrupt array data
+        raise ConversionError(f"cannot read the arrays of openpi checkpoint {ckpt_dir} "
+                              f"(truncated or corrupted?): {type(e).__name__}: {e}") from e
+    flat = flatten(restored[_ROOT])
+    del restored
+    out: dict[str, Any] = {}
+    for key in list(flat):
+        arr = flat.pop(key)
+        name = key.rsplit("/", 1)[0] if layout == "openpi-nnx" else key
+        want = flat_meta[key]
+        if tuple(np.shape(arr)) != tuple(want.shape):
+            raise ConversionError(f"{ckpt_dir}: array {key!r} has shape {np.shape(arr)}, "
+                                  f"its metadata says {tuple(want.shape)}")
+        out[name] = cast_leaf(arr, target, path=name)
+    return unflatten(out)
+
+
+def save_openpi_params(params: dict[str, Any], path: str | os.PathLike, *, force: bool = False) -> Path:
+    """Write ``params`` as openpi's released layout: an orbax PyTree checkpoint ``{"params": params}``.
+
+    openpi's ``restore_params(path)`` reads the result. Written to a temporary directory beside
+    ``path`` and renamed at the end; refuses an existing ``path`` unless ``force``.
+    """
+    dst = Path(path)
+    leaves = {k: np.asarray(v) for k, v in flatten(params).items()}
+    with atomic_path(dst, force=force) as tmp:
+        ocp.PyTreeCheckpointer().save(tmp, args=ocp.args.PyTreeSave({_ROOT: unflatten(leaves)}))
+    return dst

@@ -1,0 +1,78 @@
+"""openpi orbax checkpoints: both layouts read, written back, checked against the fixtures' listings."""
+
+from __future__ import annotations
+
+import ast
+
+import ml_dtypes
+import numpy as np
+import pytest
+
+from tempofit_jax.convert.openpi import (load_openpi_params, openpi_layout, openpi_param_shapes,
+                                          save_openpi_params)
+from tempofit_jax.convert.paths import fixture_dir
+from tempofit_jax.convert.tree import flatten
+
+FIXTURES = ["pi0", "pi05", "pi0_asym", "pi05_asym"]
+
+
+def _listing(name: str) -> dict[str, tuple[tuple[int, ...], str]]:
+    """params_tree.txt of a fixture: path -> (shape, dtype), an independent record of the tree."""
+    out = {}
+    for line in (fixture_dir(name) / "params_tree.txt").read_text().splitlines():
+        if not line or line.startswith("#"):
+            continue
+        path, shape, dtype = line.split("\t")
+        out[path] = (tuple(ast.literal_eval(shape)), dtype)
+    return out
+
+
+@pytest.fixture(scope="module")
+def pi0_flat():
+    return flatten(load_openpi_params(fixture_dir("pi0") / "params"))
+
+
+@pytest.mark.parametrize("name", FIXTURES)
+def test_load_matches_listing(name):
+    flat = flatten(load_openpi_params(fixture_dir(name) / "params"))
+    listing = _listing(name)
+    assert set(flat) == set(listing)
+    for path, (shape, dtype) in listing.items():
+        assert flat[path].shape == shape, path
+        assert flat[path].dtype == np.dtype(dtype), path
+        assert isinstance(flat[path], np.ndarray)
+    shapes = openpi_param_shapes(fixture_dir(name) / "params")
+    assert {k: v[0] for k, v in shapes.items()} == {k: v[0] for k, v in listing.items()}
+
+
+def test_layout_detection():
+    assert openpi_layout(fixture_dir("pi0") / "params") == "openpi"
+    assert openpi_layout(fixture_dir("pi0") / "params_nnx_state") == "openpi-nnx"
+
+
+def test_nnx_layout_same_values_as_pure(pi0_flat):
+    nnx = flatten(load_openpi_params(fixture_dir("pi0") / "params_nnx_state"))
+    assert set(nnx) == set(pi0_flat)
+    assert not any(k.endswith("/value") for k in nnx)
+    for k, v in pi0_flat.items():
+        np.testing.assert_array_equal(nnx[k], v, err_msg=k)
+
+
+def test_step_dir_accepted(tmp_path, pi0_flat):
+    save_openpi_params(flatten_to_nested(pi0_flat), tmp_path / "step" / "params")
+    again = flatten(load_openpi_params(tmp_path / "step"))
+    for k, v in pi0_flat.items():
+        np.testing.assert_array_equal(again[k], v, err_msg=k)
+
+
+def test_bfloat16_cast_on_read(pi0_flat):
+    bf = flatten(load_openpi_params(fixture_dir("pi0") / "params", dtype="bfloat16"))
+    for k, v in pi0_flat.items():
+        assert bf[k].dtype == np.dtype(ml_dtypes.bfloat16)
+        # independent reference: ml_dtypes' round-to-nearest-even cast of the float32 value
+        np.testing.assert_array_equal(bf[k].view(np.uint16), v.astype(ml_dtypes.bfloat16).view(np.uint16))
+
+
+def flatten_to_nested(flat):
+    from tempofit_jax.convert.tree import unflatten
+    return unflatten(flat)
