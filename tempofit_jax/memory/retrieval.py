@@ -1,0 +1,162 @@
+"""TempoFit retrieval: key-to-key (the paper) and query-to-key (ablation), with FGTB.
+
+Notation (shared/TEMPOFIT.md): B episodes, S prefix tokens per frame, C memory slots, K KV
+heads, N = K·G query heads, H head dim. For one memory layer the history is the C·S stored
+tokens ``k_hist, v_hist [B, C, S, K, H]`` with validity ``hist_mask [B, C, S]``.
+
+For current probe vectors ``p`` (keys for KK, queries for QK), per episode b, KV head h and
+current token s:
+
+    A[s, (c, u)] = p[s]·k_hist[c, u] / sqrt(H) + Bias[h, c]     (valid history tokens only)
+    W[s, :]      = softmax over all valid (c, u)
+    K_ctx[s]     = Σ W[s, (c, u)] k_hist[c, u],   V_ctx[s] = Σ W[s, (c, u)] v_hist[c, u]
+
+Invalid history tokens (empty slots, padded prompt tokens, masked cameras, cleared episodes)
+get weight exactly 0, not a small number. An episode with no valid history token gets W = 0
+and K_ctx = V_ctx = 0, and ``has_history`` False so that injection leaves its K/V untouched.
+All logits, softmax and read-out accumulate in float32.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tempofit_jax.memory.checks import check_array, check_positive_int
+
+Array = jax.Array
+
+
+def alibi_slopes(n_heads: int) -> np.ndarray:
+    """ALiBi head-wise slopes ``m_h = 2^(-8 h / n)`` for h = 1..n, float32 ``[n]``.
+
+    This is the geometric schedule ``2^(-8/n), 2^(-16/n), …, 2^(-8)`` of Press et al. (2022),
+    used as written for any n (for n = 1, Gemma's single KV head, m = 2^-8).
+    """
+    n = check_positive_int("alibi_slopes: n_heads", n_heads)
+    return np.exp2(-8.0 * np.arange(1, n + 1, dtype=np.float64) / n).astype(np.float32)
+
+
+def fgtb_bias(t: Array, tau: Array, slopes: Array, beta: float, alpha_s: float) -> Array:
+    """Frame-Gap Temporal Bias ``-β · m_h · |t − τ| · α_S``.
+
+    Args:
+      t: [B] int, current frame index of each episode.
+      tau: [B, C] int, frame index of each memory slot.
+      slopes: [K] float, ALiBi slope per KV head (``alibi_slopes(K)``).
+      beta: decay strength β >= 0.
+      alpha_s: α_S, maps frame gaps to token scale.
+
+    Returns:
+      [B, K, C] float32 bias, added to every logit of a slot's tokens.
+    """
+    b = t.shape[0] if getattr(t, "ndim", 0) == 1 else None
+    check_array("fgtb_bias: t", t, (b,), kind="int")
+    check_array("fgtb_bias: tau", tau, (b, None), kind="int")
+    check_array("fgtb_bias: slopes", slopes, (None,))
+    gap = jnp.abs(t[:, None] - tau).astype(jnp.float32)  # [B, C]
+    m = jnp.asarray(slopes, jnp.float32)
+    return -jnp.float32(beta) * jnp.float32(alpha_s) * m[None, :, None] * gap[:, None, :]
+
+
+def retrieval_weights(probes: Array, k_hist: Array, hist_mask: Array, bias: Array | None = None) -> Array:
+    """Softmax retrieval weights over the C·S history tokens.
+
+    Args:
+      probes: [B, S, K, G, H] current probe vectors grouped by KV head (G = 1 for KK).
+      k_hist: [B, C, S_h, K, H] stored keys.
+      hist_mask: [B, C, S_h] bool, history tokens that may be retrieved.
+      bias: [B, K, C] float or None, added per slot (FGTB).
+
+    Returns:
+      [B, K, G, S, C, S_h] float32 weights; they sum to 1 over (C, S_h) where the episode has
+      a valid history token and are exactly 0 elsewhere.
+    """
+    b, s, kh, g, h = probes.shape
+    check_array("retrieval: k_hist", k_hist, (b, None, None, kh, h), kind="float")
+    c, s_h = k_hist.shape[1:3]
+    check_array("retrieval: hist_mask", hist_mask, (b, c, s_h), jnp.bool_)
+    dt = jnp.result_type(probes.dtype, k_hist.dtype)
+    logits = jnp.einsum(
+        "bskgh,bcukh->bkgscu", probes.astype(dt), k_hist.astype(dt), preferred_element_type=jnp.float32
+    ) * jnp.float32(1.0 / np.sqrt(h))
+    if bias is not None:
+        check_array("retrieval: bias", bias, (b, kh, c), kind="float")
+        logits = logits + bias.astype(jnp.float32)[:, :, None, None, :, None]
+    valid = hist_mask[:, None, None, None, :, :]
+    logits = jnp.where(valid, logits, -jnp.inf)
+    mx = jnp.max(logits, axis=(-2, -1), keepdims=True)
+    mx = jnp.where(jnp.isfinite(mx), mx, 0.0)
+    e = jnp.where(valid, jnp.exp(logits - mx), 0.0)
+    den = jnp.sum(e, axis=(-2, -1), keepdims=True)
+    return e / jnp.where(den > 0, den, 1.0)
+
+
+def _read_out(w: Array, k_hist: Array, v_hist: Array, out_dtype) -> tuple[Array, Array]:
+    """Weighted read-out, mean over the G probes of each KV head -> two [B, S, K, H]."""
+    def read(x):
+        ctx = jnp.einsum("bkgscu,bcukh->bskgh", w, x.astype(jnp.float32))
+        return jnp.mean(ctx, axis=3).astype(out_dtype)
+
+    return read(k_hist), read(v_hist)
+
+
+def _check_hist(name, k_hist, v_hist, hist_mask, b, kh, h):
+    check_array(f"{name}: k_hist", k_hist, (b, None, None, kh, h), kind="float")
+    check_array(f"{name}: v_hist", v_hist, k_hist.shape, kind="float")
+    check_array(f"{name}: hist_mask", hist_mask, k_hist.shape[:3], jnp.bool_)
+
+
+def kk_retrieve(
+    k: Array, k_hist: Array, v_hist: Array, hist_mask: Array, bias: Array | None = None
+) -> tuple[Array, Array, Array]:
+    """Key-to-key retrieval: the current keys query the history keys, per KV head.
+
+    Args:
+      k: [B, S, K, H] current pre-RoPE keys.
+      k_hist, v_hist: [B, C, S_h, K, H] stored pre-RoPE keys / values.
+      hist_mask: [B, C, S_h] bool, retrievable history tokens.
+      bias: [B, K, C] FGTB or None.
+
+    Returns:
+      ``(k_ctx, v_ctx, has_history)``: [B, S, K, H] twice (dtype of ``k``), and [B] bool.
+    """
+    check_array("kk_retrieve: k", k, (None, None, None, None), kind="float")
+    b, s, kh, h = k.shape
+    _check_hist("kk_retrieve", k_hist, v_hist, hist_mask, b, kh, h)
+    w = retrieval_weights(k[:, :, :, None, :], k_hist, hist_mask, bias)
+    k_ctx, v_ctx = _read_out(w, k_hist, v_hist, k.dtype)
+    return k_ctx, v_ctx, jnp.any(hist_mask, axis=(1, 2))
+
+
+def qk_retrieve(
+    q: Array, k_hist: Array, v_hist: Array, hist_mask: Array, bias: Array | None = None
+) -> tuple[Array, Array, Array]:
+    """Query-to-key retrieval (ablation): the current queries query the history keys.
+
+    Head mapping (Gemma's grouped-query layout, N = K·G): query head ``n`` belongs to KV head
+    ``n // G`` (``q.reshape(B, S, K, G, H)``; for π0's MQA, K = 1 and all N heads share it).
+    Each query head retrieves separately -- its own softmax over the history, with the FGTB
+    slope of its KV head -- and the context of a KV head is the **mean over its G query
+    heads' contexts** (equivalently, the mean of their weight maps applied to the history).
+
+    Args:
+      q: [B, S, N, H] current pre-RoPE, unscaled queries.
+      k_hist, v_hist: [B, C, S_h, K, H]; hist_mask: [B, C, S_h] bool; bias: [B, K, C] or None.
+
+    Returns:
+      ``(k_ctx, v_ctx, has_history)``: [B, S, K, H] twice (dtype of ``q``), and [B] bool.
+    """
+    check_array("qk_retrieve: q", q, (None, None, None, None), kind="float")
+    b, s, n, h = q.shape
+    check_array("qk_retrieve: k_hist", k_hist, (b, None, None, None, h), kind="float")
+    kh = k_hist.shape[3]
+    if n % kh:
+        raise ValueError(
+            f"qk_retrieve: q has {n} query heads, not a multiple of the {kh} KV heads of k_hist"
+        )
+    _check_hist("qk_retrieve", k_hist, v_hist, hist_mask, b, kh, h)
+    w = retrieval_weights(q.reshape(b, s, kh, n // kh, h), k_hist, hist_mask, bias)
+    k_ctx, v_ctx = _read_out(w, k_hist, v_hist, q.dtype)
+    return k_ctx, v_ctx, jnp.any(hist_mask, axis=(1, 2))

@@ -1,0 +1,165 @@
+"""``KVMemory``: the TempoFit layer-wise FIFO of past frames' pre-RoPE keys and values.
+
+Shapes (fixed for the life of the memory, so nothing recompiles as it fills):
+
+  ==============  ====================  =====================================================
+  field           shape                 meaning
+  ==============  ====================  =====================================================
+  k, v            [M, B, C, S, K, H]    stored pre-RoPE K / V of the prefix tokens, one row
+                                        per memory layer M (in ``TempoFitConfig.layers``
+                                        order), episode B, slot C, prefix token S, KV head K,
+                                        head dim H
+  tau             [B, C] int32          frame index τ held by each slot
+  slot_valid      [B, C] bool           slot holds a frame of the current episode
+  token_valid     [B, C, S] bool        the prefix mask of that frame (padded prompt tokens
+                                        and masked cameras are False and never retrieved)
+  t               [B] int32             the episode's step counter: frames 0..t-1 were written
+  ==============  ====================  =====================================================
+
+Layout: layers lead so that one memory layer's history ``k[m]`` is a contiguous
+``[B, C, S, K, H]`` block (what retrieval reads), and a write of one frame is one scatter of
+``[M, B, S, K, H]`` at slot ``t % C`` per episode -- an update XLA performs in place when the
+memory buffer is donated. ``C`` before ``S`` lets retrieval flatten ``(C, S)`` into the C·S
+history tokens without a transpose.
+
+The ring buffer: frame t goes to slot ``t % C``; once t >= C this overwrites the oldest frame
+(FIFO eviction). The newest C frames are therefore always held, and their order is recoverable
+from ``tau`` (nothing in retrieval depends on slot order).
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from tempofit_jax.memory.checks import check_array, check_positive_int
+
+Array = jax.Array
+
+
+@flax.struct.dataclass
+class KVMemory:
+    """Immutable TempoFit memory pytree; see the module docstring for shapes."""
+
+    k: Array  # [M, B, C, S, K, H]
+    v: Array  # [M, B, C, S, K, H]
+    tau: Array  # [B, C] int32
+    slot_valid: Array  # [B, C] bool
+    token_valid: Array  # [B, C, S] bool
+    t: Array  # [B] int32
+
+    @property
+    def n_layers(self) -> int:
+        return self.k.shape[0]
+
+    @property
+    def batch_size(self) -> int:
+        return self.k.shape[1]
+
+    @property
+    def capacity(self) -> int:
+        return self.k.shape[2]
+
+    @property
+    def seq_len(self) -> int:
+        return self.k.shape[3]
+
+    @property
+    def num_kv_heads(self) -> int:
+        return self.k.shape[4]
+
+    @property
+    def head_dim(self) -> int:
+        return self.k.shape[5]
+
+    def token_mask(self) -> Array:
+        """[B, C, S] bool: history tokens that may receive retrieval weight."""
+        return self.token_valid & self.slot_valid[:, :, None]
+
+
+def init(
+    n_layers: int,
+    batch_size: int,
+    capacity: int,
+    seq_len: int,
+    num_kv_heads: int,
+    head_dim: int,
+    dtype=jnp.float32,
+) -> KVMemory:
+    """An empty memory: every slot invalid, every step counter 0, K/V zero."""
+    dims = [
+        check_positive_int(f"memory.init: {n}", d)
+        for n, d in (
+            ("n_layers", n_layers),
+            ("batch_size", batch_size),
+            ("capacity", capacity),
+            ("seq_len", seq_len),
+            ("num_kv_heads", num_kv_heads),
+            ("head_dim", head_dim),
+        )
+    ]
+    m, b, c, s, kh, h = dims
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"memory.init: dtype must be a float dtype, got {jnp.dtype(dtype)}")
+    zeros = jnp.zeros((m, b, c, s, kh, h), dtype)
+    return KVMemory(
+        k=zeros,
+        v=jnp.zeros_like(zeros),
+        tau=jnp.zeros((b, c), jnp.int32),
+        slot_valid=jnp.zeros((b, c), jnp.bool_),
+        token_valid=jnp.zeros((b, c, s), jnp.bool_),
+        t=jnp.zeros((b,), jnp.int32),
+    )
+
+
+def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array) -> KVMemory:
+    """Appends frame ``t`` of every episode (FIFO ring: slot ``t % C``), then ``t += 1``.
+
+    Args:
+      mem: the memory.
+      k_new, v_new: [M, B, S, K, H] this frame's keys / values at the memory layers (pre-RoPE);
+        cast to the memory dtype.
+      token_mask: [B, S] bool, this frame's prefix mask.
+
+    Returns:
+      The memory with slot ``t % C`` of each episode overwritten (evicting the oldest frame
+      once C frames are held), ``tau`` of that slot set to t, the slot valid, t incremented.
+    """
+    m, b, c, s, kh, h = mem.k.shape
+    check_array("memory.write: k_new", k_new, (m, b, s, kh, h), kind="float")
+    check_array("memory.write: v_new", v_new, (m, b, s, kh, h), kind="float")
+    check_array("memory.write: token_mask", token_mask, (b, s), jnp.bool_)
+    slot = mem.t % c  # [B]
+    rows = jnp.arange(b)
+    return mem.replace(
+        k=mem.k.at[:, rows, slot].set(k_new.astype(mem.k.dtype)),
+        v=mem.v.at[:, rows, slot].set(v_new.astype(mem.v.dtype)),
+        tau=mem.tau.at[rows, slot].set(mem.t),
+        slot_valid=mem.slot_valid.at[rows, slot].set(True),
+        token_valid=mem.token_valid.at[rows, slot].set(token_mask),
+        t=mem.t + 1,
+    )
+
+
+def reset(mem: KVMemory, done_mask: Array, *, zero_kv: bool = False) -> KVMemory:
+    """Clears the episodes marked in ``done_mask`` [B] bool; the others are left bit-identical.
+
+    A cleared episode has no valid slot, ``tau`` 0 and step counter 0, i.e. it equals a fresh
+    ``init`` in everything retrieval reads. Its stale K/V stay in the buffer (they can never be
+    retrieved: their slots are invalid, and retrieval gives invalid tokens exactly zero weight)
+    unless ``zero_kv=True``, which also zeroes them at the cost of one pass over the buffer.
+    """
+    b = mem.batch_size
+    check_array("memory.reset: done_mask", done_mask, (b,), jnp.bool_)
+    keep = ~done_mask
+    out = mem.replace(
+        tau=jnp.where(keep[:, None], mem.tau, 0),
+        slot_valid=mem.slot_valid & keep[:, None],
+        token_valid=mem.token_valid & keep[:, None, None],
+        t=jnp.where(keep, mem.t, 0),
+    )
+    if zero_kv:
+        sel = keep[None, :, None, None, None, None]
+        out = out.replace(k=jnp.where(sel, mem.k, 0), v=jnp.where(sel, mem.v, 0))
+    return out

@@ -1,0 +1,139 @@
+"""KVMemory: init shapes, the FIFO ring keeps the newest C frames in order, reset clears only the
+marked episodes, writing never changes a shape (no retrace), bad input is a clear error."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from tempofit_jax.memory import state as mstate
+
+M, B, C, S, K, H = 2, 3, 4, 5, 1, 6
+
+
+def frame(t_per_episode, valid_len):
+    """K/V of one frame whose entries encode (episode, frame): k = 100*b + t, v = -k."""
+    t = np.asarray(t_per_episode, np.float32)
+    base = 100.0 * np.arange(B, dtype=np.float32) + t  # [B]
+    k = np.broadcast_to(base[None, :, None, None, None], (M, B, S, K, H)).astype(np.float32)
+    mask = np.arange(S)[None, :] < np.asarray(valid_len)[:, None]
+    return jnp.asarray(k), jnp.asarray(-k), jnp.asarray(mask)
+
+
+@pytest.fixture(scope="module")
+def jit_write():
+    n_traces = [0]
+
+    def f(mem, k, v, m):
+        n_traces[0] += 1
+        return mstate.write(mem, k, v, m)
+
+    return jax.jit(f), n_traces
+
+
+def test_init_shapes_and_dtypes():
+    mem = mstate.init(M, B, C, S, K, H, dtype=jnp.bfloat16)
+    assert mem.k.shape == mem.v.shape == (M, B, C, S, K, H)
+    assert mem.k.dtype == jnp.bfloat16
+    assert mem.tau.shape == (B, C) and mem.tau.dtype == jnp.int32
+    assert mem.slot_valid.shape == (B, C) and mem.slot_valid.dtype == jnp.bool_
+    assert mem.token_valid.shape == (B, C, S) and mem.token_valid.dtype == jnp.bool_
+    assert mem.t.shape == (B,) and mem.t.dtype == jnp.int32
+    assert not mem.slot_valid.any() and not mem.token_mask().any() and not mem.t.any()
+    assert (mem.n_layers, mem.batch_size, mem.capacity, mem.seq_len, mem.num_kv_heads, mem.head_dim) == (
+        M, B, C, S, K, H)
+
+
+@settings(max_examples=12, deadline=None)
+@given(n_frames=st.integers(0, 3 * C + 1), lens=st.lists(st.integers(0, S), min_size=B, max_size=B))
+def test_fifo_keeps_newest_C_frames_in_order(jit_write, n_frames, lens):
+    write, _ = jit_write
+    mem = mstate.init(M, B, C, S, K, H)
+    for t in range(n_frames):
+        k, v, m = frame([t] * B, [(l + t) % (S + 1) for l in lens])
+        mem = write(mem, k, v, m)
+    held = list(range(max(0, n_frames - C), n_frames))
+    np.testing.assert_array_equal(mem.t, [n_frames] * B)
+    for b in range(B):
+        valid = np.asarray(mem.slot_valid[b])
+        taus = np.asarray(mem.tau[b])[valid]
+        assert sorted(taus.tolist()) == held
+        order = np.argsort(taus)
+        slots = np.nonzero(valid)[0][order]
+        for slot, t in zip(slots, held):
+            assert slot == t % C  # ring position
+            np.testing.assert_array_equal(mem.k[:, b, slot], np.full((M, S, K, H), 100.0 * b + t))
+            np.testing.assert_array_equal(mem.v[:, b, slot], np.full((M, S, K, H), -(100.0 * b + t)))
+            want_mask = np.arange(S) < (lens[b] + t) % (S + 1)
+            np.testing.assert_array_equal(mem.token_valid[b, slot], want_mask)
+        np.testing.assert_array_equal(mem.token_mask()[b, ~valid], False)
+
+
+def test_write_never_retraces(jit_write):
+    write, n_traces = jit_write
+    mem = mstate.init(M, B, C, S, K, H)
+    k, v, m = frame([0] * B, [S] * B)
+    mem = write(mem, k, v, m)
+    before = n_traces[0]
+    for t in range(C + 5):
+        mem = write(mem, k, v, m)
+        assert jax.tree.map(lambda x: x.shape, mem) == jax.tree.map(
+            lambda x: x.shape, mstate.init(M, B, C, S, K, H))
+    assert n_traces[0] == before
+
+
+def test_write_episodes_at_different_steps(jit_write):
+    write, _ = jit_write
+    mem = mstate.init(M, B, C, S, K, H)
+    for t in range(C + 2):
+        mem = write(mem, *frame([t] * B, [S] * B))
+    mem = mstate.reset(mem, jnp.array([False, True, False]))
+    mem = write(mem, *frame([7] * B, [S] * B))
+    np.testing.assert_array_equal(mem.t, [C + 3, 1, C + 3])
+    # the reset episode wrote its frame 0 into slot 0, the others frame C+2 into slot (C+2)%C
+    assert np.asarray(mem.slot_valid[1]).tolist() == [True] + [False] * (C - 1)
+    assert int(mem.tau[1, 0]) == 0
+    assert int(mem.tau[0, (C + 2) % C]) == C + 2
+
+
+def test_reset_clears_only_marked(jit_write):
+    write, _ = jit_write
+    mem = mstate.init(M, B, C, S, K, H)
+    for t in range(C + 1):
+        mem = write(mem, *frame([t] * B, [S - 1] * B))
+    done = jnp.array([True, False, True])
+    fresh = mstate.init(M, B, C, S, K, H)
+    for zero_kv in (False, True):
+        out = mstate.reset(mem, done, zero_kv=zero_kv)
+        for name in ("tau", "slot_valid", "token_valid", "t", "k", "v"):
+            got, old, new = (np.asarray(getattr(x, name)) for x in (out, mem, fresh))
+            ax = 1 if name in ("k", "v") else 0
+            keep = np.take(got, [1], axis=ax)
+            np.testing.assert_array_equal(keep, np.take(old, [1], axis=ax), err_msg=name)  # untouched
+            cleared = np.take(got, [0, 2], axis=ax)
+            if name in ("k", "v") and not zero_kv:
+                np.testing.assert_array_equal(cleared, np.take(old, [0, 2], axis=ax))
+            else:
+                np.testing.assert_array_equal(cleared, np.take(new, [0, 2], axis=ax), err_msg=name)
+        assert not np.asarray(out.token_mask()[np.array([0, 2])]).any()
+    # nothing marked: bit-identical
+    same = mstate.reset(mem, jnp.zeros((B,), bool))
+    jax.tree.map(np.testing.assert_array_equal, same, mem)
+
+
+def test_bad_input_errors_name_the_field():
+    mem = mstate.init(M, B, C, S, K, H)
+    k, v, m = frame([0] * B, [S] * B)
+    with pytest.raises(ValueError, match=r"memory.write: k_new: expected shape \(2, 3, 5, 1, 6\), got \(2, 3, 4, 1, 6\)"):
+        mstate.write(mem, k[:, :, :4], v, m)
+    with pytest.raises(ValueError, match=r"memory.write: token_mask: expected dtype bool"):
+        mstate.write(mem, k, v, m.astype(jnp.int32))
+    with pytest.raises(ValueError, match=r"memory.reset: done_mask: expected shape \(3,\), got \(2,\)"):
+        mstate.reset(mem, jnp.zeros((2,), bool))
+    with pytest.raises(ValueError, match=r"memory.init: capacity: expected a positive int, got 0"):
+        mstate.init(M, B, 0, S, K, H)
+    with pytest.raises(ValueError, match=r"memory.init: dtype must be a float dtype"):
+        mstate.init(M, B, C, S, K, H, dtype=jnp.int32)
