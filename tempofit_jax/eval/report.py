@@ -1,0 +1,80 @@
+"""Reports of a ``Results``: the per-task markdown table (Table I's shape), JSON, a bar plot."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from tempofit_jax.convert.atomic import atomic_path
+from tempofit_jax.eval.results import Results, pooled, results_to_json
+
+
+def _cell(r) -> str:
+    lo, hi = r.ci
+    return f"{100 * r.rate:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def markdown_table(results: Results, *, lengths: bool = True) -> str:
+    """Rows = tasks (+ a pooled "mean" row), columns = variants.
+
+    Success cells read ``rate% [lo, hi]`` (95 % Wilson); a second table gives mean episode
+    length. The header says the number of episodes per cell.
+    """
+    variants = list(results)
+    if not variants:
+        raise ValueError("markdown_table: no results")
+    tasks = list(results[variants[0]])
+    for v in variants:
+        if list(results[v]) != tasks:
+            raise ValueError(f"markdown_table: variant {v!r} has tasks {list(results[v])}, expected {tasks}")
+    ns = sorted({results[v][t].n for v in variants for t in tasks})
+    head = "| task | " + " | ".join(variants) + " |\n|---|" + "---|" * len(variants) + "\n"
+    out = [f"Success % [95 % Wilson interval], {'/'.join(map(str, ns))} episodes per task and variant.\n\n", head]
+    for t in tasks:
+        out.append(f"| {t} | " + " | ".join(_cell(results[v][t]) for v in variants) + " |\n")
+    out.append("| **mean** | " + " | ".join(_cell(pooled(results[v])) for v in variants) + " |\n")
+    if lengths:
+        out.append("\nMean episode length (control steps).\n\n" + head)
+        for t in tasks:
+            out.append(f"| {t} | " + " | ".join(f"{results[v][t].mean_length:.1f}" for v in variants) + " |\n")
+    return "".join(out)
+
+
+def write_json(results: Results, path: str | os.PathLike, *, meta: dict | None = None) -> None:
+    """``{"meta": meta, "results": variant -> task -> outcomes}`` written atomically."""
+    with atomic_path(path, force=True) as tmp:
+        tmp.write_text(json.dumps({"meta": meta or {}, "results": results_to_json(results)}, indent=1))
+
+
+def bar_plot(results: Results, path: str | os.PathLike, *, title: str = "success rate") -> None:
+    """Grouped bars: one group per task (+ mean), one bar per variant, Wilson 95 % error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = list(results)
+    tasks = list(results[variants[0]])
+    groups = tasks + ["mean"]
+    width = 0.8 / len(variants)
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(groups) * max(1, len(variants)) ** 0.5 + 2), 3.8))
+    x = np.arange(len(groups))
+    for i, v in enumerate(variants):
+        rs = [results[v][t] for t in tasks] + [pooled(results[v])]
+        rate = np.array([r.rate for r in rs])
+        lo = np.array([r.ci[0] for r in rs])
+        hi = np.array([r.ci[1] for r in rs])
+        ax.bar(x + (i - (len(variants) - 1) / 2) * width, 100 * rate, width,
+               yerr=100 * np.stack([rate - lo, hi - rate]), capsize=2, label=v)
+    ax.set_xticks(x, groups, rotation=20, ha="right")
+    ax.set_ylabel("success % (95 % Wilson)")
+    ax.set_ylim(0, 105)
+    n = results[variants[0]][tasks[0]].n
+    ax.set_title(f"{title} ({n} episodes per task)")
+    ax.legend(fontsize=7, ncol=min(4, len(variants)))
+    fig.tight_layout()
+    with atomic_path(path, force=True) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)

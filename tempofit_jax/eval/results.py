@@ -1,0 +1,77 @@
+"""Per-(variant, task) episode outcomes and their summaries (plain data, JSON round-trip)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from tempofit_jax.eval.wilson import wilson_interval
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskResult:
+    """Outcomes of the N seeded episodes of one variant on one task.
+
+    success: [N] bool per episode; length: [N] int control steps until success / the limit.
+    """
+
+    task: str
+    success: tuple[bool, ...]
+    length: tuple[int, ...]
+
+    def __post_init__(self):
+        if len(self.success) != len(self.length) or not self.success:
+            raise ValueError(
+                f"TaskResult({self.task}): need N >= 1 successes and lengths of equal count, "
+                f"got {len(self.success)} and {len(self.length)}"
+            )
+
+    @property
+    def n(self) -> int:
+        return len(self.success)
+
+    @property
+    def successes(self) -> int:
+        return int(sum(bool(s) for s in self.success))
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.n
+
+    @property
+    def ci(self) -> tuple[float, float]:
+        return wilson_interval(self.successes, self.n)
+
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean(self.length))
+
+    def to_json(self) -> dict:
+        lo, hi = self.ci
+        return {"task": self.task, "n": self.n, "successes": self.successes, "rate": self.rate,
+                "ci95": [lo, hi], "mean_length": self.mean_length,
+                "success": [bool(s) for s in self.success], "length": [int(l) for l in self.length]}
+
+    @staticmethod
+    def from_json(d: dict) -> "TaskResult":
+        return TaskResult(d["task"], tuple(bool(s) for s in d["success"]), tuple(int(l) for l in d["length"]))
+
+
+Results = dict[str, dict[str, TaskResult]]  # variant -> task -> outcomes
+
+
+def pooled(results: dict[str, TaskResult], tasks=None) -> TaskResult:
+    """All episodes of the given tasks (default: all) pooled into one ``TaskResult`` ("mean")."""
+    tasks = list(results) if tasks is None else list(tasks)
+    succ = tuple(s for t in tasks for s in results[t].success)
+    length = tuple(l for t in tasks for l in results[t].length)
+    return TaskResult("mean", succ, length)
+
+
+def results_to_json(results: Results) -> dict:
+    return {v: {t: r.to_json() for t, r in per.items()} for v, per in results.items()}
+
+
+def results_from_json(d: dict) -> Results:
+    return {v: {t: TaskResult.from_json(r) for t, r in per.items()} for v, per in d.items()}

@@ -1,0 +1,29 @@
+"""Wilson score intervals for a binomial success rate."""
+
+from __future__ import annotations
+
+import math
+
+Z95 = 1.959963984540054  # the 0.975 quantile of the standard normal
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval (lo, hi) of ``successes`` out of ``n`` trials.
+
+    Unlike the normal approximation it stays inside [0, 1] and is not degenerate at 0 or n.
+    """
+    if n < 1:
+        raise ValueError(f"wilson_interval: n must be >= 1, got {n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval: successes must be in [0, n={n}], got {successes}")
+    p = successes / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def intervals_overlap(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    """Whether two closed intervals share a point."""
+    return a[0] <= b[1] and b[0] <= a[1]
