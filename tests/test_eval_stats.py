@@ -1,0 +1,115 @@
+"""Wilson intervals, results pooling, the report writers and the variant table."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tempofit_jax.config import TempoFitConfig, default_memory_layers
+from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
+from tempofit_jax.eval.results import TaskResult, pooled, results_from_json
+from tempofit_jax.eval.variants import paper_variants, select
+from tempofit_jax.eval.wilson import intervals_overlap, wilson_interval
+
+
+def _coverage(n, p, z=1.959963984540054):
+    """Exact coverage of the interval for Binomial(n, p), float64."""
+    cov = 0.0
+    for k in range(n + 1):
+        lo, hi = wilson_interval(k, n, z)
+        if lo <= p <= hi:
+            cov += math.comb(n, k) * p ** k * (1 - p) ** (n - k)
+    return cov
+
+
+def test_wilson_known_values():
+    # textbook value: 8/10 -> (0.4902, 0.9433)
+    lo, hi = wilson_interval(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
+    lo, hi = wilson_interval(0, 20)
+    assert lo == 0.0 and hi == pytest.approx(0.1611, abs=1e-4)
+    lo, hi = wilson_interval(20, 20)
+    assert hi == 1.0 and lo == pytest.approx(1 - 0.1611, abs=1e-4)
+
+
+def test_wilson_is_a_score_interval():
+    # the bounds are the roots of (p_hat - p)^2 = z^2 p (1-p) / n
+    z = 1.959963984540054
+    for k, n in [(3, 7), (11, 40), (49, 50)]:
+        ph = k / n
+        for p in wilson_interval(k, n):
+            if 0 < p < 1:
+                assert (ph - p) ** 2 == pytest.approx(z * z * p * (1 - p) / n, rel=1e-9)
+
+
+def test_wilson_coverage_near_nominal():
+    for n, p in [(30, 0.5), (50, 0.8), (100, 0.9)]:
+        assert _coverage(n, p) > 0.92
+
+
+def test_wilson_rejects_bad_counts():
+    with pytest.raises(ValueError, match="n must be"):
+        wilson_interval(0, 0)
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(5, 4)
+    assert intervals_overlap((0.1, 0.5), (0.5, 0.9)) and not intervals_overlap((0.1, 0.4), (0.5, 0.9))
+
+
+def _results():
+    rng = np.random.default_rng(0)
+    out = {}
+    for v, p in [("memoryless", 0.4), ("tempofit", 0.8)]:
+        out[v] = {t: TaskResult(t, tuple(bool(b) for b in rng.random(12) < p),
+                                tuple(int(l) for l in rng.integers(10, 80, 12)))
+                  for t in ("stove_toggle", "return_to_pad")}
+    return out
+
+
+def test_pooled_and_json_round_trip(tmp_path):
+    res = _results()
+    m = pooled(res["tempofit"])
+    assert m.n == 24
+    assert m.successes == sum(res["tempofit"][t].successes for t in res["tempofit"])
+    assert m.mean_length == pytest.approx(np.mean(sum((list(r.length) for r in res["tempofit"].values()), [])))
+    write_json(res, tmp_path / "r.json", meta={"episodes": 12})
+    raw = json.loads((tmp_path / "r.json").read_text())
+    assert raw["meta"] == {"episodes": 12}
+    back = results_from_json(raw["results"])
+    assert back == res
+    with pytest.raises(ValueError, match="equal count"):
+        TaskResult("x", (True,), (1, 2))
+
+
+def test_markdown_and_plot(tmp_path):
+    res = _results()
+    md = markdown_table(res)
+    r = res["memoryless"]["stove_toggle"]
+    lo, hi = r.ci
+    assert f"{100 * r.rate:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]" in md
+    assert "| **mean** |" in md and "12 episodes" in md
+    assert md.count("| stove_toggle |") == 2  # success and length tables
+    bar_plot(res, tmp_path / "bars.png")
+    assert (tmp_path / "bars.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_paper_variants_rows():
+    depth = 12
+    v = paper_variants(depth)
+    assert not v["memoryless"].enabled
+    assert v["tempofit"] == TempoFitConfig()
+    assert v["no_fgtb"].fgtb is False and v["qk"].retrieval == "qk"
+    assert v["concat"].injection == "concat" and v["residual_no_norm"].injection == "residual"
+    assert v["layers_all"].layers == tuple(range(12))
+    assert v["layers_lower"].layers == tuple(range(6)) and v["layers_upper"].layers == tuple(range(6, 12))
+    assert v["layers_default"].layers == default_memory_layers(12)
+    assert [v[f"C{c}"].capacity for c in (4, 8, 16, 32)] == [4, 8, 16, 32]
+    assert v["beta_0.5"].beta == 0.5
+    # every row resolves against the model depth
+    for cfg in v.values():
+        if cfg.enabled:
+            cfg.resolved_layers(depth)
+    with pytest.raises(ValueError, match="unknown variant"):
+        select(v, ["tempofit", "nope"])
