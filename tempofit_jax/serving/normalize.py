@@ -57,10 +57,18 @@ def _vec(d: dict, field: str, key: str) -> np.ndarray | None:
     return v
 
 
-def load_norm_stats(path: str, mode: Mode = "zscore") -> NormStats:
-    """Read an openpi ``norm_stats.json``; raises ValueError naming a missing/bad field."""
+def load_norm_stats(path: str, mode: Mode | None = None) -> NormStats:
+    """Read an openpi ``norm_stats.json``; raises ValueError naming a missing/bad field.
+
+    ``mode`` None takes the file's top-level ``"mode"`` (written by ``tempofit_jax.train``);
+    openpi's files have none, so pass it (openpi: ``"quantile"`` for π0.5, ``"zscore"`` for π0).
+    """
     with open(path) as f:
         raw = json.load(f)
+    if mode is None:
+        if "mode" not in raw:
+            raise ValueError(f"{path}: no 'mode' in the file; pass mode='zscore' or 'quantile'")
+        mode = raw["mode"]
     if "norm_stats" not in raw:
         raise ValueError(f"{path}: no top-level 'norm_stats' key (keys: {sorted(raw)})")
     out = {}
