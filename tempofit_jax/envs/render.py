@@ -19,6 +19,9 @@ dirs [N,3]) -> RayHits(dist [N], geom_id [N], normal [N,3])`, with the semantics
 starting inside a solid hits its exit point; geoms with alpha 0 or an excluded group are
 skipped).
 
+`make_camera_caster(mj_model, cameras, H, W)` casts the renderer's own pixel rays and returns
+per-pixel distance, geom id (a segmentation image) and normal, each [n_cams, H, W(, 3)].
+
 `backend="warp"` delegates to `mujoco.mjx.render` (MuJoCo Warp; needs `warp-lang` and a CUDA
 GPU). It cannot be vmapped: the render context is built for a fixed `n_worlds`, and its
 `render(batched_data)` returns uint8 `[n_worlds, n_cams, H, W, 3]`.
@@ -35,7 +38,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-__all__ = ["RayHits", "make_renderer", "make_ray_caster", "SUPPORTED_GEOMS"]
+__all__ = ["RayHits", "make_renderer", "make_ray_caster", "make_camera_caster", "SUPPORTED_GEOMS"]
 
 _PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
 _SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
@@ -401,6 +404,61 @@ def _camera_rays(m: mujoco.MjModel, cam: int, height: int, width: int):
     return (off.reshape(-1, 3).astype(np.float32), dirs.reshape(-1, 3).astype(np.float32))
 
 
+def _camera_rig(m: mujoco.MjModel, cam_ids: Sequence[int], height: int, width: int):
+    """Returns world_rays(data) -> (origins, dirs), each float32 [n_cams*H*W, 3] (camera-major,
+    then row-major pixels), from data.cam_xpos [ncam,3] / cam_xmat [ncam,3,3]."""
+    rays = [_camera_rays(m, c, height, width) for c in cam_ids]
+    off = jnp.asarray(np.stack([r[0] for r in rays]))           # [C, HW, 3]
+    ldir = jnp.asarray(np.stack([r[1] for r in rays]))          # [C, HW, 3]
+    idx = jnp.asarray(np.array(cam_ids, np.int32))
+    ncam = int(m.ncam)
+
+    def world_rays(data):
+        cpos = _field(data, "cam_xpos", (ncam, 3))[idx]
+        cmat = _field(data, "cam_xmat", (ncam, 3, 3), alt=(ncam, 9)).reshape(ncam, 3, 3)[idx]
+        origins = cpos[:, None, :] + jnp.einsum("cij,cnj->cni", cmat, off)
+        dirs = jnp.einsum("cij,cnj->cni", cmat, ldir)
+        return origins.reshape(-1, 3), dirs.reshape(-1, 3)
+
+    return world_rays
+
+
+def make_camera_caster(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int,
+                       width: int, *, geom_groups: Sequence[int] = (0, 1, 2),
+                       pixel_chunk: int | None = 4096):
+    """Returns cast(data) -> RayHits with fields [n_cams, H, W] (normal [n_cams, H, W, 3]):
+    per pixel the distance along the (unit) pixel ray, the model geom id (-1: background; a
+    segmentation image) and the outward normal. Same rays and geoms as make_renderer."""
+    _check_image_args(height, width, pixel_chunk)
+    cam_ids = _camera_ids(mj_model, cameras)
+    scene = _build_scene(mj_model, geom_groups)
+    world_rays = _camera_rig(mj_model, cam_ids, height, width)
+    ids = jnp.asarray(np.append(scene.ids, -1).astype(np.int32))
+    shape = (len(cam_ids), height, width)
+
+    def cast(data) -> RayHits:
+        poses = _poses(scene, data)
+
+        def one(o, d):
+            t, k = _nearest(scene, poses, o, d)
+            return t, k, _hit_normal(scene, poses, o, d, t, k, face_ray=False)
+
+        t, k, n = _map_rays(one, world_rays(data), pixel_chunk)
+        return RayHits(t.reshape(shape), ids[k].reshape(shape), n.reshape(shape + (3,)))
+
+    return cast
+
+
+def _check_image_args(height, width, pixel_chunk):
+    for name, v in (("height", height), ("width", width)):
+        if not isinstance(v, (int, np.integer)) or v <= 0:
+            raise ValueError(f"make_renderer: {name} must be a positive int, got {v!r}")
+    if pixel_chunk is not None and (not isinstance(pixel_chunk, (int, np.integer))
+                                    or pixel_chunk <= 0):
+        raise ValueError(f"make_renderer: pixel_chunk must be a positive int or None, "
+                         f"got {pixel_chunk!r}")
+
+
 def _camera_ids(m: mujoco.MjModel, cameras: Sequence[str | int]) -> list[int]:
     if isinstance(cameras, (str, int)) or len(cameras) == 0:
         raise ValueError(f"make_renderer: cameras must be a non-empty sequence of camera "
@@ -448,13 +506,7 @@ def make_renderer(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int,
     Transparency (0 < alpha < 1) is drawn opaque.
     backend="warp": see module docstring; n_worlds (required there) is the batch size.
     """
-    for name, v in (("height", height), ("width", width)):
-        if not isinstance(v, (int, np.integer)) or v <= 0:
-            raise ValueError(f"make_renderer: {name} must be a positive int, got {v!r}")
-    if pixel_chunk is not None and (not isinstance(pixel_chunk, (int, np.integer))
-                                    or pixel_chunk <= 0):
-        raise ValueError(f"make_renderer: pixel_chunk must be a positive int or None, "
-                         f"got {pixel_chunk!r}")
+    _check_image_args(height, width, pixel_chunk)
     cam_ids = _camera_ids(mj_model, cameras)
     if backend == "warp":
         return _make_warp_renderer(mj_model, cam_ids, int(height), int(width), shadows,
@@ -467,11 +519,8 @@ def make_renderer(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int,
     to_light = jnp.asarray(-light / np.linalg.norm(light), jnp.float32)
     bg = jnp.asarray(_vec3("background", background, unit_range=True), jnp.float32)
     scene = _build_scene(mj_model, geom_groups)
-    rays = [_camera_rays(mj_model, c, height, width) for c in cam_ids]
-    off = jnp.asarray(np.stack([r[0] for r in rays]))           # [C, HW, 3]
-    ldir = jnp.asarray(np.stack([r[1] for r in rays]))          # [C, HW, 3]
-    cam_idx = jnp.asarray(np.array(cam_ids, np.int32))
-    n_cams, ncam_model = len(cam_ids), int(mj_model.ncam)
+    world_rays = _camera_rig(mj_model, cam_ids, height, width)
+    n_cams = len(cam_ids)
     rgb = jnp.asarray(scene.rgb)
     tex_rgb = jnp.asarray(scene.tex_rgb)
     tex = tuple(jnp.asarray(a) for a in (scene.tex_adr, scene.tex_w, scene.tex_h,
@@ -490,11 +539,7 @@ def make_renderer(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int,
 
     def render(data) -> jax.Array:
         poses = _poses(scene, data)
-        cpos = _field(data, "cam_xpos", (ncam_model, 3))[cam_idx]
-        cmat = _field(data, "cam_xmat", (ncam_model, 3, 3), alt=(ncam_model, 9))
-        cmat = cmat.reshape(ncam_model, 3, 3)[cam_idx]
-        origins = (cpos[:, None, :] + jnp.einsum("cij,cnj->cni", cmat, off)).reshape(-1, 3)
-        dirs = jnp.einsum("cij,cnj->cni", cmat, ldir).reshape(-1, 3)
+        origins, dirs = world_rays(data)
 
         def shade(o, d):
             t, k = _nearest(scene, poses, o, d)
