@@ -118,14 +118,20 @@ def load_openpi_params(path: str | os.PathLike, *, dtype: str | None = None) -> 
     return unflatten(out)
 
 
-def save_openpi_params(params: dict[str, Any], path: str | os.PathLike, *, force: bool = False) -> Path:
-    """Write ``params`` as openpi's released layout: an orbax PyTree checkpoint ``{"params": params}``.
+def save_openpi_params(params: dict[str, Any], path: str | os.PathLike, *, layout: OpenpiLayout = "openpi",
+                       force: bool = False) -> Path:
+    """Write ``params`` as an openpi orbax PyTree checkpoint ``{"params": params}``.
 
-    openpi's ``restore_params(path)`` reads the result. Written to a temporary directory beside
-    ``path`` and renamed at the end; refuses an existing ``path`` unless ``force``.
+    ``layout="openpi"`` is the released pure-dict layout; ``"openpi-nnx"`` appends the ``value``
+    entry to every path, as openpi's training ``save_state`` does. openpi's
+    ``restore_params(path)`` reads both. Written to a temporary directory beside ``path`` and
+    renamed at the end; refuses an existing ``path`` unless ``force``.
     """
+    if layout not in ("openpi", "openpi-nnx"):
+        raise ValueError(f"layout: expected 'openpi' or 'openpi-nnx', got {layout!r}")
     dst = Path(path)
-    leaves = {k: np.asarray(v) for k, v in flatten(params).items()}
+    suffix = "/" + _NNX_SUFFIX if layout == "openpi-nnx" else ""
+    leaves = {k + suffix: np.asarray(v) for k, v in flatten(params).items()}
     with atomic_path(dst, force=force) as tmp:
         ocp.PyTreeCheckpointer().save(tmp, args=ocp.args.PyTreeSave({_ROOT: unflatten(leaves)}))
     return dst
