@@ -1,0 +1,131 @@
+"""Training configs and the ``pi05_small`` policy config.
+
+``pi05_small`` is the suite's frozen single-frame base policy: a π0.5-style model sized so
+that the TempoFit ablations (layer subsets of a deep decoder) mean something and a bfloat16
+checkpoint stays under 16 MB.
+
+  * two cameras ("base", "wrist") at 64x64, SigLIP patch 8 -> 64 tokens per camera
+  * PaliGemma LM: width 256, depth 12, MLP 384, 4 query heads, 1 KV head (MQA), head dim 32
+  * action expert: width 128 (half), MLP 192, same depth / heads / head dim (shared attention)
+  * SigLIP: width 128, depth 4, MLP 256, 4 heads
+  * action_dim 4 (the suite's (dx, dy, dz, grip)), horizon 10, prompt 48 tokens, vocab 512
+  * about 7.9 M parameters (``tests/test_train_loop.py`` checks <= 8 M)
+
+The model registry in ``tempofit_jax/config.py`` is owned by the model engineer; until it
+lists ``pi05_small``, :func:`get_config` resolves our names first and then the registry's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from tempofit_jax.config import GemmaConfig, Pi0Config, SigLIPConfig, get_model_config
+from tempofit_jax.envs.config import TASK_NAMES
+from tempofit_jax.train.optim import OptimConfig
+
+SMALL_CAMERAS = ("base", "wrist")
+
+PI05_SMALL = Pi0Config(
+    pi05=True,
+    paligemma=GemmaConfig(width=256, depth=12, mlp_dim=384, num_heads=4, num_kv_heads=1, head_dim=32),
+    action_expert=GemmaConfig(width=128, depth=12, mlp_dim=192, num_heads=4, num_kv_heads=1, head_dim=32),
+    siglip=SigLIPConfig(width=128, depth=4, mlp_dim=256, num_heads=4, patch_size=8, image_size=64),
+    action_dim=4,
+    action_horizon=10,
+    max_token_len=48,
+    vocab_size=512,
+    camera_names=SMALL_CAMERAS,
+    discrete_state_input=True,
+)
+
+# A few-second stand-in with the same interface (tests, smoke runs).
+PI05_SMALL_TEST = Pi0Config(
+    pi05=True,
+    paligemma=GemmaConfig(width=32, depth=4, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16),
+    action_expert=GemmaConfig(width=16, depth=4, mlp_dim=32, num_heads=2, num_kv_heads=1, head_dim=16),
+    siglip=SigLIPConfig(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=8, image_size=32),
+    action_dim=4,
+    action_horizon=10,
+    max_token_len=48,
+    vocab_size=512,
+    camera_names=SMALL_CAMERAS,
+    discrete_state_input=True,
+)
+
+TRAIN_MODEL_CONFIGS: dict[str, Pi0Config] = {"pi05_small": PI05_SMALL, "pi05_small_test": PI05_SMALL_TEST}
+
+
+def get_config(name: str, **overrides) -> Pi0Config:
+    """``pi05_small`` / ``pi05_small_test``, else a config of the model registry."""
+    if name in TRAIN_MODEL_CONFIGS:
+        cfg = TRAIN_MODEL_CONFIGS[name]
+        return dataclasses.replace(cfg, **overrides) if overrides else cfg
+    return get_model_config(name, **overrides)
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """The expert demos the policy learns from (generated with the suite's MJX envs).
+
+    Attributes:
+      tasks: suite tasks (multi-task training, conditioned on the instruction).
+      episodes_per_task: expert episodes rolled out per task (failed ones are dropped).
+      envs_per_batch: episodes simulated in parallel per rollout call.
+      replan_every: expert re-planning period (control steps per expert call).
+      seed: base seed of the demo episodes (task i uses ``fold_in(key(seed), i)``); the eval
+        seeds are disjoint from it.
+      image_size: camera resolution (must equal the model's SigLIP image size).
+      norm_mode: action/state normalization ("quantile" as openpi's π0.5).
+    """
+
+    tasks: tuple[str, ...] = TASK_NAMES
+    episodes_per_task: int = 48
+    envs_per_batch: int = 48
+    replan_every: int = 5
+    seed: int = 0
+    image_size: int = 64
+    norm_mode: Literal["quantile", "zscore"] = "quantile"
+
+    def __post_init__(self):
+        bad = [t for t in self.tasks if t not in TASK_NAMES]
+        if bad or not self.tasks:
+            raise ValueError(f"DataConfig.tasks: unknown {bad} (known {TASK_NAMES})")
+        if self.episodes_per_task < 1 or self.envs_per_batch < 1:
+            raise ValueError(f"DataConfig: episodes_per_task and envs_per_batch must be >= 1, got "
+                             f"{self.episodes_per_task}, {self.envs_per_batch}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run; ``scripts/train.py`` exposes every field as a flag.
+
+    Attributes:
+      model: model config name (:func:`get_config`).
+      out_dir: run directory (checkpoints, exported params, configs, curves); resumed if it
+        holds checkpoints.
+      steps: total optimizer steps (the schedule's length).
+      batch_size: frames per step.
+      ema_decay: EMA of params; the exported params are the EMA.
+      log_every / save_every: logging and checkpoint periods (steps).
+      seed: init and batch-sampling seed.
+      param_dtype_export: dtype of the shipped params.
+    """
+
+    model: str = "pi05_small"
+    out_dir: str = "runs/pi05_small"
+    steps: int = 4000
+    batch_size: int = 96
+    ema_decay: float = 0.999
+    log_every: int = 25
+    save_every: int = 500
+    seed: int = 0
+    param_dtype_export: Literal["bfloat16", "float32"] = "bfloat16"
+    optim: OptimConfig = OptimConfig(peak_lr=3e-4, warmup_steps=200, end_lr=3e-5)
+    data: DataConfig = DataConfig()
+
+    def __post_init__(self):
+        if self.steps < 1 or self.batch_size < 1 or self.log_every < 1 or self.save_every < 1:
+            raise ValueError(f"TrainConfig: steps, batch_size, log_every, save_every must be >= 1, got "
+                             f"{self.steps}, {self.batch_size}, {self.log_every}, {self.save_every}")
+        self.optim.total(self.steps)  # the schedule must fit the run

@@ -1,0 +1,141 @@
+"""Expert demonstrations recorded from the suite's MJX envs, straight into ``FrameData``.
+
+The scripted expert (``envs.expert.make_expert``, privileged state) drives ``B`` vmapped
+episodes; every control step records the observation *before* the action (both cameras,
+proprio, the task tokens) and the action. Frames after an episode is done are discarded, and
+so are whole episodes the expert failed (the policy learns from successes only).
+
+Episode ``e`` of task ``i`` is simulated from ``split(fold_in(key(seed), i), B)[e]`` of its
+rollout batch, so a demo set is reproducible from its ``DataConfig``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tempofit_jax.envs.expert import expert_state, make_expert
+from tempofit_jax.train.data import FrameData, make_frame_data
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoStats:
+    """Per task: episodes simulated, kept (expert succeeded), frames kept, mean kept length."""
+
+    task: str
+    simulated: int
+    kept: int
+    frames: int
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int | None = None):
+    """``record(rng) -> dict`` of one jitted batch of expert episodes (device arrays).
+
+    Returns {"images": {cam: uint8 [T,B,H,W,3]}, "proprio": [T,B,Ds], "tokens": [T,B,Tk],
+    "token_mask": [T,B,Tk], "actions": [T,B,Da], "valid": bool [T,B] (step taken before done),
+    "success": bool [B]}, T = ceil(max_steps / replan_every) * replan_every.
+    """
+    if "tokens" not in env.reset(jax.random.key(0)).obs:
+        raise ValueError("make_recorder: the env has no tokenizer; build it with tokenizer=task_tokenizer(...)")
+    max_steps = env.max_steps if max_steps is None else int(max_steps)
+    n_calls = math.ceil(max_steps / replan_every)
+    policy_fn, _ = make_expert(env, horizon=replan_every, advance=replan_every)
+    reset_b, step_b = jax.vmap(env.reset), jax.vmap(env.step)
+
+    def call(carry, _):
+        states, es = carry
+        obs = dict(states.obs)
+        obs["info"] = states.info
+        chunk, es = policy_fn(es, obs)
+
+        def tick(states, a):
+            o = states.obs
+            rec = {"images": o["images"], "proprio": o["proprio"], "tokens": o["tokens"],
+                   "token_mask": o["token_mask"], "actions": a, "valid": ~states.done}
+            return step_b(states, jnp.where(states.done[:, None], 0.0, a)), rec
+
+        states, rec = jax.lax.scan(tick, states, jnp.swapaxes(chunk, 0, 1))
+        return (states, es), rec
+
+    def record(rng):
+        states = reset_b(jax.random.split(rng, n_episodes))
+        (states, _), rec = jax.lax.scan(call, (states, expert_state(n_episodes)), None, length=n_calls)
+        rec = jax.tree.map(lambda x: x.reshape((n_calls * replan_every,) + x.shape[2:]), rec)
+        rec["success"] = states.metrics["success"]
+        return rec
+
+    return jax.jit(record)
+
+
+def demos_to_numpy(rec: dict, task_index: int, episode_offset: int) -> dict:
+    """One recorded batch -> flat numpy frames of the successful episodes (time-major per episode).
+
+    Returns {"images": {cam: [N,H,W,3]}, "proprio", "tokens", "token_mask", "actions",
+    "episode_id" [N], "task" [N]} with episode ids ``episode_offset + e``.
+    """
+    rec = jax.device_get(rec)
+    valid, success = np.asarray(rec["valid"]), np.asarray(rec["success"])
+    keep_t, keep_b = [], []
+    for e in np.flatnonzero(success):
+        t = np.flatnonzero(valid[:, e])
+        keep_t.append(t)
+        keep_b.append(np.full_like(t, e))
+    if not keep_t:
+        return None
+    ti, bi = np.concatenate(keep_t), np.concatenate(keep_b)
+    take = lambda x: np.asarray(x)[ti, bi]
+    return {
+        "images": {c: take(im) for c, im in rec["images"].items()},
+        "proprio": take(rec["proprio"]).astype(np.float32),
+        "tokens": take(rec["tokens"]), "token_mask": take(rec["token_mask"]),
+        "actions": take(rec["actions"]).astype(np.float32),
+        "episode_id": (episode_offset + bi).astype(np.int64),
+        "task": np.full(ti.shape, task_index, np.int32),
+    }
+
+
+def concat_demos(parts: list[dict]) -> FrameData:
+    """Concatenate :func:`demos_to_numpy` parts into a validated ``FrameData``."""
+    parts = [p for p in parts if p is not None]
+    if not parts:
+        raise ValueError("concat_demos: the expert succeeded in no episode; nothing to train on")
+    cat = lambda k: np.concatenate([p[k] for p in parts])
+    return make_frame_data(
+        {c: np.concatenate([p["images"][c] for p in parts]) for c in parts[0]["images"]},
+        state=cat("proprio"), actions=cat("actions"), tokens=cat("tokens"), token_mask=cat("token_mask"),
+        episode_id=cat("episode_id"), task=cat("task"),
+    )
+
+
+def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed: int, *,
+                   replan_every: int = 5, progress=None) -> tuple[FrameData, list[DemoStats]]:
+    """Expert demos of every env in ``envs`` (task name -> Env, in task-index order).
+
+    Returns the frames and per-task statistics. ``progress``: optional ``callable(n)`` called
+    after each batch with the episodes simulated.
+    """
+    parts, stats, offset = [], [], 0
+    for i, (name, env) in enumerate(envs.items()):
+        b = min(envs_per_batch, episodes_per_task)
+        record = make_recorder(env, b, replan_every=replan_every)
+        n_batches = math.ceil(episodes_per_task / b)
+        keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), i), n_batches)
+        kept = frames = 0
+        for j in range(n_batches):
+            part = demos_to_numpy(record(keys[j]), i, offset)
+            offset += b
+            if part is not None:
+                parts.append(part)
+                kept += len(np.unique(part["episode_id"]))
+                frames += part["proprio"].shape[0]
+            if progress is not None:
+                progress(b)
+        stats.append(DemoStats(name, n_batches * b, kept, frames))
+    return concat_demos(parts), stats

@@ -1,0 +1,147 @@
+"""``train(config)``: demos -> norm stats -> (resumed) training -> exported bf16 policy bundle.
+
+A run directory (``TrainConfig.out_dir``) ends up holding::
+
+    params/              EMA params, bfloat16, openpi layout (the shipped checkpoint)
+    model_config.json    the Pi0Config
+    train_config.json    the TrainConfig
+    norm_stats.json      action / state statistics of the demos (openpi layout)
+    tokenizer.model      the SentencePiece model the prompts were built with
+    run_info.json        demo statistics, frames, commit, wall times, final loss, param count
+    loss_log.jsonl       one row per logged step (step, loss, grad_norm, param_norm, lr)
+    loss_curve.png       the training curve
+    checkpoints/<step>/  the resumable TrainState (float32, optimizer state; not shipped)
+
+Re-running with the same ``out_dir`` resumes from the newest checkpoint; the demos are
+re-generated from the same seeds (deterministic), or read from ``demo_cache`` if given.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tempofit_jax.eval.adapter import Adapter, StatePromptTable
+from tempofit_jax.models import pi0
+from tempofit_jax.train import checkpoint as ckpt
+from tempofit_jax.train.configs import TrainConfig, get_config
+from tempofit_jax.train.curves import append_log, plot_curves, read_log, truncate_log
+from tempofit_jax.train.data import FrameData, sample_frames
+from tempofit_jax.train.normalize import compute_norm_stats, load_norm_stats, save_norm_stats
+from tempofit_jax.train.optim import lr_schedule, make_optimizer
+from tempofit_jax.train.runinfo import git_commit, model_config_to_json, write_json
+from tempofit_jax.train.state import init_train_state
+from tempofit_jax.train.step import make_train_step
+
+
+def make_loss_fn(model_config, adapter: Adapter, batch_size: int):
+    """``loss(params, rng, data: FrameData)``: draws a batch of single frames on device, builds
+    the observations and normalized chunks, returns the mean flow-matching loss."""
+    horizon = model_config.action_horizon
+
+    def loss_fn(params, rng, data: FrameData):
+        k_batch, k_loss = jax.random.split(rng)
+        b = adapter.train_batch(sample_frames(data, k_batch, batch_size, horizon))
+        return jnp.mean(pi0.compute_loss(params, model_config, k_loss, b["obs"], b["actions"]))
+
+    return loss_fn
+
+
+def param_count(params) -> int:
+    return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
+
+
+def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | None = None,
+          progress: bool = True) -> Path:
+    """Train on ``data`` (demo frames) and write the run directory; returns its path.
+
+    ``tokenizer``: object with ``encode(text) -> list[int]``, ``bos_id`` and ``model_path``
+    (the SentencePiece file copied into the bundle); it must be the one the data's task
+    tokens were made with.
+    """
+    from tqdm.auto import tqdm
+
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    model_cfg = get_config(cfg.model)
+    size = model_cfg.siglip.image_size
+    for cam, im in data.images.items():
+        if tuple(im.shape[1:]) != (size, size, 3):
+            raise ValueError(f"train: demo images[{cam!r}] are {tuple(im.shape[1:])}, the model "
+                             f"{cfg.model!r} takes ({size}, {size}, 3)")
+
+    # norm stats: computed once per run directory, re-read on resume
+    stats_path = out / "norm_stats.json"
+    if stats_path.exists():
+        norm = load_norm_stats(stats_path)
+    else:
+        norm = compute_norm_stats(np.asarray(data.state), np.asarray(data.actions), cfg.data.norm_mode)
+        save_norm_stats(norm, stats_path)
+    prompt = StatePromptTable.from_encoder(tokenizer.encode) if model_cfg.discrete_state_input else None
+    adapter = Adapter(model_cfg, norm, env_cameras=tuple(data.images), prompt=prompt)
+    adapter.check_prompt_fits(np.asarray(data.token_mask))
+    write_json(model_config_to_json(model_cfg), out / "model_config.json")
+    write_json(cfg, out / "train_config.json")
+    if Path(tokenizer.model_path).resolve() != (out / "tokenizer.model").resolve():
+        shutil.copyfile(tokenizer.model_path, out / "tokenizer.model")
+
+    tx = make_optimizer(cfg.optim, cfg.steps)
+    sched = lr_schedule(cfg.optim, cfg.steps)
+    rng = jax.random.key(cfg.seed)
+    k_init, k_train = jax.random.split(rng)
+    state = init_train_state(pi0.init_params(model_cfg, k_init), tx)
+    mngr = ckpt.checkpoint_manager(out)
+    restored = ckpt.restore_latest(mngr, state)
+    if restored is not None:
+        state = restored
+    start = int(state.step)
+    log_path = out / "loss_log.jsonl"
+    if log_path.exists():
+        truncate_log(log_path, start)
+
+    step_fn = make_train_step(make_loss_fn(model_cfg, adapter, cfg.batch_size), tx, cfg.ema_decay, sched)
+    dev_data = jax.device_put(data)
+    t0 = time.time()
+    bar = tqdm(total=cfg.steps, initial=start, desc="train", disable=not progress, smoothing=0.1)
+    acc, last = [], None
+    for step in range(start, cfg.steps):
+        state, met = step_fn(state, dev_data, k_train)
+        acc.append(met)
+        if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+            mean = {k: float(np.mean([float(m[k]) for m in acc])) for k in acc[0]}
+            if not np.isfinite(mean["loss"]):
+                raise FloatingPointError(f"train: loss became {mean['loss']} at step {step + 1}")
+            append_log(log_path, step + 1, mean)
+            bar.set_postfix(loss=f"{mean['loss']:.4f}", lr=f"{mean.get('lr', 0):.2e}")
+            acc, last = [], mean
+        if (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps:
+            ckpt.save_state(mngr, state)
+        bar.update(1)
+    bar.close()
+    if int(state.step) > start or mngr.latest_step() != int(state.step):
+        ckpt.save_state(mngr, state)
+    mngr.close()
+    train_s = time.time() - t0
+
+    dtype = jnp.bfloat16 if cfg.param_dtype_export == "bfloat16" else jnp.float32
+    ckpt.export_params(state.ema_params, out / "params", dtype=dtype)
+    rows = read_log(log_path)
+    if rows:
+        plot_curves(rows, out / "loss_curve.png", title=f"{cfg.model}: flow-matching loss")
+    info = {
+        "model": cfg.model, "param_count": param_count(state.params),
+        "params_bytes": ckpt.dir_size_bytes(out / "params"), "export_dtype": cfg.param_dtype_export,
+        "frames": data.n_frames, "episodes": int(len(np.unique(np.asarray(data.episode_end)))),
+        "steps": int(state.step), "resumed_from": start, "train_seconds_this_session": train_s,
+        "final_logged": last or (rows[-1] if rows else None),
+        "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+        **git_commit(), **(data_info or {}),
+    }
+    write_json(info, out / "run_info.json")
+    return out

@@ -1,0 +1,50 @@
+"""Run metadata: configs as JSON (and back), the code commit, atomic JSON writes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+from pathlib import Path
+
+from tempofit_jax.config import GemmaConfig, Pi0Config, SigLIPConfig
+from tempofit_jax.convert.atomic import atomic_path
+
+
+def write_json(obj, path: str | os.PathLike) -> None:
+    """``obj`` as indented JSON, written atomically (dataclasses become dicts)."""
+    if dataclasses.is_dataclass(obj):
+        obj = dataclasses.asdict(obj)
+    with atomic_path(path, force=True) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1, default=str))
+
+
+def model_config_to_json(cfg: Pi0Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def model_config_from_json(d: dict) -> Pi0Config:
+    """Inverse of :func:`model_config_to_json` (tuples restored, nested configs rebuilt)."""
+    try:
+        d = dict(d)
+        d["paligemma"] = GemmaConfig(**d["paligemma"])
+        d["action_expert"] = GemmaConfig(**d["action_expert"])
+        d["siglip"] = SigLIPConfig(**d["siglip"])
+        d["camera_names"] = tuple(d["camera_names"])
+        return Pi0Config(**d)
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"model config JSON: bad or missing field ({e})") from e
+
+
+def git_commit(repo: str | os.PathLike | None = None) -> dict:
+    """{"commit": sha or $TEMPOFIT_COMMIT or "unknown", "dirty": bool | None}."""
+    repo = Path(repo or Path(__file__).resolve().parents[2])
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True,
+                             check=True, timeout=10).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo,
+                                    capture_output=True, text=True, timeout=10).stdout.strip())
+        return {"commit": sha, "dirty": dirty}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": os.environ.get("TEMPOFIT_COMMIT", "unknown"), "dirty": None}
