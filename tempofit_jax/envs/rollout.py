@@ -1,0 +1,110 @@
+"""Batched closed-loop rollouts: ``lax.scan`` over policy calls (and, inside, over the control
+steps of one action chunk), ``vmap`` over episodes.
+
+The policy is any ``policy_fn(policy_state, obs_batch) -> (action_chunk [B, AH, action_dim],
+policy_state)``: the scripted expert, a memoryless policy, TempoFit or frame stacking. Every
+``replan_every`` control steps the policy is called and the first ``replan_every`` actions of
+its chunk are executed (openpi's LIBERO client uses 5). Finished episodes stop acting (zero
+action, frozen env state) and, after each chunk, ``reset_fn(policy_state, done_mask [B])`` is
+called with the mask of all finished episodes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class RolloutResult(NamedTuple):
+    """success: bool [B]; length: int32 [B] control steps until done (or max_steps);
+    final_state: batched EnvState; policy_state: the policy's final state;
+    frames: None or {camera: uint8 [T, B, H, W, 3]} (T = n_calls * replan_every, step 0 = the
+    observation before each executed action); actions: None or float32 [T, B, action_dim];
+    done: None or bool [T, B] (done *before* each step)."""
+
+    success: jax.Array
+    length: jax.Array
+    final_state: Any
+    policy_state: Any
+    frames: Any = None
+    actions: Any = None
+    done: Any = None
+
+
+def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int = 5,
+                 reset_fn: Callable | None = None, max_steps: int | None = None,
+                 privileged: bool = False, record: bool = False, jit: bool = True):
+    """Build ``run(policy_state, rng) -> RolloutResult`` (jitted once; call it many times).
+
+    Args:
+      env: an ``Env``. n_episodes: B.
+      replan_every: control steps executed per policy call (k).
+      reset_fn: optional ``(policy_state, done_mask [B]) -> policy_state``.
+      max_steps: control-step budget (default ``env.max_steps``), rounded up to a multiple of k.
+      privileged: add ``obs_batch["info"]`` (privileged task state) for the scripted expert.
+      record: also return per-step frames, actions and done masks (for datasets / videos).
+    """
+    if replan_every < 1:
+        raise ValueError(f"rollout: replan_every must be >= 1, got {replan_every}")
+    if n_episodes < 1:
+        raise ValueError(f"rollout: n_episodes must be >= 1, got {n_episodes}")
+    max_steps = env.max_steps if max_steps is None else int(max_steps)
+    n_calls = math.ceil(max_steps / replan_every)
+    adim = env.action_dim
+    reset_b = jax.vmap(env.reset)
+    step_b = jax.vmap(env.step)
+
+    def observe(states):
+        obs = dict(states.obs)
+        if privileged:
+            obs["info"] = states.info
+        return obs
+
+    def call(carry, _):
+        states, ps = carry
+        chunk, ps = policy_fn(ps, observe(states))
+        if chunk.ndim != 3 or chunk.shape[0] != n_episodes or chunk.shape[2] != adim:
+            raise ValueError(
+                f"rollout: policy_fn must return an action chunk of shape [B={n_episodes}, AH, "
+                f"{adim}], got {chunk.shape}"
+            )
+        if chunk.shape[1] < replan_every:
+            raise ValueError(
+                f"rollout: action chunk horizon {chunk.shape[1]} < replan_every={replan_every}"
+            )
+
+        def tick(states, a):
+            a = jnp.where(states.done[:, None], 0.0, a.astype(jnp.float32))
+            out = (states.obs["images"], a, states.done) if record else None
+            return step_b(states, a), out
+
+        states, out = jax.lax.scan(tick, states, jnp.swapaxes(chunk[:, :replan_every], 0, 1))
+        if reset_fn is not None:
+            ps = reset_fn(ps, states.done)
+        return (states, ps), out
+
+    def run(policy_state, rng):
+        states = reset_b(jax.random.split(rng, n_episodes))
+        (states, ps), out = jax.lax.scan(call, (states, policy_state), None, length=n_calls)
+        frames = actions = dones = None
+        if record:
+            imgs, acts, dn = out
+            flat = lambda x: x.reshape((n_calls * replan_every,) + x.shape[2:])
+            frames = jax.tree.map(flat, imgs)
+            actions, dones = flat(acts), flat(dn)
+        length = jnp.where(states.done, states.metrics["length"], states.info["step"])
+        return RolloutResult(states.metrics["success"], length, states, ps, frames, actions, dones)
+
+    return jax.jit(run) if jit else run
+
+
+def rollout(policy_fn, policy_state, env, rng, n_episodes, *, replan_every: int = 5,
+            reset_fn=None, max_steps=None, privileged=False, record=False) -> RolloutResult:
+    """One-shot ``make_rollout(...)(policy_state, rng)`` (compiles each call: prefer
+    ``make_rollout`` in loops)."""
+    run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
+                       max_steps=max_steps, privileged=privileged, record=record)
+    return run(policy_state, rng)
