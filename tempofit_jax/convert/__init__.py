@@ -1,7 +1,25 @@
 """Checkpoint converters: openpi (orbax, both layouts), big_vision PaliGemma npz,
-openpi-PyTorch / LeRobot safetensors and our own format, all to and from our param dict."""
+openpi-PyTorch / LeRobot safetensors and our own format, all to and from our param dict.
 
-from tempofit_jax.convert.openpi import load_openpi_params, save_openpi_params
-from tempofit_jax.convert.tree import ConversionError, validate_params
+Submodules are imported lazily (``paths`` needs no JAX / orbax).
+"""
 
-__all__ = ["ConversionError", "load_openpi_params", "save_openpi_params", "validate_params"]
+from __future__ import annotations
+
+import importlib
+
+_LAZY = {
+    "load_openpi_params": "tempofit_jax.convert.openpi",
+    "save_openpi_params": "tempofit_jax.convert.openpi",
+    "ConversionError": "tempofit_jax.convert.tree",
+    "validate_params": "tempofit_jax.convert.tree",
+    "convert": "tempofit_jax.convert.pipeline",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'tempofit_jax.convert' has no attribute {name!r}")

@@ -29,7 +29,7 @@ import numpy as np
 
 from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.convert.dtypes import cast_leaf, resolve_dtype
-from tempofit_jax.convert.tree import ConversionError, flatten, unflatten
+from tempofit_jax.convert.tree import ConversionError, as_flat, flatten, unflatten
 
 ROOT = "params"
 _PARTS = ("img", "llm")
@@ -125,7 +125,7 @@ def save_bigvision_npz(params: dict[str, Any], path: str | os.PathLike, *, dtype
     stored as ``|V2`` (big_vision's convention). Written array by array into a temporary file
     beside ``path`` and renamed at the end.
     """
-    flat = flatten(params)
+    flat = as_flat(params)
     keep = [k for k in flat if is_paligemma_leaf(k)]
     if not keep:
         raise ConversionError("params have no PaliGemma/img or PaliGemma/llm leaves to write")

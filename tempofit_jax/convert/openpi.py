@@ -18,7 +18,7 @@ import orbax.checkpoint as ocp
 
 from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.convert.dtypes import cast_leaf, resolve_dtype
-from tempofit_jax.convert.tree import ConversionError, flatten, unflatten
+from tempofit_jax.convert.tree import ConversionError, as_flat, flatten, unflatten
 
 OpenpiLayout = Literal["openpi", "openpi-nnx"]
 _ROOT = "params"
@@ -131,7 +131,7 @@ def save_openpi_params(params: dict[str, Any], path: str | os.PathLike, *, layou
         raise ValueError(f"layout: expected 'openpi' or 'openpi-nnx', got {layout!r}")
     dst = Path(path)
     suffix = "/" + _NNX_SUFFIX if layout == "openpi-nnx" else ""
-    leaves = {k + suffix: np.asarray(v) for k, v in flatten(params).items()}
+    leaves = {k + suffix: np.asarray(v) for k, v in as_flat(params).items()}
     with atomic_path(dst, force=force) as tmp:
         ocp.PyTreeCheckpointer().save(tmp, args=ocp.args.PyTreeSave({_ROOT: unflatten(leaves)}))
     return dst

@@ -23,7 +23,7 @@ import numpy as np
 from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.convert.dtypes import DTYPES
 from tempofit_jax.convert.openpi import load_openpi_params, openpi_param_shapes, save_openpi_params
-from tempofit_jax.convert.tree import ConversionError, flatten
+from tempofit_jax.convert.tree import ConversionError, as_flat, flatten
 
 META_FILE = "tempofit_checkpoint.json"
 PARAMS_DIR = "params"
@@ -75,7 +75,7 @@ def save_ours(params: dict[str, Any], path: str | os.PathLike, *, config: str | 
     """Write ``params`` (nested dict, one float dtype) as an ours checkpoint directory, atomically."""
     if subset not in SUBSETS:
         raise ValueError(f"subset: expected one of {SUBSETS}, got {subset!r}")
-    flat = flatten(params)
+    flat = as_flat(params)
     meta = {"format": FORMAT, "version": VERSION, "config": config, "dtype": _dtype_of(flat), "subset": subset,
             "num_leaves": len(flat), "num_params": int(sum(np.asarray(v).size for v in flat.values()))}
     dst = Path(path)

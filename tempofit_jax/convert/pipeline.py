@@ -29,7 +29,7 @@ from tempofit_jax.convert.atomic import check_destination
 from tempofit_jax.convert.dtypes import DTYPES
 from tempofit_jax.convert.openpi import load_openpi_params, openpi_layout, save_openpi_params
 from tempofit_jax.convert.safetensors_io import INDEX_FILE, SINGLE_FILE
-from tempofit_jax.convert.tree import ConversionError, flatten, validate_params
+from tempofit_jax.convert.tree import ConversionError, as_flat, flatten, validate_params
 
 FORMATS = ("openpi", "openpi-nnx", "bigvision-npz", "safetensors", "ours")
 
@@ -190,9 +190,9 @@ def convert(src: str | os.PathLike, dst: str | os.PathLike, *, dst_format: str |
         dims = pytorch.TorchDims.from_params(expected)
     log(f"reading {src} ({src_format})")
     params, subset = read_params(src, src_format, dtype=dtype, dims=dims, show_progress=show_progress)
-    flat = flatten(params)
+    flat = as_flat(params)
     if expected is not None:
-        want = expected if any("/" in k for k in expected) else flatten(expected)
+        want = as_flat(expected)
         if subset == "paligemma":
             want = {k: v for k, v in want.items() if bigvision.is_paligemma_leaf(k)}
         validate_params(flat, want, what=str(src), check_dtype=False)

@@ -40,7 +40,7 @@ import numpy as np
 from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.convert.dtypes import cast_leaf, resolve_dtype
 from tempofit_jax.convert.safetensors_io import SafetensorsReader, write_safetensors
-from tempofit_jax.convert.tree import ConversionError, flatten, unflatten
+from tempofit_jax.convert.tree import ConversionError, as_flat, flatten, unflatten
 
 VIT = "paligemma_with_expert.paligemma.model.vision_tower.vision_model"
 PALIGEMMA = "paligemma_with_expert.paligemma"
@@ -73,7 +73,7 @@ class TorchDims:
     @classmethod
     def from_params(cls, params: dict[str, Any]) -> "TorchDims":
         """From a param tree (nested or flat) or an expected tree of ShapeDtypeStructs."""
-        flat = params if any("/" in k for k in params) else flatten(params)
+        flat = as_flat(params)
         try:
             return cls(int(flat[f"{_LLM}/layers/attn/q_einsum/w"].shape[-1]),
                        int(flat[f"{_LLM}/layers/attn/q_einsum_1/w"].shape[-1]),
@@ -256,7 +256,7 @@ def save_torch_params(params: dict[str, Any], path: str | os.PathLike, *, dtype:
 
     Peak memory: the input params plus one output tensor.
     """
-    flat = flatten(params)
+    flat = as_flat(params)
     target = resolve_dtype(dtype)
     pieces = _pieces_for_ours(flat)
     by_key: dict[str, Piece] = {}

@@ -59,8 +59,10 @@ def iter_leaves(tree: Mapping[str, Any]) -> Iterator[tuple[str, Any]]:
     yield from flatten(tree).items()
 
 
-def _as_flat(tree: Mapping[str, Any]) -> dict[str, Any]:
-    if tree and all(not isinstance(v, Mapping) for v in tree.values()) and any(SEP in k for k in tree):
+def as_flat(tree: Mapping[str, Any]) -> dict[str, Any]:
+    """A flat ``{"a/b/c": leaf}`` view of a nested dict, or the dict itself if already flat
+    (no value is a mapping)."""
+    if all(not isinstance(v, Mapping) for v in tree.values()):
         return dict(tree)
     return flatten(tree)
 
@@ -82,7 +84,7 @@ def validate_params(params: Mapping[str, Any], expected: Mapping[str, Any], *, w
     The message lists every missing path (with its expected shape), every unexpected path
     (with its found shape) and every shape/dtype mismatch (path, expected, found).
     """
-    got, want = _as_flat(params), _as_flat(expected)
+    got, want = as_flat(params), as_flat(expected)
     problems: list[str] = []
     for path in want.keys() - got.keys():
         problems.append(f"missing key {path!r} (expected shape {tuple(want[path].shape)} "
@@ -105,3 +107,23 @@ def validate_params(params: Mapping[str, Any], expected: Mapping[str, Any], *, w
         shown = problems[:20] + ([f"... and {len(problems) - 20} more"] if len(problems) > 20 else [])
         raise ConversionError(f"{what} does not match the expected param tree "
                               f"({len(problems)} problem(s)):\n  " + "\n  ".join(shown))
+
+
+def read_param_listing(path) -> dict[str, Any]:
+    """A fixture's ``params_tree.txt`` (``path<TAB>shape<TAB>dtype`` lines, ``#`` comments) as a
+    flat expected tree ``{path: jax.ShapeDtypeStruct}``."""
+    import ast
+    from pathlib import Path
+
+    import jax
+
+    out: dict[str, Any] = {}
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        try:
+            name, shape, dtype = line.split("\t")
+            out[name] = jax.ShapeDtypeStruct(tuple(ast.literal_eval(shape)), np.dtype(dtype))
+        except (ValueError, SyntaxError, TypeError) as e:
+            raise ConversionError(f"{path}:{n}: expected 'path<TAB>shape<TAB>dtype', got {line!r}") from e
+    return out
