@@ -2,19 +2,24 @@
 
 Everything here is jnp and jit-safe (it runs inside batched rollouts and the train step).
 
-Prompt (π0.5, ``discrete_state_input``): openpi's ``"Task: {text}, State: {s_1 ... s_D};\\nAction: "``
-built from three independently tokenized segments, so that it can be assembled inside jit:
+Prompt: exactly what ``models.tokenizer.PaligemmaTokenizer`` builds (openpi's format), but
+assembled inside jit from independently tokenized pieces (``tests/test_eval_adapter.py`` checks
+the two agree token for token):
 
-  1. the task segment ``<bos> + encode("Task: {text}, State:")`` -- what the env puts in
-     ``obs["tokens"]`` / ``obs["token_mask"]`` when given :func:`task_tokenizer` (left-aligned,
-     padded with 0 / False),
-  2. one piece ``encode("{d}")`` per state dim, d = the normalized state digitized into 256 bins
-     over [-1, 1] (openpi's ``np.digitize(x, linspace(-1, 1, 257)[:-1]) - 1``), from a table,
-  3. the fixed suffix ``encode(";\\nAction:")``.
+  π0.5 (``discrete_state_input``): ``<bos> + encode("Task: {text}, State: {s_1} ... {s_D};\nAction: ")``
+    1. the task segment ``<bos> + encode("Task: {text}, State:")`` -- what the env puts in
+       ``obs["tokens"]`` / ``obs["token_mask"]`` when built with :func:`task_tokenizer`
+       (left-aligned, padded with 0 / False),
+    2. one piece ``encode(" {d}")`` per state dim, d = the normalized state digitized into 256
+       bins over [-1, 1] (openpi's ``np.digitize(x, linspace(-1, 1, 257)[:-1]) - 1``, so -1 ... 255),
+       from a table,
+    3. the fixed suffix ``encode(";\nAction: ")``.
+  π0: the task segment ``<bos> + encode(text) + encode("\n")`` alone.
 
-The pieces are packed left-aligned into ``max_token_len`` slots; the mask marks the filled ones.
-:meth:`Adapter.check_prompt_fits` proves on the host that the longest prompt fits (nothing is
-ever truncated). Without ``discrete_state_input`` the prompt is the task segment alone.
+SentencePiece pre-splits at whitespace, digits and script changes, so the pieces tokenize as
+the whole string does. The pieces are packed left-aligned into ``max_token_len`` slots; the mask
+marks the filled ones. :meth:`Adapter.check_prompt_fits` proves on the host that the longest
+prompt fits (nothing is ever truncated).
 
 Shapes: B batch, H = W image size, Ds env state (proprio) dim, Da env action dim, AD model
 action dim (>= Da, >= Ds; padded with zeros), AH horizon, T env token length, P = max_token_len.
@@ -35,7 +40,7 @@ from tempofit_jax.train.normalize import NormStats, normalize, unnormalize
 
 Encode = Callable[[str], Sequence[int]]
 N_STATE_BINS = 256
-SUFFIX_TEXT = ";\nAction:"
+SUFFIX_TEXT = ";\nAction: "
 
 
 def clean_text(text: str) -> str:
@@ -43,9 +48,11 @@ def clean_text(text: str) -> str:
     return text.strip().replace("_", " ").replace("\n", " ")
 
 
-def task_segment(text: str, *, discrete_state: bool) -> str:
-    """The text of the task segment (see module docstring)."""
-    return f"Task: {clean_text(text)}, State:" if discrete_state else clean_text(text) + "\n"
+def task_segment_ids(encode: Encode, bos_id: int, text: str, *, discrete_state: bool) -> list[int]:
+    """Token ids of the task segment (see module docstring)."""
+    if discrete_state:
+        return [int(bos_id)] + [int(i) for i in encode(f"Task: {clean_text(text)}, State:")]
+    return [int(bos_id)] + [int(i) for i in encode(clean_text(text))] + [int(i) for i in encode("\n")]
 
 
 def task_tokenizer(encode: Encode, bos_id: int, length: int, *, discrete_state: bool = True):
@@ -55,7 +62,7 @@ def task_tokenizer(encode: Encode, bos_id: int, length: int, *, discrete_state: 
     """
 
     def tok(text: str):
-        ids = [int(bos_id)] + [int(i) for i in encode(task_segment(text, discrete_state=discrete_state))]
+        ids = task_segment_ids(encode, bos_id, text, discrete_state=discrete_state)
         if len(ids) > length:
             raise ValueError(f"task tokenizer: {text!r} needs {len(ids)} tokens > token_len={length}")
         out = np.zeros((length,), np.int32)
@@ -66,17 +73,18 @@ def task_tokenizer(encode: Encode, bos_id: int, length: int, *, discrete_state: 
 
 
 def discretize_state(x: jax.Array) -> jax.Array:
-    """Normalized state [..., D] -> int32 bins in [0, 256) (values outside [-1, 1] clip)."""
+    """Normalized state [..., D] -> int32 bins in [-1, 255] (openpi's formula: x < -1 gives -1,
+    x >= 1 - 2/256 gives 255)."""
     bins = jnp.linspace(-1.0, 1.0, N_STATE_BINS + 1)[:-1]
-    return jnp.clip(jnp.digitize(x, bins) - 1, 0, N_STATE_BINS - 1).astype(jnp.int32)
+    return (jnp.digitize(x, bins) - 1).astype(jnp.int32)
 
 
 @dataclasses.dataclass(frozen=True)
 class StatePromptTable:
-    """Token pieces for the state digits and the suffix (host numpy, tiny).
+    """Token pieces for the state bins and the suffix (host numpy, tiny).
 
-    digits: int32 [256, Ld] ids of ``encode(str(d))`` left-aligned; digit_len: int32 [256];
-    suffix: int32 [Ls].
+    digits: int32 [257, Ld], row d + 1 = ids of ``encode(" {d}")`` for bin d in [-1, 255],
+    left-aligned; digit_len: int32 [257]; suffix: int32 [Ls].
     """
 
     digits: np.ndarray
@@ -85,11 +93,11 @@ class StatePromptTable:
 
     @classmethod
     def from_encoder(cls, encode: Encode) -> "StatePromptTable":
-        pieces = [[int(i) for i in encode(str(d))] for d in range(N_STATE_BINS)]
+        pieces = [[int(i) for i in encode(f" {d}")] for d in range(-1, N_STATE_BINS)]
         if any(len(p) == 0 for p in pieces):
             raise ValueError("StatePromptTable: the tokenizer encodes some state bin to no tokens")
         ld = max(len(p) for p in pieces)
-        digits = np.zeros((N_STATE_BINS, ld), np.int32)
+        digits = np.zeros((N_STATE_BINS + 1, ld), np.int32)
         for d, p in enumerate(pieces):
             digits[d, : len(p)] = p
         suffix = np.asarray([int(i) for i in encode(SUFFIX_TEXT)], np.int32)
@@ -169,7 +177,7 @@ class Adapter:
         seg = (jnp.asarray(tokens, jnp.int32), jnp.sum(token_mask, -1).astype(jnp.int32))
         if not self.model.discrete_state_input:
             return pack_pieces([seg], p)
-        d = discretize_state(state_norm)  # [B,Ds]
+        d = discretize_state(state_norm) + 1  # [B,Ds] table rows
         digits, dlen = jnp.asarray(self.prompt.digits), jnp.asarray(self.prompt.digit_len)
         pieces = [seg] + [(digits[d[:, i]], dlen[d[:, i]]) for i in range(d.shape[1])]
         b = d.shape[0]
