@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 from typing import Callable, NamedTuple, Sequence
 
 import jax
@@ -50,6 +51,8 @@ SUPPORTED_GEOMS = {_PLANE: "plane", _SPHERE: "sphere", _CAPSULE: "capsule",
                    _ELLIPSOID: "ellipsoid", _CYLINDER: "cylinder", _BOX: "box"}
 _TYPE_ORDER = (_PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX)
 _MISS = jnp.inf
+_GEOM_FIELDS = ("geom_xpos", "geom_xmat")
+_CAM_FIELDS = ("cam_xpos", "cam_xmat")
 _DEFAULT_GEOM_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
 
 
@@ -248,9 +251,9 @@ def _t_capsule(o, d, size):
     r, h = size[0], size[1]
     ok, t0, t1 = _side_roots(o, d, r)
     cand = [_nonneg(ok & (jnp.abs(o[2] + t * d[2]) <= h), t) for t in (t0, t1)]
-    for zc in (-h, h):
+    for zc in (-h, h):                      # hemispherical caps: only their outer half counts
         sok, s0, s1 = _sphere_roots(o - jnp.array([0.0, 0.0, 1.0]) * zc, d, r)
-        cand.append(_first_nonneg(sok, s0, s1))
+        cand += [_nonneg(sok & ((o[2] + t * d[2]) * jnp.sign(zc) >= h), t) for t in (s0, s1)]
     return jnp.min(jnp.stack(cand))
 
 
@@ -298,6 +301,21 @@ def _poses(scene: _Scene, data) -> _Poses:
     xmat = _field(data, "geom_xmat", (scene.ngeom, 3, 3), alt=(scene.ngeom, 9))
     ids = jnp.asarray(scene.ids)
     return _Poses(xpos[ids], xmat.reshape(scene.ngeom, 3, 3)[ids])
+
+
+def _jit_on_fields(core: Callable, names: Sequence[str]) -> Callable:
+    """jit `core(fields, *args)` and call it with {name: data.name}: the data object itself
+    (mjx.Data, mujoco.MjData, any namespace) never enters jit, only the pose arrays do."""
+    jcore = jax.jit(lambda fields, *args: core(types.SimpleNamespace(**fields), *args))
+
+    def call(data, *args):
+        for n in names:
+            if not hasattr(data, n):
+                raise TypeError(f"render: data has no field {n!r}; pass an mjx.Data (or an "
+                                f"object with {', '.join(names)})")
+        return jcore({n: jnp.asarray(getattr(data, n)) for n in names}, *args)
+
+    return call
 
 
 def _field(data, name: str, shape: tuple, alt: tuple | None = None) -> jax.Array:
@@ -373,7 +391,7 @@ def make_ray_caster(mj_model: mujoco.MjModel, *, geom_groups: Sequence[int] = (0
         t, k, n = _map_rays(one, (origins, unit), ray_chunk)
         return RayHits(t / norm[:, 0], ids[k], n)
 
-    return cast
+    return _jit_on_fields(cast, _GEOM_FIELDS)
 
 
 def _check_rays(name, x):
@@ -446,7 +464,7 @@ def make_camera_caster(mj_model: mujoco.MjModel, cameras: Sequence[str], height:
         t, k, n = _map_rays(one, world_rays(data), pixel_chunk)
         return RayHits(t.reshape(shape), ids[k].reshape(shape), n.reshape(shape + (3,)))
 
-    return cast
+    return _jit_on_fields(cast, _GEOM_FIELDS + _CAM_FIELDS)
 
 
 def _check_image_args(height, width, pixel_chunk):
@@ -556,7 +574,7 @@ def make_renderer(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int,
         img = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8)
         return img.reshape(n_cams, height, width, 3)
 
-    return render
+    return _jit_on_fields(render, _GEOM_FIELDS + _CAM_FIELDS)
 
 
 # --------------------------------------------------------------------------- warp backend
