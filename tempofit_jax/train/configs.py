@@ -8,8 +8,10 @@ checkpoint stays under 16 MB.
   * PaliGemma LM: width 256, depth 12, MLP 384, 4 query heads, 1 KV head (MQA), head dim 32
   * action expert: width 128 (half), MLP 192, same depth / heads / head dim (shared attention)
   * SigLIP: width 128, depth 4, MLP 256, 4 heads
-  * action_dim 4 (the suite's (dx, dy, dz, grip)), horizon 10, prompt 48 tokens, vocab 512
-  * about 7.9 M parameters (``tests/test_train_loop.py`` checks <= 8 M)
+  * action_dim 4 (the suite's (dx, dy, dz, grip)), horizon 10
+  * prompt 64 tokens (the longest suite prompt, instruction + 4 state numbers, is 56 with the
+    suite tokenizer), vocab 256 (``tempofit_jax/assets/suite_tokenizer.model``)
+  * 7.84 M parameters (``tests/test_train_loop.py`` checks <= 8 M); prefix 2 x 64 + 64 = 192
 
 The model registry in ``tempofit_jax/config.py`` is owned by the model engineer; until it
 lists ``pi05_small``, :func:`get_config` resolves our names first and then the registry's.
@@ -33,8 +35,8 @@ PI05_SMALL = Pi0Config(
     siglip=SigLIPConfig(width=128, depth=4, mlp_dim=256, num_heads=4, patch_size=8, image_size=64),
     action_dim=4,
     action_horizon=10,
-    max_token_len=48,
-    vocab_size=512,
+    max_token_len=64,
+    vocab_size=256,
     camera_names=SMALL_CAMERAS,
     discrete_state_input=True,
 )
@@ -47,8 +49,8 @@ PI05_SMALL_TEST = Pi0Config(
     siglip=SigLIPConfig(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=8, image_size=32),
     action_dim=4,
     action_horizon=10,
-    max_token_len=48,
-    vocab_size=512,
+    max_token_len=64,
+    vocab_size=256,
     camera_names=SMALL_CAMERAS,
     discrete_state_input=True,
 )

@@ -1,8 +1,9 @@
 """Expert demonstrations recorded from the suite's MJX envs, straight into ``FrameData``.
 
 The scripted expert (``envs.expert.make_expert``, privileged state) drives ``B`` vmapped
-episodes; every control step records the observation *before* the action (both cameras,
-proprio, the task tokens) and the action. Frames after an episode is done are discarded, and
+episodes through ``envs.rollout.make_rollout(record=True)``; every control step gives the
+observation *before* the action (both cameras, proprio; the episode's task tokens) and the
+action. Frames after an episode is done are discarded, and
 so are whole episodes the expert failed (the policy learns from successes only).
 
 Episode ``e`` of task ``i`` is simulated from ``split(fold_in(key(seed), i), B)[e]`` of its
@@ -15,10 +16,10 @@ import dataclasses
 import math
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from tempofit_jax.envs.expert import expert_state, make_expert
+from tempofit_jax.envs.rollout import make_rollout
 from tempofit_jax.train.data import FrameData, make_frame_data
 
 
@@ -36,40 +37,26 @@ class DemoStats:
 
 
 def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int | None = None):
-    """``record(rng) -> dict`` of one jitted batch of expert episodes (device arrays).
+    """``record(rng) -> dict`` of one jitted batch of expert episodes (``envs.rollout`` with
+    ``record=True``), device arrays:
 
-    Returns {"images": {cam: uint8 [T,B,H,W,3]}, "proprio": [T,B,Ds], "tokens": [T,B,Tk],
-    "token_mask": [T,B,Tk], "actions": [T,B,Da], "valid": bool [T,B] (step taken before done),
-    "success": bool [B]}, T = ceil(max_steps / replan_every) * replan_every.
+    {"images": {cam: uint8 [T,B,H,W,3]}, "proprio": [T,B,Ds], "actions": [T,B,Da],
+    "valid": bool [T,B] (the step was taken before the episode ended), "tokens": [B,Tk],
+    "token_mask": [B,Tk] (the episode's task segment), "success": bool [B]},
+    T = ceil(max_steps / replan_every) * replan_every.
     """
-    if "tokens" not in env.reset(jax.random.key(0)).obs:
+    if env.token_table is None:
         raise ValueError("make_recorder: the env has no tokenizer; build it with tokenizer=task_tokenizer(...)")
-    max_steps = env.max_steps if max_steps is None else int(max_steps)
-    n_calls = math.ceil(max_steps / replan_every)
-    policy_fn, _ = make_expert(env, horizon=replan_every, advance=replan_every)
-    reset_b, step_b = jax.vmap(env.reset), jax.vmap(env.step)
-
-    def call(carry, _):
-        states, es = carry
-        obs = dict(states.obs)
-        obs["info"] = states.info
-        chunk, es = policy_fn(es, obs)
-
-        def tick(states, a):
-            o = states.obs
-            rec = {"images": o["images"], "proprio": o["proprio"], "tokens": o["tokens"],
-                   "token_mask": o["token_mask"], "actions": a, "valid": ~states.done}
-            return step_b(states, jnp.where(states.done[:, None], 0.0, a)), rec
-
-        states, rec = jax.lax.scan(tick, states, jnp.swapaxes(chunk, 0, 1))
-        return (states, es), rec
+    policy_fn, reset_fn = make_expert(env, horizon=replan_every, advance=replan_every)
+    run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
+                       max_steps=max_steps, privileged=True, record=True, jit=False)
+    table, mtable = env.token_table, env.mask_table
 
     def record(rng):
-        states = reset_b(jax.random.split(rng, n_episodes))
-        (states, _), rec = jax.lax.scan(call, (states, expert_state(n_episodes)), None, length=n_calls)
-        rec = jax.tree.map(lambda x: x.reshape((n_calls * replan_every,) + x.shape[2:]), rec)
-        rec["success"] = states.metrics["success"]
-        return rec
+        r = run(expert_state(n_episodes), rng)
+        instr = r.final_state.obs["instruction"]
+        return {"images": r.frames, "proprio": r.proprio, "actions": r.actions, "valid": ~r.done,
+                "tokens": table[instr], "token_mask": mtable[instr], "success": r.success}
 
     return jax.jit(record)
 
@@ -94,7 +81,7 @@ def demos_to_numpy(rec: dict, task_index: int, episode_offset: int) -> dict:
     return {
         "images": {c: take(im) for c, im in rec["images"].items()},
         "proprio": take(rec["proprio"]).astype(np.float32),
-        "tokens": take(rec["tokens"]), "token_mask": take(rec["token_mask"]),
+        "tokens": np.asarray(rec["tokens"])[bi], "token_mask": np.asarray(rec["token_mask"])[bi],
         "actions": take(rec["actions"]).astype(np.float32),
         "episode_id": (episode_offset + bi).astype(np.int64),
         "task": np.full(ti.shape, task_index, np.int32),
