@@ -58,7 +58,8 @@ class TempoFitConfig:
         attended tokens in that layer's prefix attention).
       epsilon: ε of the norm-preserving rescale, ``max(‖K~‖, ε)``.
       store: ``"raw"`` stores the frame's own pre-RoPE projections (the paper), ``"fused"`` the
-        injected K~/V~ (a recurrent variant: history then carries earlier history).
+        injected K~/V~ (a recurrent variant: history then carries earlier history). ``"fused"``
+        needs a residual injection (with ``"concat"`` the current K/V are not modified).
     """
 
     enabled: bool = True
@@ -84,6 +85,11 @@ class TempoFitConfig:
             )
         if self.store not in ("raw", "fused"):
             raise ValueError(f"TempoFitConfig.store must be 'raw' or 'fused', got {self.store!r}")
+        if self.store == "fused" and self.injection == "concat":
+            raise ValueError(
+                "TempoFitConfig: store='fused' is undefined for injection='concat' (the current K/V "
+                "are not modified); use store='raw'"
+            )
         if self.beta < 0:
             raise ValueError(f"TempoFitConfig.beta must be >= 0, got {self.beta}")
         if self.epsilon <= 0:
@@ -119,3 +125,220 @@ MEMORYLESS = TempoFitConfig(enabled=False)
 # ---------------------------------------------------------------------------------------------
 # Model configs (SigLIP / Gemma / Pi0) -- see below
 # ---------------------------------------------------------------------------------------------
+
+ComputeDtype = Literal["float32", "bfloat16"]
+OPENPI_CAMERAS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+PALIGEMMA_VOCAB_SIZE = 257_152
+
+
+def _positive(owner: str, **fields: int) -> None:
+    for name, value in fields.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmaConfig:
+    """One expert of the multi-expert Gemma decoder (openpi ``gemma.Config``, no LoRA)."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+
+    def __post_init__(self):
+        _positive("GemmaConfig", width=self.width, depth=self.depth, mlp_dim=self.mlp_dim,
+                  num_heads=self.num_heads, num_kv_heads=self.num_kv_heads, head_dim=self.head_dim)
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(f"GemmaConfig.num_heads ({self.num_heads}) must be a multiple of "
+                             f"num_kv_heads ({self.num_kv_heads})")
+        if self.head_dim % 2:
+            raise ValueError(f"GemmaConfig.head_dim must be even for RoPE, got {self.head_dim}")
+
+
+GEMMA_2B = GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256)
+GEMMA_300M = GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256)
+GEMMA_DUMMY = GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16)
+
+
+@dataclasses.dataclass(frozen=True)
+class SigLIPConfig:
+    """SigLIP ViT (big_vision, ``pool_type="none"``, learned position embedding, pre-LN).
+
+    ``image_size`` is the (square) input resolution; each camera gives
+    ``(image_size // patch_size) ** 2`` tokens.
+    """
+
+    width: int = 1152
+    depth: int = 27
+    mlp_dim: int = 4304
+    num_heads: int = 16
+    patch_size: int = 14
+    image_size: int = 224
+
+    def __post_init__(self):
+        _positive("SigLIPConfig", width=self.width, depth=self.depth, mlp_dim=self.mlp_dim,
+                  num_heads=self.num_heads, patch_size=self.patch_size, image_size=self.image_size)
+        if self.width % self.num_heads:
+            raise ValueError(f"SigLIPConfig.width ({self.width}) must be a multiple of "
+                             f"num_heads ({self.num_heads})")
+        if self.image_size % self.patch_size:
+            raise ValueError(f"SigLIPConfig.image_size ({self.image_size}) must be a multiple of "
+                             f"patch_size ({self.patch_size})")
+
+    @property
+    def head_dim(self) -> int:
+        return self.width // self.num_heads
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+
+SO400M_14 = SigLIPConfig()
+
+
+@dataclasses.dataclass(frozen=True)
+class Pi0Config:
+    """π0 / π0.5 model: PaliGemma (SigLIP + Gemma expert 0) and the action expert (expert 1).
+
+    Attributes:
+      pi05: False = π0 (state token, action/time MLP), True = π0.5 (time MLP -> adaRMSNorm).
+      paligemma, action_expert: the two Gemma experts (same depth, heads, kv heads, head dim).
+      siglip: image encoder dims, patch and image size.
+      action_dim, action_horizon: AD, AH.
+      max_token_len: T, the prompt length (tokens are padded to it).
+      vocab_size: rows of the token embedding table.
+      camera_names: the cameras the prefix embeds, in this order.
+      dtype: compute dtype. "float32", or "bfloat16" activations with float32 norms, RoPE and
+        softmax (openpi's default). Params may independently be float32 or bfloat16.
+      discrete_state_input: π0.5 only: the state enters the prompt as discretized text
+        (read by the tokenizer, not by the model).
+      num_flow_steps: default Euler steps of the sampler.
+    """
+
+    pi05: bool
+    paligemma: GemmaConfig
+    action_expert: GemmaConfig
+    siglip: SigLIPConfig = SO400M_14
+    action_dim: int = 32
+    action_horizon: int = 50
+    max_token_len: int = 48
+    vocab_size: int = PALIGEMMA_VOCAB_SIZE
+    camera_names: tuple[str, ...] = OPENPI_CAMERAS
+    dtype: ComputeDtype = "float32"
+    discrete_state_input: bool = False
+    num_flow_steps: int = 10
+
+    def __post_init__(self):
+        _positive("Pi0Config", action_dim=self.action_dim, action_horizon=self.action_horizon,
+                  max_token_len=self.max_token_len, vocab_size=self.vocab_size,
+                  num_flow_steps=self.num_flow_steps)
+        a, b = self.paligemma, self.action_expert
+        for field in ("depth", "num_heads", "num_kv_heads", "head_dim"):
+            if getattr(a, field) != getattr(b, field):
+                raise ValueError(f"Pi0Config: paligemma.{field} ({getattr(a, field)}) must equal "
+                                 f"action_expert.{field} ({getattr(b, field)}): the experts share attention")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"Pi0Config.dtype must be 'float32' or 'bfloat16', got {self.dtype!r}")
+        if (not isinstance(self.camera_names, tuple) or not self.camera_names
+                or not all(isinstance(c, str) for c in self.camera_names)
+                or len(set(self.camera_names)) != len(self.camera_names)):
+            raise ValueError(f"Pi0Config.camera_names must be a non-empty tuple of unique names, "
+                             f"got {self.camera_names!r}")
+        if b.width % 2:
+            raise ValueError(f"Pi0Config: action_expert.width must be even (sincos time embedding), got {b.width}")
+
+    @property
+    def depth(self) -> int:
+        return self.paligemma.depth
+
+    @property
+    def tokens_per_camera(self) -> int:
+        return self.siglip.num_patches
+
+    @property
+    def prefix_len(self) -> int:
+        """P = cameras x patches + max_token_len."""
+        return len(self.camera_names) * self.tokens_per_camera + self.max_token_len
+
+    @property
+    def suffix_len(self) -> int:
+        """S = AH (π0.5) or 1 + AH (π0: the state token first)."""
+        return self.action_horizon + (0 if self.pi05 else 1)
+
+    def replace(self, **changes) -> "Pi0Config":
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_fixture(cls, config_json_path) -> "Pi0Config":
+        """The config of an openpi fixture directory's ``config.json`` (see shared/fixtures/openpi)."""
+        import json
+        from pathlib import Path
+
+        path = Path(config_json_path)
+        if path.is_dir():
+            path = path / "config.json"
+        raw = json.loads(path.read_text())
+        try:
+            pc, sig = raw["pi0_config"], raw["siglip"]
+            gemma = [GemmaConfig(**{k: int(raw[key][k]) for k in
+                                    ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")})
+                     for key in ("paligemma_gemma", "action_expert_gemma")]
+            ph, pw = sig["patch_size"]
+            ih, iw = raw["image_resolution"]
+            if ph != pw or ih != iw:
+                raise ValueError(f"{path}: only square patches/images are supported, got patch "
+                                 f"{sig['patch_size']} image {raw['image_resolution']}")
+            if sig.get("pool_type", "none") != "none" or sig.get("posemb", "learn") != "learn":
+                raise ValueError(f"{path}: siglip pool_type must be 'none' and posemb 'learn', got "
+                                 f"{sig.get('pool_type')!r} / {sig.get('posemb')!r}")
+            siglip = SigLIPConfig(width=int(sig["width"]), depth=int(sig["depth"]), mlp_dim=int(sig["mlp_dim"]),
+                                  num_heads=int(sig["num_heads"]), patch_size=int(ph), image_size=int(ih))
+            if int(sig.get("head_out_features", gemma[0].width)) != gemma[0].width:
+                raise ValueError(f"{path}: siglip head_out_features {sig['head_out_features']} != "
+                                 f"paligemma width {gemma[0].width}")
+            cfg = cls(pi05=bool(pc["pi05"]), paligemma=gemma[0], action_expert=gemma[1], siglip=siglip,
+                      action_dim=int(pc["action_dim"]), action_horizon=int(pc["action_horizon"]),
+                      max_token_len=int(pc["max_token_len"]), vocab_size=int(raw["vocab_size"]),
+                      camera_names=tuple(raw["camera_names_in_order"]),
+                      discrete_state_input=bool(pc.get("discrete_state_input", False)),
+                      num_flow_steps=int(raw.get("num_flow_steps", 10)))
+        except KeyError as e:
+            raise ValueError(f"{path}: missing field {e} in the fixture config") from e
+        for key, want in (("prefix_len", cfg.prefix_len), ("suffix_len", cfg.suffix_len),
+                          ("image_tokens_per_camera", cfg.tokens_per_camera)):
+            if key in raw and int(raw[key]) != want:
+                raise ValueError(f"{path}: {key} is {raw[key]} but the dims give {want}")
+        return cfg
+
+
+_TINY_VLM = GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
+_TINY_EXPERT = GemmaConfig(width=16, depth=2, mlp_dim=32, num_heads=2, num_kv_heads=1, head_dim=16)
+_TINY_SIGLIP = SigLIPConfig(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=8, image_size=32)
+
+MODEL_CONFIGS: dict[str, Pi0Config] = {
+    "pi0": Pi0Config(pi05=False, paligemma=GEMMA_2B, action_expert=GEMMA_300M,
+                     action_horizon=50, max_token_len=48),
+    "pi05": Pi0Config(pi05=True, paligemma=GEMMA_2B, action_expert=GEMMA_300M,
+                      action_horizon=50, max_token_len=200, discrete_state_input=True),
+    "pi05_libero": Pi0Config(pi05=True, paligemma=GEMMA_2B, action_expert=GEMMA_300M,
+                             action_horizon=10, max_token_len=200, discrete_state_input=False),
+    # Small test / simulation configs: asymmetric experts (like gemma_2b vs gemma_300m), 32x32
+    # images with patch 8 -> 16 tokens per camera, a 128-entry vocabulary.
+    "pi0_tiny": Pi0Config(pi05=False, paligemma=_TINY_VLM, action_expert=_TINY_EXPERT, siglip=_TINY_SIGLIP,
+                          action_dim=4, action_horizon=4, max_token_len=8, vocab_size=128),
+    "pi05_tiny": Pi0Config(pi05=True, paligemma=_TINY_VLM, action_expert=_TINY_EXPERT, siglip=_TINY_SIGLIP,
+                           action_dim=4, action_horizon=4, max_token_len=8, vocab_size=128,
+                           discrete_state_input=True),
+}
+
+
+def get_model_config(name: str, **overrides) -> Pi0Config:
+    """A registered model config by name, with optional field overrides (e.g. ``dtype="bfloat16"``)."""
+    if name not in MODEL_CONFIGS:
+        raise KeyError(f"unknown model config {name!r}; known: {sorted(MODEL_CONFIGS)}")
+    cfg = MODEL_CONFIGS[name]
+    return dataclasses.replace(cfg, **overrides) if overrides else cfg
