@@ -47,6 +47,9 @@ def _metadata_tree(ckpt_dir: Path) -> dict[str, Any]:
             tree = {k: tree[k] for k in tree.keys()}
     except Exception as e:  # orbax raises assorted errors for damaged metadata
         raise ConversionError(f"cannot read the orbax metadata of {ckpt_dir}: {type(e).__name__}: {e}") from e
+    if tree is None:
+        raise ConversionError(f"orbax could not read the tree metadata of {ckpt_dir} "
+                              "(truncated or corrupted checkpoint?)")
     if not isinstance(tree, dict) or _ROOT not in tree:
         keys = sorted(tree) if isinstance(tree, dict) else type(tree).__name__
         raise ConversionError(f"{ckpt_dir}: expected top-level item {_ROOT!r} in the checkpoint, found {keys}")
