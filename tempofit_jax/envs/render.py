@@ -349,6 +349,8 @@ def _nearest(scene: _Scene, poses: _Poses, o: jax.Array, d: jax.Array):
 def _hit_normal(scene: _Scene, poses: _Poses, o, d, t, k, *, face_ray: bool):
     """World unit normal [3] at the hit of ray (o,d) on scene geom k: outward, or flipped to
     face the ray origin when face_ray (what shading needs for rays from inside a solid)."""
+    if scene.ids.size == 0:                                  # nothing visible: all misses
+        return jnp.zeros(3, jnp.float32)
     kk = jnp.maximum(k, 0)
     rot = poses.mat[kk]
     p = o + jnp.where(k >= 0, t, 0.0) * d
@@ -545,6 +547,8 @@ def make_renderer(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int,
                                          scene.tex_rep))
 
     def base_colour(poses, p, k):
+        if scene.ids.size == 0:
+            return jnp.zeros(3, jnp.float32)
         kk = jnp.maximum(k, 0)
         adr, w, h, rep = (a[kk] for a in tex)
         q = poses.mat[kk].T @ (p - poses.pos[kk])
