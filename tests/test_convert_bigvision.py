@@ -57,7 +57,8 @@ def test_reads_unrooted_unscanned_bf16_npz(paligemma, tmp_path):
         else:
             arrays[name] = v16
     np.savez(tmp_path / "pg16.npz", **arrays)
-    assert np.load(tmp_path / "pg16.npz")[next(iter(arrays))].dtype.kind == "V"  # NumPy's bfloat16 storage
+    with np.load(tmp_path / "pg16.npz") as z:
+        assert z[next(iter(arrays))].dtype.kind == "V"  # how NumPy stores bfloat16
     got = flatten(load_bigvision_npz(tmp_path / "pg16.npz"))
     assert got.keys() == paligemma.keys()
     for k, v in paligemma.items():
@@ -70,10 +71,10 @@ def test_reads_unrooted_unscanned_bf16_npz(paligemma, tmp_path):
 def test_writes_npz(full, paligemma, tmp_path):
     dst, left_out = save_bigvision_npz(full, tmp_path / "out.npz")
     assert set(left_out) == {k for k in full if _expert_or_head(k)}
-    z = np.load(dst)
-    assert set(z.files) == {_bv_key(k) for k in paligemma}
-    for k, v in paligemma.items():
-        np.testing.assert_array_equal(z[_bv_key(k)], v, err_msg=k)
+    with np.load(dst) as z:
+        assert set(z.files) == {_bv_key(k) for k in paligemma}
+        for k, v in paligemma.items():
+            np.testing.assert_array_equal(z[_bv_key(k)], v, err_msg=k)
     save_bigvision_npz(full, tmp_path / "out16.npz", dtype="bfloat16")
     back = flatten(load_bigvision_npz(tmp_path / "out16.npz"))
     for k, v in paligemma.items():

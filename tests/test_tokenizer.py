@@ -101,8 +101,8 @@ def test_discretize_bin_edges():
 
 @pytest.mark.parametrize("name", ["pi05", "pi05_asym"])
 def test_discretize_matches_openpi_fixture(name):
-    ref = np.load(fixture_dir(name) / "reference.npz")
-    np.testing.assert_array_equal(discretize_state(ref["state"]), ref["discretized_state"])
+    with np.load(fixture_dir(name) / "reference.npz") as ref:
+        np.testing.assert_array_equal(discretize_state(ref["state"]), ref["discretized_state"])
 
 
 def test_overlong_prompt(model_path, sp):
