@@ -10,6 +10,7 @@ from safetensors.numpy import load_file, save_file
 
 from tempofit_jax.convert.openpi import load_openpi_params
 from tempofit_jax.convert.paths import fixture_dir
+from tempofit_jax.convert import pytorch
 from tempofit_jax.convert.pytorch import Op, TorchDims, load_torch_params, save_torch_params
 from tempofit_jax.convert.tree import ConversionError, flatten, read_param_listing
 
@@ -181,3 +182,65 @@ def test_wrong_dims_named(fixtures, tmp_path):
     with pytest.raises(ConversionError, match=r"q_proj.weight: axis 0 of shape \(128, 64\) is not a multiple of "
                                               r"head_dim=256"):
         load_torch_params(tmp_path / "m.safetensors")
+
+
+REAL = {"pi0": "pi0_gemma_2b+gemma_300m+So400m14.txt", "pi05": "pi05_gemma_2b+gemma_300m+So400m14.txt"}
+# Shapes of the real PI0Pytorch / HF modules (nn.Linear weight = [out, in]).
+REAL_SHAPES = {
+    f"{VIT}.embeddings.patch_embedding.weight": (1152, 3, 14, 14),
+    f"{VIT}.embeddings.position_embedding.weight": (256, 1152),
+    f"{VIT}.encoder.layers.26.self_attn.q_proj.weight": (1152, 1152),
+    f"{VIT}.encoder.layers.26.self_attn.k_proj.bias": (1152,),
+    f"{VIT}.encoder.layers.26.self_attn.out_proj.weight": (1152, 1152),
+    f"{VIT}.encoder.layers.26.mlp.fc1.weight": (4304, 1152),
+    f"{VIT}.encoder.layers.26.mlp.fc2.weight": (1152, 4304),
+    "paligemma_with_expert.paligemma.model.multi_modal_projector.linear.weight": (2048, 1152),
+    "paligemma_with_expert.paligemma.lm_head.weight": (257152, 2048),
+    f"{LM}.layers.17.self_attn.q_proj.weight": (2048, 2048),
+    f"{LM}.layers.17.self_attn.k_proj.weight": (256, 2048),
+    f"{LM}.layers.17.self_attn.v_proj.weight": (256, 2048),
+    f"{LM}.layers.17.self_attn.o_proj.weight": (2048, 2048),
+    f"{LM}.layers.17.mlp.gate_proj.weight": (16384, 2048),
+    f"{LM}.layers.17.mlp.down_proj.weight": (2048, 16384),
+    f"{LM}.layers.17.input_layernorm.weight": (2048,),
+    f"{EX}.layers.17.self_attn.q_proj.weight": (2048, 1024),
+    f"{EX}.layers.17.self_attn.k_proj.weight": (256, 1024),
+    f"{EX}.layers.17.self_attn.o_proj.weight": (1024, 2048),
+    f"{EX}.layers.17.mlp.up_proj.weight": (4096, 1024),
+    f"{EX}.layers.17.mlp.down_proj.weight": (1024, 4096),
+    "action_in_proj.weight": (1024, 32),
+    "action_out_proj.weight": (32, 1024),
+    "paligemma_with_expert.gemma_expert.lm_head.weight": (257152, 1024),
+}
+REAL_PI0 = {f"{EX}.layers.17.input_layernorm.weight": (1024,), f"{EX}.norm.weight": (1024,),
+            "state_proj.weight": (1024, 32), "action_time_mlp_in.weight": (1024, 2048)}
+REAL_PI05 = {f"{EX}.layers.17.input_layernorm.dense.weight": (3072, 1024),
+             f"{EX}.layers.17.post_attention_layernorm.dense.bias": (3072,),
+             f"{EX}.norm.dense.weight": (3072, 1024), "time_mlp_in.weight": (1024, 1024)}
+
+
+@pytest.mark.parametrize("model", ["pi0", "pi05"])
+def test_real_model_layout_from_shapes(model):
+    """The 3B layouts, from the listed real param trees (shapes only, nothing allocated)."""
+    import jax
+
+    from tempofit_jax.convert.paths import shared_dir
+
+    listing = read_param_listing(shared_dir() / "fixtures" / "openpi" / "param_trees" / REAL[model])
+    specs = pytorch.torch_specs(listing)
+    got = {k: s for k, s, _, _ in specs}
+    assert len(got) == len(specs) == (777 if model == "pi0" else 812)
+    for key, shape in {**REAL_SHAPES, **(REAL_PI0 if model == "pi0" else REAL_PI05)}.items():
+        assert got[key] == shape, key
+    n_listed = sum(int(np.prod(v.shape)) for v in listing.values())
+    assert sum(int(np.prod(s)) for s in got.values()) == n_listed + 257152 * 1024
+    # and back: with the default TorchDims (real heads) every ours leaf gets its listed shape
+    groups = {}
+    for key, shape, _, p in specs:
+        if p is not None:
+            inv = jax.eval_shape(lambda t, p=p, key=key: p.op.inv(t, key), jax.ShapeDtypeStruct(shape, np.float32))
+            groups.setdefault(p.path, []).append((p.index, inv.shape))
+    for path, members in groups.items():
+        lead = tuple(max(ix[a] for ix, _ in members) + 1 for a in range(len(members[0][0])))
+        assert {s for _, s in members} == {tuple(listing[path].shape[len(lead):])}, path
+        assert lead == tuple(listing[path].shape[: len(lead)]) and len(members) == int(np.prod(lead)), path

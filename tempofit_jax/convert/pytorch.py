@@ -240,6 +240,31 @@ def _pieces_for_ours(flat: dict[str, Any]) -> list[Piece]:
     return pieces
 
 
+def torch_specs(params: dict[str, Any], *, dtype: str | None = None, key_prefix: str = "",
+                tied_embedding: Literal["lm_head", "embed_tokens"] = "lm_head", include_unused: bool = True
+                ) -> list[tuple[str, tuple[int, ...], np.dtype, Piece | None]]:
+    """``(key, shape, dtype, piece)`` of every tensor ``save_torch_params`` writes, in file order.
+
+    Works on shapes only: ``params`` may hold arrays or ``jax.ShapeDtypeStruct``s. ``piece`` is
+    None for the unused ``gemma_expert.lm_head.weight`` (written as zeros).
+    """
+    if tied_embedding not in ("lm_head", "embed_tokens"):
+        raise ValueError(f"tied_embedding: expected 'lm_head' or 'embed_tokens', got {tied_embedding!r}")
+    flat = as_flat(params)
+    target = resolve_dtype(dtype)
+    specs: list[tuple[str, tuple[int, ...], np.dtype, Piece | None]] = []
+    for p in _pieces_for_ours(flat):
+        key = LM_HEAD_KEY if (p.torch_key == EMBED_KEY and tied_embedding == "lm_head") else p.torch_key
+        leaf = flat[p.path]
+        specs.append((key_prefix + key, p.op.fwd_shape(tuple(leaf.shape[len(p.index):])),
+                      target or np.dtype(leaf.dtype), p))
+    if include_unused:
+        embed = flat[f"{_LLM}/embedder/input_embedding"]
+        width = flat[f"{_LLM}/layers/attn/q_einsum_1/w"].shape[2]
+        specs.append((key_prefix + EXPERT_LM_HEAD_KEY, (embed.shape[0], width), target or np.dtype(embed.dtype), None))
+    return specs
+
+
 def save_torch_params(params: dict[str, Any], path: str | os.PathLike, *, dtype: str | None = None,
                       key_prefix: str = "", tied_embedding: Literal["lm_head", "embed_tokens"] = "lm_head",
                       include_unused: bool = True, force: bool = False,
@@ -247,8 +272,9 @@ def save_torch_params(params: dict[str, Any], path: str | os.PathLike, *, dtype:
     """Write our params as an openpi-PyTorch ``model.safetensors`` file, tensor by tensor.
 
     Args:
-      params: nested param dict (NumPy or JAX arrays).
-      path: destination file (a directory gets ``model.safetensors`` inside a new directory).
+      params: nested (or flat) param dict of NumPy or JAX arrays.
+      path: destination ``*.safetensors`` file; any other name becomes a new directory holding
+        ``model.safetensors`` (openpi's converted-checkpoint layout).
       dtype: "float32" / "bfloat16" (None: keep each leaf's dtype).
       key_prefix: "" (openpi) or "model." (LeRobot).
       tied_embedding: the name the token embedding is stored under.
@@ -258,39 +284,25 @@ def save_torch_params(params: dict[str, Any], path: str | os.PathLike, *, dtype:
     """
     flat = as_flat(params)
     target = resolve_dtype(dtype)
-    pieces = _pieces_for_ours(flat)
-    by_key: dict[str, Piece] = {}
-    specs: list[tuple[str, tuple[int, ...], np.dtype]] = []
-    for p in pieces:
-        key = p.torch_key
-        if key == EMBED_KEY and tied_embedding == "lm_head":
-            key = LM_HEAD_KEY
-        leaf = flat[p.path]
-        sub_shape = tuple(leaf.shape[len(p.index):])
-        key = key_prefix + key
-        by_key[key] = p
-        specs.append((key, p.op.fwd_shape(sub_shape), target or np.dtype(leaf.dtype)))
-    zeros_key = None
-    if include_unused:
-        vocab = flat[f"{_LLM}/embedder/input_embedding"].shape[0]
-        width = flat[f"{_LLM}/layers/attn/q_einsum_1/w"].shape[2]
-        zeros_key = key_prefix + EXPERT_LM_HEAD_KEY
-        specs.append((zeros_key, (vocab, width), target or np.dtype(flat[f"{_LLM}/embedder/input_embedding"].dtype)))
+    specs = torch_specs(flat, dtype=dtype, key_prefix=key_prefix, tied_embedding=tied_embedding,
+                        include_unused=include_unused)
+    by_key = {key: (shape, dt, piece) for key, shape, dt, piece in specs}
 
     def produce(key: str) -> np.ndarray:
-        if key == zeros_key:
-            return np.zeros(specs[-1][1], specs[-1][2])
-        p = by_key[key]
+        shape, dt, p = by_key[key]
+        if p is None:
+            return np.zeros(shape, dt)
         return cast_leaf(p.op.fwd(np.asarray(flat[p.path])[p.index]), target, path=p.path)
 
+    header = [(key, shape, dt) for key, shape, dt, _ in specs]
     dst = Path(path)
-    if dst.suffix != ".safetensors":
-        with atomic_path(dst, force=force) as tmp:
-            tmp.mkdir()
-            write_safetensors(tmp / "model.safetensors", specs, produce, metadata={"format": "pt"}, progress=progress)
-        return dst
     with atomic_path(dst, force=force) as tmp:
-        write_safetensors(tmp, specs, produce, metadata={"format": "pt"}, progress=progress)
+        if dst.suffix == ".safetensors":
+            write_safetensors(tmp, header, produce, metadata={"format": "pt"}, progress=progress)
+        else:
+            tmp.mkdir()
+            write_safetensors(tmp / "model.safetensors", header, produce, metadata={"format": "pt"},
+                              progress=progress)
     return dst
 
 
