@@ -159,6 +159,16 @@ class BatchEngine:
         self.calls += 1
         return {s: actions[s] for s in rows}, ms
 
+    def row_state(self, slot: int):
+        """A host copy of one session's state row (batch axis kept, size 1). Call while idle."""
+        if not 0 <= slot < self.capacity:
+            raise ValueError(f"BatchEngine.row_state: slot {slot} outside [0, {self.capacity})")
+
+        def take(ax, x):
+            return x if ax == SHARED else np.take(np.asarray(x), [slot], axis=ax)
+
+        return jax.tree.map(take, self.batch_axes, self._state)
+
     def warmup(self) -> float:
         """Compile (and run once on padding rows, all inactive: the state is unchanged). Returns ms."""
         t0 = time.perf_counter()

@@ -185,5 +185,11 @@ def parse_observation(
     t = model.max_token_len
     if tokens.shape != (t,) or tmask.shape != (t,):
         raise InputError(f"prompt encoder returned shapes {tokens.shape}, {tmask.shape}; expected ({t},)")
+    v = model.vocab_size
+    if v is not None and tokens.size and (tokens.min() < 0 or tokens.max() >= v):
+        raise InputError(
+            f"{_name(robot.prompt_key)!r}: prompt encoder gave token ids in [{tokens.min()}, {tokens.max()}], "
+            f"outside the vocabulary [0, {v})"
+        )
     return RowInput(images, masks, state, tokens.astype(np.int32), tmask.astype(bool)), control
 

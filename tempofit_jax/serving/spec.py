@@ -96,6 +96,7 @@ class ModelIO:
       action_dim: model action (and state) dim AD.
       action_horizon: AH, actions per chunk.
       max_token_len: T, prompt token slots.
+      vocab_size: token ids must lie in [0, vocab_size) (None: not checked).
     """
 
     cameras: tuple[str, ...]
@@ -103,6 +104,14 @@ class ModelIO:
     action_dim: int
     action_horizon: int
     max_token_len: int
+    vocab_size: int | None = None
+
+    @classmethod
+    def from_pi0_config(cls, config) -> "ModelIO":
+        """The shapes of a ``tempofit_jax.config.Pi0Config`` (square SigLIP images)."""
+        size = config.siglip.image_size
+        return cls(tuple(config.camera_names), (size, size), config.action_dim, config.action_horizon,
+                   config.max_token_len, config.vocab_size)
 
 
 def check_compatible(robot: RobotSpec, model: ModelIO) -> None:
