@@ -145,3 +145,15 @@ def test_bad_inputs(model_path, tmp_path):
         PaligemmaTokenizer(tmp_path / "junk.model", 8, discrete_state_input=False)
     with pytest.raises(ValueError, match="max_token_len"):
         PaligemmaTokenizer(model_path, 0, discrete_state_input=False)
+
+
+def test_from_config(model_path, sp):
+    from tempofit_jax.config import get_model_config
+
+    cfg = get_model_config("pi05_tiny", max_token_len=80)
+    tok = PaligemmaTokenizer.from_config(model_path, cfg)
+    assert tok.max_token_len == 80 and tok.discrete_state_input == cfg.discrete_state_input
+    tokens, _ = tok.tokenize(["open the top drawer"], np.zeros((1, cfg.action_dim), np.float32))
+    assert tokens.shape == (1, 80) and tokens.max() < cfg.vocab_size
+    with pytest.raises(ValueError, match=r"has \d+ pieces but the model's embedding table has vocab_size=16"):
+        PaligemmaTokenizer.from_config(model_path, cfg.replace(vocab_size=16))

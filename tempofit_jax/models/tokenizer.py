@@ -96,6 +96,21 @@ class PaligemmaTokenizer:
         self.truncate = bool(truncate)
         self.lowercase = bool(lowercase)
 
+    @classmethod
+    def from_config(cls, model_path: str | os.PathLike, config, *, truncate: bool = False,
+                    lowercase: bool = False) -> "PaligemmaTokenizer":
+        """A tokenizer for a ``Pi0Config``: its ``max_token_len`` and ``discrete_state_input``.
+
+        Raises if the SentencePiece vocabulary is larger than ``config.vocab_size`` (ids would
+        fall outside the embedding table).
+        """
+        tok = cls(model_path, config.max_token_len, discrete_state_input=config.discrete_state_input,
+                  truncate=truncate, lowercase=lowercase)
+        if tok.vocab_size > config.vocab_size:
+            raise ValueError(f"{model_path}: SentencePiece vocabulary has {tok.vocab_size} pieces but the model's "
+                             f"embedding table has vocab_size={config.vocab_size}")
+        return tok
+
     @property
     def vocab_size(self) -> int:
         return int(self._sp.vocab_size())
