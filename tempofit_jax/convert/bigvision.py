@@ -29,7 +29,7 @@ import numpy as np
 
 from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.convert.dtypes import cast_leaf, resolve_dtype
-from tempofit_jax.convert.tree import ConversionError, as_flat, flatten, unflatten
+from tempofit_jax.convert.tree import ConversionError, as_flat, unflatten
 
 ROOT = "params"
 _PARTS = ("img", "llm")

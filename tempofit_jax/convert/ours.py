@@ -23,7 +23,7 @@ import numpy as np
 from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.convert.dtypes import DTYPES
 from tempofit_jax.convert.openpi import load_openpi_params, openpi_param_shapes, save_openpi_params
-from tempofit_jax.convert.tree import ConversionError, as_flat, flatten
+from tempofit_jax.convert.tree import ConversionError, as_flat
 
 META_FILE = "tempofit_checkpoint.json"
 PARAMS_DIR = "params"
@@ -38,7 +38,7 @@ def is_ours(path: str | os.PathLike) -> bool:
 
 
 def _dtype_of(flat: dict[str, Any]) -> str:
-    names = {np.dtype(np.asarray(v).dtype).name for v in flat.values()}
+    names = {np.dtype(v.dtype).name for v in flat.values()}
     if len(names) != 1 or next(iter(names)) not in DTYPES:
         raise ConversionError(f"ours checkpoints hold a single dtype out of {sorted(DTYPES)}; "
                               f"these params have {sorted(names)}")
@@ -77,7 +77,7 @@ def save_ours(params: dict[str, Any], path: str | os.PathLike, *, config: str | 
         raise ValueError(f"subset: expected one of {SUBSETS}, got {subset!r}")
     flat = as_flat(params)
     meta = {"format": FORMAT, "version": VERSION, "config": config, "dtype": _dtype_of(flat), "subset": subset,
-            "num_leaves": len(flat), "num_params": int(sum(np.asarray(v).size for v in flat.values()))}
+            "num_leaves": len(flat), "num_params": int(sum(int(np.prod(v.shape)) for v in flat.values()))}
     dst = Path(path)
     with atomic_path(dst, force=force) as tmp:
         tmp.mkdir()

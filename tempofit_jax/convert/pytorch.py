@@ -40,7 +40,7 @@ import numpy as np
 from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.convert.dtypes import cast_leaf, resolve_dtype
 from tempofit_jax.convert.safetensors_io import SafetensorsReader, write_safetensors
-from tempofit_jax.convert.tree import ConversionError, as_flat, flatten, unflatten
+from tempofit_jax.convert.tree import ConversionError, as_flat, unflatten
 
 VIT = "paligemma_with_expert.paligemma.model.vision_tower.vision_model"
 PALIGEMMA = "paligemma_with_expert.paligemma"
