@@ -186,6 +186,15 @@ class Env:
                        reward=success.astype(jnp.float32), done=done, metrics=metrics, info=info)
         return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
 
+    def render(self, data) -> jax.Array:
+        """mjx data with current poses -> uint8 [n_cams, H, W, 3] (cameras ``CAMERAS``)."""
+        return self._render(data)
+
+    def render_qpos(self, data, qpos) -> jax.Array:
+        """Render ``data`` with its ``qpos`` replaced (kinematics only; for probing scenes)."""
+        d = data.replace(qpos=qpos)
+        return self._render(mjx.camlight(self.mjx_model, mjx.kinematics(self.mjx_model, d)))
+
     def instruction_text(self, ids) -> list[str]:
         """Host-side: instruction ids (any shape) -> list of texts (flattened)."""
         return [self.instructions[int(i)] for i in np.asarray(ids).reshape(-1)]

@@ -23,7 +23,9 @@ class RolloutResult(NamedTuple):
     final_state: batched EnvState; policy_state: the policy's final state;
     frames: None or {camera: uint8 [T, B, H, W, 3]} (T = n_calls * replan_every, step 0 = the
     observation before each executed action); actions: None or float32 [T, B, action_dim];
-    done: None or bool [T, B] (done *before* each step)."""
+    done: None or bool [T, B] (done *before* each step); proprio: None or float32 [T, B, P]
+    (the proprio observed before each step); info: None or the privileged info before each
+    step, leaves [T, B, ...] (recorded when both ``record`` and ``privileged``)."""
 
     success: jax.Array
     length: jax.Array
@@ -32,6 +34,8 @@ class RolloutResult(NamedTuple):
     frames: Any = None
     actions: Any = None
     done: Any = None
+    proprio: Any = None
+    info: Any = None
 
 
 def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int = 5,
@@ -78,7 +82,10 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
 
         def tick(states, a):
             a = jnp.where(states.done[:, None], 0.0, a.astype(jnp.float32))
-            out = (states.obs["images"], a, states.done) if record else None
+            out = None
+            if record:
+                out = (states.obs["images"], states.obs["proprio"], a, states.done,
+                       states.info if privileged else None)
             return step_b(states, a), out
 
         states, out = jax.lax.scan(tick, states, jnp.swapaxes(chunk[:, :replan_every], 0, 1))
@@ -89,14 +96,15 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
     def run(policy_state, rng):
         states = reset_b(jax.random.split(rng, n_episodes))
         (states, ps), out = jax.lax.scan(call, (states, policy_state), None, length=n_calls)
-        frames = actions = dones = None
+        frames = actions = dones = proprio = info = None
         if record:
-            imgs, acts, dn = out
+            imgs, prop, acts, dn, inf = out
             flat = lambda x: x.reshape((n_calls * replan_every,) + x.shape[2:])
-            frames = jax.tree.map(flat, imgs)
-            actions, dones = flat(acts), flat(dn)
+            frames, info = jax.tree.map(flat, imgs), jax.tree.map(flat, inf)
+            actions, dones, proprio = flat(acts), flat(dn), flat(prop)
         length = jnp.where(states.done, states.metrics["length"], states.info["step"])
-        return RolloutResult(states.metrics["success"], length, states, ps, frames, actions, dones)
+        return RolloutResult(states.metrics["success"], length, states, ps, frames, actions, dones,
+                             proprio, info)
 
     return jax.jit(run) if jit else run
 

@@ -104,7 +104,7 @@ class Scene:
             f'diffuse="0.8 0.8 0.8"/>'
             f'<geom name="table" type="plane" size="0.8 0.8 0.02" rgba="0.55 0.45 0.35 1" '
             f'contype="0" conaffinity="0"/>'
-            f'<camera name="base" pos="0 -0.62 0.5" xyaxes="1 0 0 0 0.6 0.8" fovy="55"/>'
+            f'<camera name="base" pos="0 0.55 0.75" xyaxes="-1 0 0 0 -0.8166 0.5772" fovy="48"/>'
             + "".join(self.world)
             + gripper
             + "".join(self.bodies)
@@ -130,13 +130,13 @@ def _gripper_xml() -> str:
         '<inertial pos="0 0 0" mass="0.5" diaginertia="1e-3 1e-3 1e-3"/>'
         f'<geom name="palm" type="box" size="{fmt(PALM_HALF)}" rgba="0.2 0.2 0.25 1"/>'
         '<geom name="wrist_post" type="cylinder" pos="0 0 0.05" size="0.012 0.04" rgba="0.3 0.3 0.35 1"/>'
-        '<camera name="wrist" pos="0 -0.07 0.0" xyaxes="1 0 0 0 0.94 0.34" fovy="75"/>'
+        '<camera name="wrist" pos="0 0 -0.012" xyaxes="1 0 0 0 1 0" fovy="80"/>'
         f'<body name="finger_l" pos="0 0 {fz:.5g}" gravcomp="1">'
-        f'<joint name="finger_l" type="slide" axis="0 1 0" range="0.0 {FINGER_OPEN + 0.005}" damping="2"/>'
+        f'<joint name="finger_l" type="slide" axis="0 1 0" range="0.0 {FINGER_OPEN + 0.005}" damping="6"/>'
         '<inertial pos="0 0 0" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>'
         f'<geom name="finger_l" {finger_geom}/></body>'
         f'<body name="finger_r" pos="0 0 {fz:.5g}" gravcomp="1">'
-        f'<joint name="finger_r" type="slide" axis="0 -1 0" range="0.0 {FINGER_OPEN + 0.005}" damping="2"/>'
+        f'<joint name="finger_r" type="slide" axis="0 -1 0" range="0.0 {FINGER_OPEN + 0.005}" damping="6"/>'
         '<inertial pos="0 0 0" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>'
         f'<geom name="finger_r" {finger_geom}/></body>'
         '</body>'

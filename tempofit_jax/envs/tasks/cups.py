@@ -39,7 +39,7 @@ def cup_geoms(name):
 
 class CupShellGame(B.Task):
     name = "cup_shell_game"
-    default_max_steps = 230
+    default_max_steps = 260
 
     def build_scene(self, cfg):
         sc = B.new_scene(self.name, cfg)

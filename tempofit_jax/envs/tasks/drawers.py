@@ -27,6 +27,7 @@ HANDLE_GRASP_Z = S.hand_z_for_finger_centre(HANDLE_Z + 0.01)
 CUBE_START = np.array([0.0, -0.02], np.float32)
 PLATE = np.array([-0.2, -0.06], np.float32)
 BUTTON = np.array([0.2, -0.06], np.float32)
+HALF = 0.0  # grip command for half-open fingers (finger offset 0.027 m)
 BODY_RGBA = (0.55, 0.6, 0.65, 1)
 DRAWER_RGBA = (0.75, 0.78, 0.8, 1)
 
@@ -101,7 +102,6 @@ class TwoDrawers(B.Task):
     def waypoints(self, info):
         d = info["drawer"]
         cab = jnp.asarray(CABINETS)[d]
-        opening = info["hinges"][d]
         handle = lambda o: cab + jnp.array([0.0, -HANDLE_DY - o])
         centre_open = cab - jnp.array([0.0, OPEN])
         cube = info["objects"][0]
@@ -109,16 +109,16 @@ class TwoDrawers(B.Task):
         p = B.Plan()
         p.pick(cube[:2]).place(centre_open, z=B.GRASP_Z + 0.006)
         # close: grasp the handle where it is now, push to closed
-        p.go(jnp.append(handle(OPEN), B.SAFE_Z), B.OPEN)
-        p.go(jnp.append(handle(OPEN), hz), B.OPEN, 2).go(jnp.append(handle(OPEN), hz), B.CLOSED, 4)
-        p.go(jnp.append(handle(-0.004), hz), B.CLOSED, 2).go(jnp.append(handle(-0.004), hz), B.OPEN, 3)
-        p.go(jnp.append(handle(0.0), 0.14), B.OPEN)
+        # (half-open fingers: the inner finger must stay clear of the cube behind the front)
+        p.go(jnp.append(handle(OPEN), B.SAFE_Z), HALF)
+        p.go(jnp.append(handle(OPEN), hz), HALF, 2).go(jnp.append(handle(OPEN), hz), B.CLOSED, 4)
+        p.go(jnp.append(handle(-0.004), hz), B.CLOSED, 2).go(jnp.append(handle(-0.004), hz), HALF, 3)
+        p.go(jnp.append(handle(0.0), 0.14), HALF)
         p.press(BUTTON)
         # reopen the same drawer
-        p.go(jnp.append(handle(0.0), 0.14), B.OPEN)
-        p.go(jnp.append(handle(0.0), hz), B.OPEN, 2).go(jnp.append(handle(0.0), hz), B.CLOSED, 4)
-        p.go(jnp.append(handle(OPEN), hz), B.CLOSED, 2).go(jnp.append(handle(OPEN), hz), B.OPEN, 3)
+        p.go(jnp.append(handle(0.0), 0.14), HALF)
+        p.go(jnp.append(handle(0.0), hz), HALF, 2).go(jnp.append(handle(0.0), hz), B.CLOSED, 4)
+        p.go(jnp.append(handle(OPEN), hz), B.CLOSED, 2).go(jnp.append(handle(OPEN), hz), HALF, 3)
         p.go(jnp.append(handle(OPEN), B.SAFE_Z), B.OPEN)
-        del opening
         p.pick(cube[:2]).place(PLATE).home()
         return p.stack()
