@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from openpi_client import msgpack_numpy
 
 from tempofit_jax.serving import codec, normalize
-from tempofit_jax.serving.engine import SHARED, find_batch_axes, select_rows
+from tempofit_jax.serving.engine import SHARED, default_buckets, find_batch_axes, gather_rows, scatter_rows
 from tempofit_jax.serving.inputs import Control, InputError, parse_observation
 from tempofit_jax.serving.outputs import map_actions
 from tempofit_jax.serving.sessions import CapacityError, SessionTable, starts_episode
@@ -211,17 +211,29 @@ def test_check_compatible_names_the_mismatch():
 
 
 # -- engine helpers ------------------------------------------------------------------------------
-def test_find_batch_axes_and_select_rows():
+def test_find_batch_axes_gather_scatter():
     def init(n):
         return {"k": jnp.zeros((2, n, 3)), "t": jnp.zeros(n, jnp.int32), "rng": jax.random.key(0), "none": None}
 
     axes = find_batch_axes(init)
     assert axes == {"k": 1, "t": 0, "rng": SHARED, "none": None}
     rng = np.random.default_rng(5)
-    new, old = rng.normal(size=(2, 4, 3)), rng.normal(size=(2, 4, 3))
-    keep = np.array([True, False, False, True])
-    got = np.asarray(select_rows(jnp.asarray(keep), jnp.asarray(new), jnp.asarray(old), 1))
-    want = np.where(keep[None, :, None], new, old)
-    np.testing.assert_array_equal(got, want.astype(np.float32))
+    state = {"k": rng.normal(size=(2, 5, 3)).astype(np.float32), "t": np.arange(5, dtype=np.int32),
+             "rng": jax.random.key(1), "none": None}
+    idx = jnp.asarray([3, 0, 5, 5], jnp.int32)  # two real rows, two padding entries (index 5 = capacity)
+    keep = jnp.asarray([True, True, False, False])
+    sub = gather_rows(state, axes, idx)
+    np.testing.assert_array_equal(np.asarray(sub["k"])[:, :2], state["k"][:, [3, 0]])
+    assert sub["k"].shape == (2, 4, 3) and np.asarray(sub["t"])[:2].tolist() == [3, 0]
+    new = {"k": jnp.full((2, 4, 3), 9.0), "t": jnp.asarray([30, 40, 50, 60], jnp.int32),
+           "rng": jax.random.key(2), "none": None}
+    out = scatter_rows(jax.tree.map(jnp.asarray, state), axes, idx, new, keep)
+    want_k = state["k"].copy()
+    want_k[:, [3, 0]] = 9.0
+    np.testing.assert_array_equal(np.asarray(out["k"]), want_k)
+    assert np.asarray(out["t"]).tolist() == [40, 1, 2, 30, 4]  # padding entries dropped
+    assert jnp.all(jax.random.key_data(out["rng"]) == jax.random.key_data(new["rng"]))
     with pytest.raises(ValueError, match="no single batch axis"):
         find_batch_axes(lambda n: {"x": jnp.zeros((n, n))})
+    assert default_buckets(16) == (1, 2, 4, 8, 16) and default_buckets(6) == (1, 2, 4, 6)
+    assert default_buckets(1) == (1,)

@@ -180,7 +180,8 @@ def test_concurrent_sessions_keep_their_own_memory(setup):
         t.join(120)
     assert not errors, errors
     assert srv.batcher.batch_sizes.get(2, 0) > 0  # the two sessions shared engine calls
-    assert srv.engine.compiled_count() == 1 and policy.trace_count == 1
+    n_b = len(srv.engine.buckets)  # (1, 2): compiled at warm-up, never again
+    assert srv.engine.compiled_count() == n_b and policy.trace_count == n_b
 
 
 def test_bad_image_size_is_reported_and_session_survives(setup):

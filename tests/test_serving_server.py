@@ -323,7 +323,7 @@ def test_bad_input_gets_error_and_session_survives(server):
     client._ws.close()
     c.close()
     other.close()
-    assert srv.engine.compiled_count() == 1  # nothing recompiled through all of the above
+    assert srv.engine.compiled_count() == len(srv.engine.buckets)  # nothing recompiled after warm-up
 
 
 def test_healthz(server):

@@ -1,25 +1,27 @@
-"""The batched policy step behind the server: ``capacity`` session rows, one compiled call.
+"""The batched policy step behind the server: ``capacity`` session rows, a few compiled calls.
 
-Design (why rows of one batched state, not per-session states stacked per call):
+Design (why rows of one batched state, not per-session states stacked on the host):
 
 * The server holds ONE ``PolicyState`` of batch ``capacity`` (= the most concurrent sessions) made
-  once by ``policy.init_state(capacity, rng)``. A session owns one row (a *slot*) for its lifetime.
-  Memory per session is therefore exactly one row of the fixed-shape ring buffer (bounded by
-  ``TempoFitConfig.capacity`` frames), and the total is fixed at start-up: nothing grows as
-  clients come and go, and there is no per-call stacking/unstacking of every session's memory.
-* Every call runs ``serve_step`` on all ``capacity`` rows with static shapes, so it compiles once
-  (at :meth:`BatchEngine.warmup`). Rows whose session sent nothing in this batch (idle or free
-  slots) get a stale/padding observation; their outputs are discarded and their state rows are
-  restored with a masked select, so they never advance.
-* A row whose observation starts a new episode is cleared first with ``policy.reset(state, mask)``
-  inside the same call.
+  once by ``policy.init_state(capacity, rng)``, on the device. A session owns one row (a *slot*)
+  for its lifetime. Memory per session is exactly one row of the fixed-shape ring buffer
+  (bounded by ``TempoFitConfig.capacity`` frames) and the total is fixed at start-up: nothing
+  grows as clients come and go.
+* A call serves the k sessions that sent an observation together, padded up to a *bucket* size b
+  (default powers of two up to ``capacity``; ``buckets=(capacity,)`` for a single one). Inside one
+  jitted ``serve_step`` the k rows are gathered from the big state (``jnp.take`` along each leaf's
+  batch axis), cleared where a new episode starts (``policy.reset``), stepped with
+  ``policy.step`` at batch b, and scattered back (``.at[].set``, padding entries index past the
+  end and are dropped). Rows of sessions not in the call are never touched. Shapes are static per
+  bucket, so it compiles once per bucket (all at :meth:`BatchEngine.warmup`) and never again: a
+  lone client pays for batch 1, not for ``capacity``.
 
 The batch axis of each ``PolicyState`` leaf is not assumed (memory keys are ``[M, B, C, ...]``,
 counters ``[B]``): :func:`find_batch_axes` finds it by comparing ``init_state`` shapes for two batch
-sizes (abstractly, nothing is allocated). Leaves without a batch axis (e.g. one shared PRNG key)
-take the new value.
+sizes (abstractly, nothing is allocated). Leaves without a batch axis (the shared PRNG key) take
+the new value.
 
-  serve_step(params, state, obs, active [B] bool, reset [B] bool) -> (actions [B,AH,AD], state)
+  serve_step(params, state, obs [b rows], idx [b] int32, active [b], reset [b]) -> (actions [b,AH,AD], state)
 """
 
 from __future__ import annotations
@@ -55,25 +57,47 @@ def find_batch_axes(init_state: Callable[[int], Any]) -> Any:
     return jax.tree.map(axis, s2, s3)
 
 
-def select_rows(keep_new: jax.Array, new: jax.Array, old: jax.Array, axis: int) -> jax.Array:
-    """Row-wise ``where(keep_new, new, old)`` along ``axis``; SHARED leaves take ``new``."""
-    if axis == SHARED:
-        return new
-    shape = [1] * new.ndim
-    shape[axis] = keep_new.shape[0]
-    return jnp.where(keep_new.reshape(shape), new, old)
+def gather_rows(state, batch_axes, idx):
+    """The rows ``idx`` [b] of every batched leaf (indices clipped into range)."""
+    return jax.tree.map(
+        lambda ax, x: x if ax == SHARED else jnp.take(x, idx, axis=ax, mode="clip"), batch_axes, state
+    )
+
+
+def scatter_rows(state, batch_axes, idx, sub, keep):
+    """``state`` with rows ``idx[keep]`` replaced by ``sub``'s rows; others untouched.
+
+    SHARED leaves take ``sub``'s value.
+    """
+
+    def put(ax, x, n):
+        if ax == SHARED:
+            return n
+        where = jnp.where(keep, idx, x.shape[ax])  # past the end: dropped
+        return x.at[(slice(None),) * ax + (where,)].set(n, mode="drop")
+
+    return jax.tree.map(put, batch_axes, state, sub)
 
 
 def make_serve_step(policy, batch_axes) -> Callable:
-    """The jitted step over all rows; donates the state (argument 1)."""
+    """The jitted step over the rows ``idx``; donates the big state (argument 1)."""
 
-    def serve_step(params, state, obs, active, reset):
-        state = policy.reset(state, reset & active)
-        actions, new_state = policy.step(params, state, obs)
-        merged = jax.tree.map(lambda ax, n, o: select_rows(active, n, o, ax), batch_axes, new_state, state)
-        return actions, merged
+    def serve_step(params, state, obs, idx, active, reset):
+        sub = gather_rows(state, batch_axes, idx)
+        sub = policy.reset(sub, reset & active)
+        actions, sub = policy.step(params, sub, obs)
+        return actions, scatter_rows(state, batch_axes, idx, sub, active)
 
     return jax.jit(serve_step, donate_argnums=(1,))
+
+
+def default_buckets(capacity: int) -> tuple[int, ...]:
+    """1, 2, 4, ... below ``capacity``, then ``capacity``."""
+    out, b = [], 1
+    while b < capacity:
+        out.append(b)
+        b *= 2
+    return tuple(out) + (capacity,)
 
 
 def default_make_observation(images, image_masks, state, tokens, token_mask):
@@ -116,9 +140,14 @@ class BatchEngine:
         capacity: int,
         rng: jax.Array,
         make_observation: Callable = default_make_observation,
+        buckets: tuple[int, ...] | None = None,
     ):
         if capacity < 1:
             raise ValueError(f"BatchEngine: capacity must be >= 1, got {capacity}")
+        buckets = default_buckets(capacity) if buckets is None else tuple(sorted(set(buckets)))
+        if not buckets or buckets[0] < 1 or buckets[-1] != capacity:
+            raise ValueError(f"BatchEngine: buckets must be >= 1 and end at capacity {capacity}, got {buckets}")
+        self.buckets = buckets
         self.model = model
         self.capacity = capacity
         self._params = params
@@ -129,12 +158,17 @@ class BatchEngine:
         self._state = policy.init_state(capacity, rng)
         self.calls = 0
 
+    def bucket(self, k: int) -> int:
+        """The compiled batch size that serves k requests."""
+        return next(b for b in self.buckets if b >= k)
+
     def _batch(self, rows: Mapping[int, tuple[RowInput, bool]]):
-        b = self.capacity
-        bad = [s for s in rows if not 0 <= s < b]
+        bad = [s for s in rows if not 0 <= s < self.capacity]
         if bad:
-            raise ValueError(f"BatchEngine.run: slots {bad} outside [0, {b})")
-        full = [rows[s][0] if s in rows else self._pad for s in range(b)]
+            raise ValueError(f"BatchEngine.run: slots {bad} outside [0, {self.capacity})")
+        b = self.bucket(len(rows))
+        slots = sorted(rows)
+        full = [rows[s][0] for s in slots] + [self._pad] * (b - len(slots))
         obs = self._make_obs(
             {c: jnp.asarray(np.stack([r.images[c] for r in full])) for c in self.model.cameras},
             {c: jnp.asarray(np.array([r.image_masks[c] for r in full], bool)) for c in self.model.cameras},
@@ -142,22 +176,22 @@ class BatchEngine:
             jnp.asarray(np.stack([r.tokens for r in full])),
             jnp.asarray(np.stack([r.token_mask for r in full])),
         )
-        active = np.zeros(b, bool)
+        idx = np.full(b, self.capacity, np.int32)
+        idx[: len(slots)] = slots
+        active = np.arange(b) < len(slots)
         reset = np.zeros(b, bool)
-        for s, (_, r) in rows.items():
-            active[s] = True
-            reset[s] = r
-        return obs, jnp.asarray(active), jnp.asarray(reset)
+        reset[: len(slots)] = [rows[s][1] for s in slots]
+        return slots, obs, jnp.asarray(idx), jnp.asarray(active), jnp.asarray(reset)
 
     def run(self, rows: Mapping[int, tuple[RowInput, bool]]) -> tuple[dict[int, np.ndarray], float]:
         """rows: slot -> (input, starts_new_episode). Returns (slot -> actions [AH, AD], step ms)."""
-        obs, active, reset = self._batch(rows)
+        slots, obs, idx, active, reset = self._batch(rows)
         t0 = time.perf_counter()
-        actions, self._state = self._step(self._params, self._state, obs, active, reset)
+        actions, self._state = self._step(self._params, self._state, obs, idx, active, reset)
         actions = np.asarray(jax.device_get(actions))
         ms = (time.perf_counter() - t0) * 1e3
         self.calls += 1
-        return {s: actions[s] for s in rows}, ms
+        return {s: actions[i] for i, s in enumerate(slots)}, ms
 
     def row_state(self, slot: int):
         """A host copy of one session's state row (batch axis kept, size 1). Call while idle."""
@@ -170,11 +204,17 @@ class BatchEngine:
         return jax.tree.map(take, self.batch_axes, self._state)
 
     def warmup(self) -> float:
-        """Compile (and run once on padding rows, all inactive: the state is unchanged). Returns ms."""
+        """Compile every bucket, running each once on padding rows only (all inactive: the state
+        is unchanged). Returns ms."""
         t0 = time.perf_counter()
-        self.run({})
+        for b in self.buckets:
+            slots, obs, idx, active, reset = self._batch({})
+            obs = jax.tree.map(lambda x: jnp.repeat(x[:1], b, axis=0), obs)
+            idx, active, reset = (jnp.full(b, self.capacity, jnp.int32), jnp.zeros(b, bool), jnp.zeros(b, bool))
+            actions, self._state = self._step(self._params, self._state, obs, idx, active, reset)
+            jax.block_until_ready(actions)
         return (time.perf_counter() - t0) * 1e3
 
     def compiled_count(self) -> int:
-        """Number of compilations of the step so far (1 after warm-up; must stay 1)."""
+        """Compilations of the step so far (= len(buckets) after warm-up; must stay so)."""
         return self._step._cache_size()

@@ -9,8 +9,9 @@ Images: uint8 ``[H,W,3]`` (or channels-first ``[3,H,W]``, as ALOHA sends) mapped
 ``x/255*2-1``; or float32/float64 in [0, 1] (openpi's float convention) mapped to ``x*2-1``.
 H, W must equal the model's image size. State: float ``[state_dim]``, finite; normalized (if norm
 stats are given) then zero-padded to the model's action dim. Prompt: ``str``, tokenized by
-``encode(prompt, state_padded) -> (tokens [T] int32, mask [T] bool)``, which raises on over-long
-prompts.
+``encode(prompt, state) -> (tokens [T] int32, mask [T] bool)`` with the normalized, *unpadded*
+state (π0.5 writes it into the prompt, as openpi tokenizes before padding); the encoder raises
+ValueError on over-long prompts.
 """
 
 from __future__ import annotations
@@ -168,7 +169,7 @@ def parse_observation(
     state = _state(s, _name(robot.state_key), robot.state_dim)
     if norm is not None:
         state = _norm.normalize(state, norm.state, norm.mode, model.action_dim)
-    state = np.concatenate([state, np.zeros(model.action_dim - robot.state_dim, np.float32)])
+    padded = np.concatenate([state, np.zeros(model.action_dim - robot.state_dim, np.float32)])
 
     try:
         prompt = _get(raw, robot.prompt_key)
@@ -179,7 +180,7 @@ def parse_observation(
     if not isinstance(prompt, str):
         raise InputError(f"{_name(robot.prompt_key)!r}: expected str, got {type(prompt).__name__}")
     try:
-        tokens, tmask = encode(prompt, state)
+        tokens, tmask = encode(prompt, state)  # π0.5 puts the (normalized, unpadded) state in the prompt
     except ValueError as e:
         raise InputError(f"{_name(robot.prompt_key)!r}: {e}") from None
     t = model.max_token_len
@@ -191,5 +192,5 @@ def parse_observation(
             f"{_name(robot.prompt_key)!r}: prompt encoder gave token ids in [{tokens.min()}, {tokens.max()}], "
             f"outside the vocabulary [0, {v})"
         )
-    return RowInput(images, masks, state, tokens.astype(np.int32), tmask.astype(bool)), control
+    return RowInput(images, masks, padded, tokens.astype(np.int32), tmask.astype(bool)), control
 

@@ -72,9 +72,11 @@ def build_server(
     norm: NormStats | None = None,
     metadata: dict | None = None,
     config: ServerConfig = ServerConfig(),
+    buckets: tuple[int, ...] | None = None,
 ) -> PolicyServer:
-    """A ready server: the batched engine is built and its one step compiled (warm-up) here."""
+    """A ready server: the batched engine is built and every bucket compiled (warm-up) here."""
     params = jax.device_put(params)
-    engine = BatchEngine(policy, params, ModelIO.from_pi0_config(model_config), max_sessions, jax.random.key(seed))
+    engine = BatchEngine(policy, params, ModelIO.from_pi0_config(model_config), max_sessions,
+                         jax.random.key(seed), buckets=buckets)
     engine.warmup()
     return PolicyServer(engine, robot, encode, norm=norm, metadata=metadata, config=config)

@@ -159,3 +159,19 @@ ALOHA = RobotSpec(
 )
 
 ROBOTS = {"libero": LIBERO, "aloha": ALOHA}
+
+
+def libero_like(name: str, model_cameras: tuple[str, ...], state_dim: int, action_dim: int) -> RobotSpec:
+    """LIBERO's flat keys for a model with 1-3 cameras (e.g. a policy bundle trained on our suite):
+    the model's cameras in order take ``observation/image``, ``observation/wrist_image``,
+    ``observation/wrist_image_2``."""
+    keys = ("observation/image", "observation/wrist_image", "observation/wrist_image_2")
+    if not 1 <= len(model_cameras) <= len(keys):
+        raise ValueError(f"libero_like: expected 1-{len(keys)} model cameras, got {model_cameras}")
+    return RobotSpec(
+        name=name,
+        cameras=tuple((c, (k,)) for c, k in zip(model_cameras, keys)),
+        state_key=("observation/state",),
+        state_dim=state_dim,
+        action_dim=action_dim,
+    )
