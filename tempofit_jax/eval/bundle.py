@@ -1,0 +1,68 @@
+"""A trained policy directory (what ``train.loop.train`` writes) loaded for evaluation.
+
+``load_bundle(dir)`` reads ``params/`` (cast to float32 or kept bf16), ``model_config.json``,
+``norm_stats.json`` and ``tokenizer.model`` and returns a :class:`Bundle` with the adapter and
+an env factory that tokenizes instructions the way the policy was trained.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+from tempofit_jax.config import Pi0Config
+from tempofit_jax.envs import EnvConfig, make_env
+from tempofit_jax.eval.adapter import Adapter, StatePromptTable, task_tokenizer
+from tempofit_jax.train.checkpoint import load_params
+from tempofit_jax.train.normalize import NormStats, load_norm_stats
+from tempofit_jax.train.runinfo import model_config_from_json
+from tempofit_jax.train.text import SuiteTokenizer
+
+BUNDLE_FILES = ("params", "model_config.json", "norm_stats.json", "tokenizer.model")
+
+
+@dataclasses.dataclass(frozen=True)
+class Bundle:
+    """params: plain dict; model: Pi0Config; norm: NormStats; tokenizer; adapter; path."""
+
+    params: dict
+    model: Pi0Config
+    norm: NormStats
+    tokenizer: SuiteTokenizer
+    adapter: Adapter
+    path: Path | None = None
+
+    def env_config(self, task: str, **overrides) -> EnvConfig:
+        """The EnvConfig of ``task`` at the policy's image size, with task segments of up to
+        ``max_token_len`` tokens."""
+        kw = dict(task=task, image_size=self.model.siglip.image_size, token_len=self.model.max_token_len)
+        kw.update(overrides)
+        return EnvConfig(**kw)
+
+    def make_env(self, task: str, **overrides):
+        """The suite env of ``task`` with this policy's task tokenizer."""
+        tok = task_tokenizer(self.tokenizer.encode, self.tokenizer.bos_id, self.model.max_token_len,
+                             discrete_state=self.model.discrete_state_input)
+        env = make_env(self.env_config(task, **overrides), tokenizer=tok)
+        self.adapter.check_prompt_fits(env.mask_table)
+        return env
+
+
+def make_bundle(params: dict, model: Pi0Config, norm: NormStats, tokenizer: SuiteTokenizer,
+                path: Path | None = None) -> Bundle:
+    prompt = StatePromptTable.from_encoder(tokenizer.encode) if model.discrete_state_input else None
+    return Bundle(params, model, norm, tokenizer, Adapter(model, norm, prompt=prompt), path)
+
+
+def load_bundle(path: str | os.PathLike, *, dtype: str = "float32") -> Bundle:
+    """Load a run directory; a missing file is an error naming it."""
+    path = Path(path)
+    missing = [f for f in BUNDLE_FILES if not (path / f).exists()]
+    if missing:
+        raise FileNotFoundError(f"policy bundle {path}: missing {missing} (expected {list(BUNDLE_FILES)})")
+    model = model_config_from_json(json.loads((path / "model_config.json").read_text()))
+    params = load_params(path / "params", dtype=dtype)
+    return make_bundle(params, model, load_norm_stats(path / "norm_stats.json"),
+                       SuiteTokenizer.load(path / "tokenizer.model"), path)

@@ -1,0 +1,131 @@
+"""``scripts/evaluate.py``: variants x tasks x seeded episodes, optional search, reports."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from tempofit_jax.envs.config import TASK_NAMES
+from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
+from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
+from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, evaluate
+from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
+from tempofit_jax.eval.search import layer_windows, search
+from tempofit_jax.eval.variants import BETAS, CAPACITIES, describe, paper_variants, select
+from tempofit_jax.eval.wilson import intervals_overlap
+from tempofit_jax.train.runinfo import write_json as write_plain_json
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateArgs:
+    """Evaluate TempoFit variants of a trained policy on the MJX suite.
+
+    Attributes:
+      policy: policy bundle directory.
+      out_dir: output directory.
+      variants: names from the paper's Table IV rows (see ``eval.variants.paper_variants``), or
+        ``all``.
+      tasks: suite tasks.
+      episodes: seeded episodes per task and variant (the same seeds for every variant).
+      batch: episodes simulated in parallel.
+      seed: test-episode seed base.
+      max_steps: control steps per episode (None = each task's default).
+      num_flow_steps: flow-sampler Euler steps.
+      search: run the training-free layer / β / C search on validation seeds, then report its
+        choice on the test seeds as the variant ``searched``.
+      search_widths: layer-window widths the search tries.
+      search_betas / search_capacities: β and C values the search tries.
+      gif: write ``episode.gif`` (memoryless vs tempofit, the first episode where they differ).
+      progress: progress bar.
+    """
+
+    policy: Path = BUNDLED_POLICY
+    out_dir: Path = Path("eval_out")
+    variants: tuple[str, ...] = ("memoryless", "tempofit")
+    tasks: tuple[str, ...] = TASK_NAMES
+    episodes: int = 20
+    batch: int = 20
+    seed: int = TEST_SEED
+    max_steps: int | None = None
+    num_flow_steps: int = 10
+    search: bool = False
+    search_widths: tuple[int, ...] = (2, 3, 4)
+    search_betas: tuple[float, ...] = BETAS
+    search_capacities: tuple[int, ...] = CAPACITIES
+    gif: bool = False
+    progress: bool = True
+
+
+def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: str = CONTROL_TASK) -> str | None:
+    """One line on the Markovian control task: does memory cost anything there?"""
+    if a not in results or b not in results or task not in results[a]:
+        return None
+    ra, rb = results[a][task], results[b][task]
+    verdict = ("no loss from memory (intervals overlap)" if rb.rate >= ra.rate or intervals_overlap(ra.ci, rb.ci)
+               else "memory HURTS on the control task (intervals disjoint)")
+    return (f"Markovian control `{task}`: {a} {100 * ra.rate:.1f}% vs {b} {100 * rb.rate:.1f}% "
+            f"({ra.n} episodes each): {verdict}.")
+
+
+def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: RunnerCache | None = None):
+    """Evaluate, search (optional), write the reports; returns (results, search result or None)."""
+    from tqdm.auto import tqdm
+
+    from tempofit_jax.eval.bundle import load_bundle
+
+    bundle = bundle or load_bundle(args.policy)
+    depth = bundle.model.depth
+    table4 = paper_variants(depth)
+    names = list(table4) if tuple(args.variants) == ("all",) else list(args.variants)
+    variants = select(table4, names)
+    cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
+                     max_steps=args.max_steps, num_flow_steps=args.num_flow_steps)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    envs = envs or {t: bundle.make_env(t) for t in cfg.tasks}
+    runners = RunnerCache() if runners is None else runners
+
+    sr = None
+    if args.search:
+        sbar = tqdm(desc="search (validation seeds)", disable=not args.progress)
+        sr = search(bundle, cfg, layer_candidates=layer_windows(depth, args.search_widths),
+                    betas=args.search_betas, capacities=args.search_capacities, envs=envs, runners=runners,
+                    progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)))
+        sbar.close()
+        write_plain_json(sr.to_json(), out / "search.json")
+        variants = {**variants, "searched": sr.chosen}
+
+    bar = tqdm(total=len(variants) * len(cfg.tasks), desc="evaluate (test seeds)", disable=not args.progress)
+    results = evaluate(bundle, variants, cfg, envs=envs, runners=runners,
+                       progress=lambda s: (bar.update(1), bar.set_postfix_str(s)))
+    bar.close()
+
+    lines = [markdown_table(results), "", "Variants:", ""]
+    lines += [f"- `{n}`: {describe(c, depth)}" for n, c in variants.items()]
+    ctrl = control_summary(results)
+    if ctrl:
+        lines += ["", ctrl]
+    if sr is not None:
+        lines += ["", f"Search (validation seed base {VAL_SEED}, {len(sr.trials)} configs tried) chose "
+                  f"{describe(sr.chosen, depth)}; test-seed results are the `searched` column."]
+    text = "\n".join(lines) + "\n"
+    echo(text)
+    (out / "table.md").write_text(text)
+    meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
+            "variants": {n: dataclasses.asdict(c) for n, c in variants.items()},
+            "eval_config": dataclasses.asdict(cfg)}
+    write_json(results, out / "results.json", meta=meta)
+    bar_plot(results, out / "success.png")
+
+    if args.gif and "memoryless" in results and "tempofit" in results:
+        for task in cfg.tasks:
+            e = first_disagreement(results["memoryless"][task].success, results["tempofit"][task].success)
+            if e is None:
+                continue
+            r = runners.get(bundle, envs[task], variants["tempofit"], cfg)
+            _, ml = r.run(wipe=True, record_episode=e, seed=cfg.seed)
+            _, tf = r.run(record_episode=e, seed=cfg.seed)
+            write_comparison_gif({"memoryless FAIL": ml, "tempofit OK": tf}, out / "episode.gif")
+            echo(f"GIF: {out / 'episode.gif'} ({task}, episode {e})")
+            break
+    return results, sr

@@ -1,0 +1,125 @@
+"""The README's default job: the bundled policy with and without TempoFit on the suite.
+
+``python -m tempofit_jax.eval.demo`` (or ``tempofit_jax.eval.demo.main()``): a few seeded
+episodes per task on the CPU, a progress bar, the per-task table printed, and in
+``--out-dir``: ``table.md``, ``results.json``, ``success.png`` and ``episode.gif`` (one
+episode that the memoryless policy fails and TempoFit solves, same seed; if there is none, the
+first episode of the first ambiguous task). ``--episodes 50 --batch 50`` on a GPU is the
+larger run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+from tempofit_jax.config import MEMORYLESS, TempoFitConfig
+from tempofit_jax.envs.config import TASK_NAMES
+from tempofit_jax.eval.harness import EvalConfig, TEST_SEED, RunnerCache
+from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
+from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
+
+BUNDLED_POLICY = Path(__file__).resolve().parents[1] / "assets" / "pi05_small"
+CONTROL_TASK = "two_in_bin_open"
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoArgs:
+    """Evaluate the bundled policy with and without TempoFit.
+
+    Attributes:
+      policy: a policy bundle directory (``scripts/train.py`` output).
+      out_dir: where the table, JSON, plot and GIF go.
+      tasks: suite tasks.
+      episodes: seeded episodes per task (the same for both variants).
+      batch: episodes simulated in parallel.
+      seed: episode seed base.
+      gif: write the comparison GIF.
+      progress: show a progress bar.
+    """
+
+    policy: Path = BUNDLED_POLICY
+    out_dir: Path = Path("demo_out")
+    tasks: tuple[str, ...] = TASK_NAMES
+    episodes: int = 4
+    batch: int = 4
+    seed: int = TEST_SEED
+    gif: bool = True
+    progress: bool = True
+
+
+def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, envs=None, echo=print,
+             eval_config: EvalConfig | None = None, runners: RunnerCache | None = None):
+    """Evaluate memoryless vs TempoFit; write the outputs; return the Results.
+
+    ``eval_config`` overrides the one built from ``args`` (tests use short episodes);
+    ``runners`` reuses compiled rollouts."""
+    from tqdm.auto import tqdm
+
+    tempofit = TempoFitConfig() if tempofit is None else tempofit
+    if not tempofit.enabled or tempofit.injection == "concat":
+        raise ValueError("run_demo: tempofit must be an enabled residual-injection config")
+    cfg = eval_config or EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch,
+                                    seed=args.seed)
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    envs = envs or {}
+    results = {"memoryless": {}, "tempofit": {}}
+    runners = RunnerCache() if runners is None else runners
+    by_task = {}
+    bar = tqdm(total=2 * len(cfg.tasks), desc="evaluate", disable=not args.progress)
+    for task in cfg.tasks:
+        env = envs.get(task) or bundle.make_env(task)
+        envs[task] = env
+        by_task[task] = r = runners.get(bundle, env, tempofit, cfg)  # one compile: both variants
+        results["tempofit"][task], _ = r.run(seed=cfg.seed)
+        bar.update(1)
+        results["memoryless"][task], _ = r.run(wipe=True, seed=cfg.seed)
+        bar.update(1)
+        bar.set_postfix(task=task)
+    bar.close()
+    table = markdown_table(results)
+    echo(table)
+    (out / "table.md").write_text(table)
+    meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
+            "tempofit": dataclasses.asdict(tempofit), "memoryless": dataclasses.asdict(MEMORYLESS),
+            "control_task": CONTROL_TASK}
+    write_json(results, out / "results.json", meta=meta)
+    bar_plot(results, out / "success.png", title="memoryless vs TempoFit")
+    if args.gif:
+        pick = None
+        for task in cfg.tasks:
+            e = first_disagreement(results["memoryless"][task].success, results["tempofit"][task].success)
+            if e is not None:
+                pick = (task, e)
+                break
+        if pick is None:
+            amb = [t for t in cfg.tasks if t != CONTROL_TASK] or list(cfg.tasks)
+            pick = (amb[0], 0)
+        task, e = pick
+        r = by_task[task]
+        _, ml = r.run(wipe=True, record_episode=e, seed=cfg.seed)
+        _, tf = r.run(record_episode=e, seed=cfg.seed)
+        res_ml, res_tf = results["memoryless"][task], results["tempofit"][task]
+        lab = lambda name, res: f"{name} {'OK' if res.success[e] else 'FAIL'}"
+        write_comparison_gif({lab("memoryless", res_ml): ml, lab("tempofit", res_tf): tf}, out / "episode.gif")
+        echo(f"GIF: {out / 'episode.gif'} ({task}, episode {e})")
+    return results
+
+
+def main(argv=None):
+    """CLI entry point (tyro)."""
+    import tyro
+
+    from tempofit_jax.eval.bundle import load_bundle
+
+    args = tyro.cli(DemoArgs, args=sys.argv[1:] if argv is None else argv)
+    if not (Path(args.policy) / "params").exists():
+        raise SystemExit(f"no trained policy at {args.policy}: train one with scripts/train.py "
+                         f"and copy its output there (see docs/RESULTS.md)")
+    return run_demo(load_bundle(args.policy), args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,96 @@
+"""Training-free search over memory layers, β and C (the paper's "automatic layer discovery").
+
+Coordinate search on *validation* episodes (``EvalConfig.seed = VAL_SEED``): first the layer
+subset (contiguous windows of the decoder, plus the halves and the default) with the base β
+and C, then β with the chosen layers, then C. The score of a config is its pooled success over
+the validation tasks (ties: shorter mean episode, then the earlier candidate, so the default
+wins a tie). The choice is then reported on the disjoint *test* episodes next to memoryless and
+the hand-picked default -- the search never sees a test episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from tempofit_jax.config import TempoFitConfig, default_memory_layers
+from tempofit_jax.eval.harness import EvalConfig, VAL_SEED, evaluate
+from tempofit_jax.eval.results import pooled
+from tempofit_jax.eval.variants import BETAS, CAPACITIES
+
+
+def layer_windows(depth: int, widths=(2, 3, 4), stride: int = 2) -> list[tuple[int, ...]]:
+    """Candidate layer subsets: the default first, then contiguous windows of the given widths
+    starting every ``stride`` layers, then the lower and upper halves (no duplicates)."""
+    cands = [default_memory_layers(depth)]
+    for w in widths:
+        for s in range(0, depth - w + 1, stride):
+            cands.append(tuple(range(s, s + w)))
+    cands += [tuple(range(depth // 2)), tuple(range(depth // 2, depth))]
+    out = []
+    for c in cands:
+        if c not in out:
+            out.append(c)
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Trial:
+    stage: str
+    config: TempoFitConfig
+    rate: float
+    mean_length: float
+    n: int
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchResult:
+    chosen: TempoFitConfig
+    trials: tuple[Trial, ...]
+
+    def to_json(self) -> dict:
+        return {"chosen": dataclasses.asdict(self.chosen),
+                "trials": [{"stage": t.stage, "config": dataclasses.asdict(t.config), "rate": t.rate,
+                            "mean_length": t.mean_length, "episodes": t.n} for t in self.trials]}
+
+
+def _best(trials: list[Trial]) -> Trial:
+    # max rate, then min length; stable -> earliest candidate wins exact ties
+    return sorted(trials, key=lambda t: (-t.rate, t.mean_length))[0]
+
+
+def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer_candidates=None,
+           betas=BETAS, capacities=CAPACITIES, envs: dict | None = None, progress=None,
+           evaluate_fn=evaluate, runners=None) -> SearchResult:
+    """Coordinate search on validation episodes; see the module docstring.
+
+    ``cfg.seed`` is replaced by ``VAL_SEED`` (validation episodes), so the test set is never
+    searched whatever ``cfg`` says. ``evaluate_fn`` is the harness's :func:`evaluate` (injectable
+    for the search's own tests); ``runners`` (a ``RunnerCache``) is passed on to it.
+    """
+    if cfg.seed != VAL_SEED:
+        cfg = dataclasses.replace(cfg, seed=VAL_SEED)
+    base = TempoFitConfig() if base is None else base
+    depth = bundle.model.depth
+    layer_candidates = layer_windows(depth) if layer_candidates is None else list(layer_candidates)
+    envs = envs or {t: bundle.make_env(t) for t in cfg.tasks}
+    trials: list[Trial] = []
+    cache: dict[TempoFitConfig, Trial] = {}
+
+    def run_stage(stage, configs):
+        stage_trials = []
+        for c in configs:
+            if c not in cache:
+                res = evaluate_fn(bundle, {"cand": c}, cfg, envs=envs, runners=runners)["cand"]
+                p = pooled(res)
+                cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n)
+                trials.append(cache[c])
+                if progress is not None:
+                    progress(f"{stage}: {c.layers} β={c.beta:g} C={c.capacity} -> {100 * p.rate:.1f}%")
+            stage_trials.append(cache[c])
+        return _best(stage_trials).config
+
+    cur = dataclasses.replace(base, layers=base.resolved_layers(depth))
+    cur = run_stage("layers", [dataclasses.replace(cur, layers=l) for l in layer_candidates])
+    cur = run_stage("beta", [dataclasses.replace(cur, beta=b) for b in (cur.beta, *betas)])
+    cur = run_stage("capacity", [dataclasses.replace(cur, capacity=c) for c in (cur.capacity, *capacities)])
+    return SearchResult(cur, tuple(trials))

@@ -1,0 +1,110 @@
+"""The one-command training job behind ``scripts/train.py``: tokenizer -> envs -> expert demos
+(generated on the device by the same MJX code) -> ``loop.train`` -> policy bundle."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tempofit_jax.convert.atomic import atomic_path
+from tempofit_jax.envs import EnvConfig, make_env
+from tempofit_jax.eval.adapter import task_tokenizer
+from tempofit_jax.train.configs import TrainConfig, get_config
+from tempofit_jax.train.data import FrameData, make_frame_data
+from tempofit_jax.train.demos import generate_demos
+from tempofit_jax.train.loop import train
+from tempofit_jax.train.text import SUITE_TOKENIZER, SuiteTokenizer, train_suite_tokenizer
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainArgs:
+    """Train the single-frame π0.5-style policy on the suite's expert demos.
+
+    Attributes:
+      train: the run (model, steps, batch, optimizer, data, out_dir).
+      tokenizer: SentencePiece model for the prompts.
+      make_tokenizer: (re)train the suite tokenizer into ``tokenizer`` first.
+      demo_cache: an ``.npz`` of demo frames: read if it exists, else written after generation
+        (lets a resumed run skip the simulation).
+      max_steps: cap on each demo episode's control steps (None = the task's default; tests).
+      progress: show progress bars.
+    """
+
+    train: TrainConfig = TrainConfig()
+    tokenizer: Path = SUITE_TOKENIZER
+    make_tokenizer: bool = False
+    demo_cache: Path | None = None
+    max_steps: int | None = None
+    progress: bool = True
+
+
+_FIELDS = ("state", "actions", "tokens", "token_mask", "episode_end", "task")
+
+
+def save_frames(data: FrameData, path: Path) -> None:
+    """Uncompressed npz of the frames, written atomically."""
+    arrays = {f: np.asarray(getattr(data, f)) for f in _FIELDS}
+    arrays.update({f"images/{c}": np.asarray(v) for c, v in data.images.items()})
+    with atomic_path(path, force=True) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+
+def load_frames(path: Path) -> FrameData:
+    with np.load(path) as z:
+        missing = [f for f in _FIELDS if f not in z]
+        if missing:
+            raise ValueError(f"demo cache {path}: missing arrays {missing}")
+        # episode ids from the stored episode ends (one id per distinct end)
+        _, episode_id = np.unique(z["episode_end"], return_inverse=True)
+        return make_frame_data({k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("images/")},
+                               state=z["state"], actions=z["actions"], tokens=z["tokens"],
+                               token_mask=z["token_mask"], episode_id=episode_id, task=z["task"])
+
+
+def make_envs(tokenizer: SuiteTokenizer, model_cfg, tasks, max_steps=None) -> dict:
+    """task -> Env at the model's image size, instructions tokenized as the policy's task segment."""
+    tok = task_tokenizer(tokenizer.encode, tokenizer.bos_id, model_cfg.max_token_len,
+                         discrete_state=model_cfg.discrete_state_input)
+    return {t: make_env(EnvConfig(task=t, image_size=model_cfg.siglip.image_size,
+                                  token_len=model_cfg.max_token_len, max_steps=max_steps), tokenizer=tok)
+            for t in tasks}
+
+
+def run(args: TrainArgs, echo=print) -> Path:
+    """The whole job; returns the run directory."""
+    from tqdm.auto import tqdm
+
+    cfg = args.train
+    if args.make_tokenizer:
+        n = train_suite_tokenizer(args.tokenizer)
+        echo(f"trained the suite tokenizer ({n} pieces) -> {args.tokenizer}")
+    tokenizer = SuiteTokenizer.load(args.tokenizer)
+    model_cfg = get_config(cfg.model)
+    if cfg.data.image_size != model_cfg.siglip.image_size:
+        raise ValueError(f"TrainConfig.data.image_size={cfg.data.image_size} but model {cfg.model!r} "
+                         f"takes {model_cfg.siglip.image_size} px images")
+    t0 = time.time()
+    demo_stats = None
+    if args.demo_cache is not None and Path(args.demo_cache).exists():
+        data = load_frames(Path(args.demo_cache))
+        echo(f"read {data.n_frames} demo frames from {args.demo_cache}")
+    else:
+        envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps)
+        bar = tqdm(total=len(envs) * cfg.data.episodes_per_task, desc="demos", disable=not args.progress)
+        data, demo_stats = generate_demos(envs, cfg.data.episodes_per_task, cfg.data.envs_per_batch,
+                                          cfg.data.seed, replan_every=cfg.data.replan_every, progress=bar.update)
+        bar.close()
+        for s in demo_stats:
+            echo(f"  {s.task}: expert solved {s.kept}/{s.simulated}, {s.frames} frames")
+        if args.demo_cache is not None:
+            save_frames(data, Path(args.demo_cache))
+    demo_s = time.time() - t0
+    info = {"data_config": dataclasses.asdict(cfg.data), "demo_seconds": demo_s, "demo_max_steps": args.max_steps,
+            "demo_stats": [s.to_json() for s in demo_stats] if demo_stats else "from cache"}
+    out = train(cfg, data, tokenizer, data_info=info, progress=args.progress)
+    echo(f"policy bundle -> {out}")
+    return out
