@@ -82,7 +82,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    envs = envs or {t: bundle.make_env(t) for t in cfg.tasks}
+    envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
     runners = RunnerCache() if runners is None else runners
 
     sr = None

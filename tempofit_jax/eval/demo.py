@@ -64,7 +64,7 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
                                     seed=args.seed)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    envs = envs or {}
+    envs = {} if envs is None else envs
     results = {"memoryless": {}, "tempofit": {}}
     runners = RunnerCache() if runners is None else runners
     by_task = {}

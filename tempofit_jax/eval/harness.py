@@ -174,7 +174,7 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
     None). ``progress(label)`` is called after each (variant, task). ``share_memoryless``: run
     memoryless variants on an enabled variant's compiled rollout with wiped memory.
     ``runners``: a cache of compiled rollouts to reuse (and fill)."""
-    envs = envs or {t: bundle.make_env(t) for t in cfg.tasks}
+    envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
     host = _host_for_memoryless(variants) if share_memoryless else None
     runners = RunnerCache() if runners is None else runners
     out: Results = {name: {} for name in variants}

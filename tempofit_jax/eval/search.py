@@ -72,7 +72,7 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     base = TempoFitConfig() if base is None else base
     depth = bundle.model.depth
     layer_candidates = layer_windows(depth) if layer_candidates is None else list(layer_candidates)
-    envs = envs or {t: bundle.make_env(t) for t in cfg.tasks}
+    envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
     trials: list[Trial] = []
     cache: dict[TempoFitConfig, Trial] = {}
 

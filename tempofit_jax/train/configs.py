@@ -79,6 +79,8 @@ class DataConfig:
         seeds are disjoint from it.
       image_size: camera resolution (must equal the model's SigLIP image size).
       norm_mode: action/state normalization ("quantile" as openpi's π0.5).
+      only_successful: drop episodes the expert failed (False only for smoke tests with
+        truncated episodes).
     """
 
     tasks: tuple[str, ...] = TASK_NAMES
@@ -88,6 +90,7 @@ class DataConfig:
     seed: int = 0
     image_size: int = 64
     norm_mode: Literal["quantile", "zscore"] = "quantile"
+    only_successful: bool = True
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in TASK_NAMES]

@@ -25,10 +25,11 @@ from tempofit_jax.train.data import FrameData, make_frame_data
 
 @dataclasses.dataclass(frozen=True)
 class DemoStats:
-    """Per task: episodes simulated, kept (expert succeeded), frames kept, mean kept length."""
+    """Per task: episodes simulated, solved by the expert, kept, frames kept."""
 
     task: str
     simulated: int
+    solved: int
     kept: int
     frames: int
 
@@ -61,8 +62,9 @@ def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int
     return jax.jit(record)
 
 
-def demos_to_numpy(rec: dict, task_index: int, episode_offset: int) -> dict:
-    """One recorded batch -> flat numpy frames of the successful episodes (time-major per episode).
+def demos_to_numpy(rec: dict, task_index: int, episode_offset: int, *, only_successful: bool = True) -> dict:
+    """One recorded batch -> flat numpy frames of the successful (or, with
+    ``only_successful=False``, all) episodes, time-major per episode.
 
     Returns {"images": {cam: [N,H,W,3]}, "proprio", "tokens", "token_mask", "actions",
     "episode_id" [N], "task" [N]} with episode ids ``episode_offset + e``.
@@ -70,7 +72,7 @@ def demos_to_numpy(rec: dict, task_index: int, episode_offset: int) -> dict:
     rec = jax.device_get(rec)
     valid, success = np.asarray(rec["valid"]), np.asarray(rec["success"])
     keep_t, keep_b = [], []
-    for e in np.flatnonzero(success):
+    for e in (np.flatnonzero(success) if only_successful else range(success.shape[0])):
         t = np.flatnonzero(valid[:, e])
         keep_t.append(t)
         keep_b.append(np.full_like(t, e))
@@ -102,7 +104,8 @@ def concat_demos(parts: list[dict]) -> FrameData:
 
 
 def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed: int, *,
-                   replan_every: int = 5, progress=None) -> tuple[FrameData, list[DemoStats]]:
+                   replan_every: int = 5, progress=None, only_successful: bool = True
+                   ) -> tuple[FrameData, list[DemoStats]]:
     """Expert demos of every env in ``envs`` (task name -> Env, in task-index order).
 
     Returns the frames and per-task statistics. ``progress``: optional ``callable(n)`` called
@@ -114,9 +117,11 @@ def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed
         record = make_recorder(env, b, replan_every=replan_every)
         n_batches = math.ceil(episodes_per_task / b)
         keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), i), n_batches)
-        kept = frames = 0
+        kept = frames = solved = 0
         for j in range(n_batches):
-            part = demos_to_numpy(record(keys[j]), i, offset)
+            rec = record(keys[j])
+            solved += int(np.asarray(rec["success"]).sum())
+            part = demos_to_numpy(rec, i, offset, only_successful=only_successful)
             offset += b
             if part is not None:
                 parts.append(part)
@@ -124,5 +129,5 @@ def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed
                 frames += part["proprio"].shape[0]
             if progress is not None:
                 progress(b)
-        stats.append(DemoStats(name, n_batches * b, kept, frames))
+        stats.append(DemoStats(name, n_batches * b, solved, kept, frames))
     return concat_demos(parts), stats

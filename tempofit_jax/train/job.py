@@ -96,10 +96,11 @@ def run(args: TrainArgs, echo=print) -> Path:
         envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps)
         bar = tqdm(total=len(envs) * cfg.data.episodes_per_task, desc="demos", disable=not args.progress)
         data, demo_stats = generate_demos(envs, cfg.data.episodes_per_task, cfg.data.envs_per_batch,
-                                          cfg.data.seed, replan_every=cfg.data.replan_every, progress=bar.update)
+                                          cfg.data.seed, replan_every=cfg.data.replan_every, progress=bar.update,
+                                          only_successful=cfg.data.only_successful)
         bar.close()
         for s in demo_stats:
-            echo(f"  {s.task}: expert solved {s.kept}/{s.simulated}, {s.frames} frames")
+            echo(f"  {s.task}: expert solved {s.solved}/{s.simulated}, kept {s.kept} episodes, {s.frames} frames")
         if args.demo_cache is not None:
             save_frames(data, Path(args.demo_cache))
     demo_s = time.time() - t0

@@ -1,0 +1,104 @@
+"""The evaluation harness on the real suite envs with a tiny random-weight policy.
+
+One env (stove_toggle, 32 px, 10 control steps = 2 policy calls), two episodes, three compiled
+rollouts shared through one ``RunnerCache``. Checks: the memoryless twin (TempoFit rollout with
+wiped memory) acts exactly like ``make_policy(MEMORYLESS)``; TempoFit with history acts
+differently after the first call; the same seeds give the same episodes and other seeds other
+ones; the demo and the evaluate CLI write their outputs.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from tempofit_jax.config import MEMORYLESS, TempoFitConfig
+from tempofit_jax.eval.bundle import make_bundle
+from tempofit_jax.eval.cli import EvaluateArgs
+from tempofit_jax.eval.cli import run as cli_run
+from tempofit_jax.eval.demo import DemoArgs, run_demo
+from tempofit_jax.eval.harness import EvalConfig, RunnerCache, evaluate
+from tempofit_jax.models.pi0 import init_params
+from tempofit_jax.train.configs import PI05_SMALL_TEST
+from tempofit_jax.train.normalize import compute_norm_stats
+from tempofit_jax.train.text import SuiteTokenizer
+
+TASK = "stove_toggle"
+CFG = EvalConfig(tasks=(TASK,), episodes=2, batch=2, max_steps=10, num_flow_steps=2)
+TF = TempoFitConfig(layers=(1, 2), capacity=2)
+
+
+@pytest.fixture(scope="module")
+def bundle():
+    rng = np.random.default_rng(0)
+    norm = compute_norm_stats(rng.normal(size=(100, 4)) * 0.1, rng.uniform(-1, 1, (100, 4)))
+    params = init_params(PI05_SMALL_TEST, jax.random.key(0))
+    return make_bundle(params, PI05_SMALL_TEST, norm, SuiteTokenizer.load())
+
+
+@pytest.fixture(scope="module")
+def env(bundle):
+    return bundle.make_env(TASK)
+
+
+@pytest.fixture(scope="module")
+def cache():
+    return RunnerCache()
+
+
+def _recorded_actions(runner, wipe, seed=CFG.seed):
+    """Actions [T,B,4] of the seeded batch (the recording rollout of ``runner``)."""
+    from tempofit_jax.eval.harness import episode_keys
+
+    (k_env, k_pol), = episode_keys(seed, TASK, 1)
+    ps = (runner.bundle.params, runner.policy.init_state(2, k_pol), jax.numpy.full((2,), wipe))
+    r = runner._run_fn(True)(ps, k_env)
+    return np.asarray(r.actions), np.asarray(r.frames["base"])
+
+
+def test_wiped_memory_is_the_memoryless_policy(bundle, env, cache):
+    ml, frames_ml = _recorded_actions(cache.get(bundle, env, MEMORYLESS, CFG), False)
+    tf_runner = cache.get(bundle, env, TF, CFG)
+    wiped, _ = _recorded_actions(tf_runner, True)
+    full, _ = _recorded_actions(tf_runner, False)
+    np.testing.assert_allclose(wiped, ml, atol=1e-5)
+    k = CFG.replan_every  # first chunk: empty memory, identical; then history changes the actions
+    np.testing.assert_allclose(full[:k], ml[:k], atol=1e-5)
+    assert np.abs(full[k:] - ml[k:]).max() > 1e-4
+    assert np.all(np.abs(ml) <= 1.0)
+    _, frames_other = _recorded_actions(tf_runner, True, seed=CFG.seed + 1)
+    assert np.abs(frames_other[0].astype(int) - frames_ml[0].astype(int)).max() > 0  # other seeds, other scenes
+
+
+def test_same_seeds_same_episodes_and_recording(bundle, env, cache):
+    r = cache.get(bundle, env, TF, CFG)
+    a, _ = r.run(seed=CFG.seed)
+    b, frames = r.run(seed=CFG.seed, record_episode=1)
+    assert a == b and a.n == 2 and all(1 <= l <= 10 for l in a.length)
+    assert set(frames) == {"base", "wrist"}
+    assert frames["base"].shape == (a.length[1], 32, 32, 3) and frames["base"].dtype == np.uint8
+
+
+def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
+    n_compiled = len(cache)
+    res = evaluate(bundle, {"memoryless": MEMORYLESS, "tf": TF}, CFG, envs={TASK: env}, runners=cache)
+    assert list(res) == ["memoryless", "tf"] and res["tf"][TASK].n == 2
+    args = DemoArgs(out_dir=tmp_path / "demo", tasks=(TASK,), episodes=2, batch=2, progress=False)
+    out = run_demo(bundle, args, tempofit=TF, envs={TASK: env}, echo=lambda s: None, eval_config=CFG,
+                   runners=cache)
+    assert out["memoryless"][TASK] == res["memoryless"][TASK] and out["tempofit"][TASK] == res["tf"][TASK]
+    for f in ("table.md", "results.json", "success.png", "episode.gif"):
+        assert (tmp_path / "demo" / f).stat().st_size > 0
+    assert json.loads((tmp_path / "demo" / "results.json").read_text())["meta"]["episodes_per_task"] == 2
+    printed = []
+    cli_args = EvaluateArgs(out_dir=tmp_path / "cli", variants=("memoryless", "tempofit"), tasks=(TASK,),
+                            episodes=2, batch=2, max_steps=10, num_flow_steps=2, progress=False)
+    # the CLI's "tempofit" row is the paper default (layers 1-1 for depth 4); evaluate it via the
+    # same cache -- a new config, hence one more compile
+    cli_res, _ = cli_run(cli_args, bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
+    assert "| stove_toggle |" in printed[0] and (tmp_path / "cli" / "success.png").exists()
+    assert cli_res["memoryless"][TASK].n == 2 and "Markovian control" not in printed[0]  # control task not run
+    assert len(cache) == n_compiled + 1

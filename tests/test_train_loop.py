@@ -1,0 +1,83 @@
+"""The training job end to end on real (truncated) suite demos with a tiny model; pi05_small's budget."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tempofit_jax.eval.bundle import load_bundle
+from tempofit_jax.models.pi0 import param_shapes
+from tempofit_jax.train.checkpoint import load_params
+from tempofit_jax.train.configs import PI05_SMALL, DataConfig, TrainConfig
+from tempofit_jax.train.job import TrainArgs, load_frames, run
+from tempofit_jax.train.optim import OptimConfig
+
+TASK = "stove_toggle"
+
+
+def _args(tmp, steps):
+    data = DataConfig(tasks=(TASK,), episodes_per_task=2, envs_per_batch=2, image_size=32, only_successful=False)
+    cfg = TrainConfig(model="pi05_small_test", out_dir=str(tmp / "run"), steps=steps, batch_size=8, log_every=5,
+                      save_every=10, ema_decay=0.9, data=data,
+                      optim=OptimConfig(peak_lr=3e-3, warmup_steps=2, end_lr=3e-4))
+    return TrainArgs(train=cfg, demo_cache=tmp / "demos.npz", max_steps=15, progress=False)
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("train")
+    out = run(_args(tmp, 40), echo=lambda s: None)
+    return tmp, out
+
+
+def test_pi05_small_budget():
+    n = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(param_shapes(PI05_SMALL)))
+    assert n <= 8_000_000 and 2 * n <= 16 * 2 ** 20
+    g, e = PI05_SMALL.paligemma, PI05_SMALL.action_expert
+    assert g.depth >= 12 and 256 <= g.width <= 384 and g.num_kv_heads == 1 and e.width * 2 == g.width
+    assert len(PI05_SMALL.camera_names) == 2 and 64 <= PI05_SMALL.tokens_per_camera <= 144
+    assert 64 <= PI05_SMALL.siglip.image_size <= 128
+
+
+def test_run_writes_a_loadable_bundle(first_run):
+    tmp, out = first_run
+    for f in ("params", "model_config.json", "train_config.json", "norm_stats.json", "tokenizer.model",
+              "run_info.json", "loss_log.jsonl", "loss_curve.png"):
+        assert (out / f).exists(), f
+    info = json.loads((out / "run_info.json").read_text())
+    assert info["steps"] == 40 and info["resumed_from"] == 0 and info["param_count"] > 0
+    assert info["demo_stats"][0]["simulated"] == 2 and info["frames"] == 2 * 15
+    raw = load_params(out / "params", dtype=None)
+    assert all(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(raw))
+    b = load_bundle(out)
+    assert b.model.paligemma.depth == 4 and b.adapter.env_action_dim == 4
+    # the demo cache holds exactly the frames trained on
+    data = load_frames(tmp / "demos.npz")
+    assert data.n_frames == info["frames"]
+    np.testing.assert_allclose(np.asarray(b.norm.actions.q99), np.quantile(np.asarray(data.actions), 0.99, 0),
+                               rtol=1e-12)
+
+
+def test_loss_goes_down(first_run):
+    _, out = first_run
+    rows = [json.loads(l) for l in (out / "loss_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [5, 10, 15, 20, 25, 30, 35, 40]
+    assert np.mean([r["loss"] for r in rows[-2:]]) < 0.8 * np.mean([r["loss"] for r in rows[:2]])
+    assert all(np.isfinite(r["grad_norm"]) for r in rows)
+
+
+def test_resume_continues_from_checkpoint(first_run):
+    tmp, out = first_run
+    before = load_params(out / "params")
+    out2 = run(_args(tmp, 50), echo=lambda s: None)  # demos come from the cache
+    info = json.loads((out2 / "run_info.json").read_text())
+    assert info["resumed_from"] == 40 and info["steps"] == 50 and info["demo_stats"] == "from cache"
+    rows = [json.loads(l) for l in (out2 / "loss_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows][-3:] == [40, 45, 50]
+    after = load_params(out2 / "params")
+    diff = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
+    assert diff > 0
