@@ -180,7 +180,7 @@ def test_failure_mid_write_leaves_nothing(flat, tmp_path, monkeypatch):
 
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "keep.txt").write_text("old")
-    monkeypatch.setattr(ocp.PyTreeCheckpointer, "save", failing_save)
+    monkeypatch.setattr(ocp.Checkpointer, "save", failing_save)
     with pytest.raises(OSError, match="simulated"):
         convert(fixture_dir(NAME) / "params", tmp_path / "old", dst_format="ours", force=True)
     assert (tmp_path / "old" / "keep.txt").read_text() == "old" and not _leftovers(tmp_path)

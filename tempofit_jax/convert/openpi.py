@@ -10,6 +10,7 @@ Two on-disk layouts are read, told apart from the checkpoint metadata:
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -81,43 +82,63 @@ def openpi_param_shapes(path: str | os.PathLike) -> dict[str, tuple[tuple[int, .
     return {(k.rsplit("/", 1)[0] if strip else k): (tuple(m.shape), np.dtype(m.dtype)) for k, m in flat.items()}
 
 
-def load_openpi_params(path: str | os.PathLike, *, dtype: str | None = None) -> dict[str, Any]:
+DEFAULT_BATCH_BYTES = 256 * 2**20
+
+
+def _batches(flat_meta: dict[str, Any], max_bytes: int) -> list[list[str]]:
+    """Group leaves (in order) into restore calls of at most ``max_bytes`` (a bigger leaf alone)."""
+    out: list[list[str]] = []
+    size = 0
+    for key, m in flat_meta.items():
+        nbytes = int(np.prod(m.shape, dtype=np.int64)) * np.dtype(m.dtype).itemsize
+        if not out or size + nbytes > max_bytes:
+            out.append([])
+            size = 0
+        out[-1].append(key)
+        size += nbytes
+    return out
+
+
+def load_openpi_params(path: str | os.PathLike, *, dtype: str | None = None, max_batch_bytes: int = DEFAULT_BATCH_BYTES,
+                       progress: Callable[[Iterable], Iterable] = lambda x: x) -> dict[str, Any]:
     """Read an openpi orbax checkpoint (either layout, autodetected) as our nested param dict.
 
     Args:
       path: the orbax directory (``.../params``) or its parent step directory.
       dtype: ``"float32"`` / ``"bfloat16"`` to cast while reading, or None to keep the stored dtype.
+      max_batch_bytes: leaves are restored in groups of at most this many stored bytes.
+      progress: a wrapper for the iteration over groups (e.g. tqdm).
 
     Returns:
       nested dict of ``np.ndarray`` without the ``params`` root and without the nnx ``value``
       suffix, e.g. ``out["PaliGemma"]["llm"]["layers"]["attn"]["q_einsum"]["w"]`` ``[L,N,D,H]``.
 
-    Peak memory: one copy of the params in the output dtype (orbax reads and casts array by array).
+    Peak memory: the output params plus the stored (compressed) bytes of the group being read
+    (a leaf larger than ``max_batch_bytes`` is read alone), never two copies of the model.
     """
     ckpt_dir = resolve_checkpoint_dir(path)
-    meta = _metadata_tree(ckpt_dir)
-    item = {_ROOT: meta[_ROOT]}
-    flat_meta = flatten(meta[_ROOT])
+    flat_meta = flatten(_metadata_tree(ckpt_dir)[_ROOT])
     layout = _layout_of(list(flat_meta), ckpt_dir)
     target = resolve_dtype(dtype)
-    restore_args = unflatten({k: ocp.RestoreArgs(restore_type=np.ndarray, dtype=target) for k in flat_meta})
-    try:
-        restored = ocp.PyTreeCheckpointer().restore(
-            ckpt_dir, args=ocp.args.PyTreeRestore(item=item, restore_args={_ROOT: restore_args}))
-    except Exception as e:  # tensorstore / orbax errors for missing or corrupt array data
-        raise ConversionError(f"cannot read the arrays of openpi checkpoint {ckpt_dir} "
-                              f"(truncated or corrupted?): {type(e).__name__}: {e}") from e
-    flat = flatten(restored[_ROOT])
-    del restored
+    checkpointer = ocp.PyTreeCheckpointer()
     out: dict[str, Any] = {}
-    for key in list(flat):
-        arr = flat.pop(key)
-        name = key.rsplit("/", 1)[0] if layout == "openpi-nnx" else key
-        want = flat_meta[key]
-        if tuple(np.shape(arr)) != tuple(want.shape):
-            raise ConversionError(f"{ckpt_dir}: array {key!r} has shape {np.shape(arr)}, "
-                                  f"its metadata says {tuple(want.shape)}")
-        out[name] = cast_leaf(arr, target, path=name)
+    for group in progress(_batches(flat_meta, max_batch_bytes)):
+        item = {_ROOT: unflatten({k: flat_meta[k] for k in group})}
+        args = {_ROOT: unflatten({k: ocp.RestoreArgs(restore_type=np.ndarray, dtype=target) for k in group})}
+        try:
+            restored = flatten(checkpointer.restore(ckpt_dir, args=ocp.args.PyTreeRestore(
+                item=item, restore_args=args, partial_restore=len(group) < len(flat_meta)))[_ROOT])
+        except Exception as e:  # tensorstore / orbax errors for missing or corrupt array data
+            raise ConversionError(f"cannot read the arrays {group[:3]} of openpi checkpoint {ckpt_dir} "
+                                  f"(truncated or corrupted?): {type(e).__name__}: {e}") from e
+        for key in group:
+            arr = restored.pop(key)
+            name = key.rsplit("/", 1)[0] if layout == "openpi-nnx" else key
+            if tuple(np.shape(arr)) != tuple(flat_meta[key].shape):
+                raise ConversionError(f"{ckpt_dir}: array {key!r} has shape {np.shape(arr)}, "
+                                      f"its metadata says {tuple(flat_meta[key].shape)}")
+            out[name] = cast_leaf(arr, target, path=name)
+        del restored
     return unflatten(out)
 
 
@@ -136,5 +157,15 @@ def save_openpi_params(params: dict[str, Any], path: str | os.PathLike, *, layou
     suffix = "/" + _NNX_SUFFIX if layout == "openpi-nnx" else ""
     leaves = {k + suffix: np.asarray(v) for k, v in as_flat(params).items()}
     with atomic_path(dst, force=force) as tmp:
-        ocp.PyTreeCheckpointer().save(tmp, args=ocp.args.PyTreeSave({_ROOT: unflatten(leaves)}))
+        _saver().save(tmp, args=ocp.args.PyTreeSave({_ROOT: unflatten(leaves)}))
     return dst
+
+
+def _saver() -> ocp.Checkpointer:
+    """A synchronous PyTree checkpointer whose save adds no copy of the params: NumPy leaves are
+    not deep-copied first (orbax's default) and arrays are stored uncompressed (tensorstore
+    would hold a compressed copy of every array in flight; float weights barely compress).
+    openpi's ``restore_params`` reads the result like any orbax checkpoint."""
+    registry = ocp.type_handlers.create_type_handler_registry(
+        (np.ndarray, ocp.type_handlers.NumpyHandler(deepcopy_host_arrays=False)))
+    return ocp.Checkpointer(ocp.PyTreeCheckpointHandler(type_handler_registry=registry, use_compression=False))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +87,8 @@ def save_ours(params: dict[str, Any], path: str | os.PathLike, *, config: str | 
     return dst
 
 
-def load_ours(path: str | os.PathLike, *, dtype: str | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+def load_ours(path: str | os.PathLike, *, dtype: str | None = None,
+              progress: Callable[[Iterable], Iterable] = lambda x: x) -> tuple[dict[str, Any], dict[str, Any]]:
     """Read an ours checkpoint: ``(params nested dict of np.ndarray, metadata dict)``.
 
     The stored dtype, leaf count and parameter count must match the metadata; ``dtype`` casts
@@ -100,5 +102,5 @@ def load_ours(path: str | os.PathLike, *, dtype: str | None = None) -> tuple[dic
         raise ConversionError(f"{path}: contents (dtypes {names}, {len(shapes)} leaves, {n} params) do not "
                               f"match {META_FILE} (dtype {meta['dtype']}, {meta['num_leaves']} leaves, "
                               f"{meta['num_params']} params)")
-    params = load_openpi_params(Path(path) / PARAMS_DIR, dtype=dtype)
+    params = load_openpi_params(Path(path) / PARAMS_DIR, dtype=dtype, progress=progress)
     return params, ({**meta, "dtype": dtype} if dtype is not None else meta)
