@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import ast
 
+import jax
 import ml_dtypes
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 from tempofit_jax.convert.openpi import (load_openpi_params, openpi_layout, openpi_param_shapes,
                                           save_openpi_params)
-from tempofit_jax.convert.paths import fixture_dir
-from tempofit_jax.convert.tree import flatten
+from tempofit_jax.convert.paths import fixture_dir, shared_dir
+from tempofit_jax.convert.tree import flatten, unflatten
 
 FIXTURES = ["pi0", "pi05", "pi0_asym", "pi05_asym"]
 
@@ -59,7 +61,7 @@ def test_nnx_layout_same_values_as_pure(pi0_flat):
 
 
 def test_step_dir_accepted(tmp_path, pi0_flat):
-    save_openpi_params(flatten_to_nested(pi0_flat), tmp_path / "step" / "params")
+    save_openpi_params(unflatten(pi0_flat), tmp_path / "step" / "params")
     again = flatten(load_openpi_params(tmp_path / "step"))
     for k, v in pi0_flat.items():
         np.testing.assert_array_equal(again[k], v, err_msg=k)
@@ -73,6 +75,35 @@ def test_bfloat16_cast_on_read(pi0_flat):
         np.testing.assert_array_equal(bf[k].view(np.uint16), v.astype(ml_dtypes.bfloat16).view(np.uint16))
 
 
-def flatten_to_nested(flat):
-    from tempofit_jax.convert.tree import unflatten
-    return unflatten(flat)
+def _openpi_style_restore(path):
+    """openpi's model.restore_params, restated: one restore of metadata['params'] as np.ndarray,
+    then drop a trailing 'value' from every path when all paths have it."""
+    ckptr = ocp.PyTreeCheckpointer()
+    meta = ckptr.metadata(path).item_metadata.tree
+    item = {"params": meta["params"]}
+    args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), item)
+    flat = flatten(ckptr.restore(path, args=ocp.args.PyTreeRestore(item=item, restore_args=args))["params"])
+    if all(k.endswith("/value") for k in flat):
+        flat = {k[: -len("/value")]: v for k, v in flat.items()}
+    return flat
+
+
+@pytest.mark.parametrize("layout", ["openpi", "openpi-nnx"])
+def test_written_checkpoints_restore_like_openpi(layout, pi0_flat, tmp_path):
+    save_openpi_params(unflatten(pi0_flat), tmp_path / "params", layout=layout)
+    back = _openpi_style_restore(tmp_path / "params")
+    assert back.keys() == pi0_flat.keys()
+    for k, v in pi0_flat.items():
+        np.testing.assert_array_equal(back[k], v, err_msg=k)
+
+
+def test_shared_dir_env_override(tmp_path, monkeypatch):
+    (tmp_path / "fixtures" / "openpi" / "mine").mkdir(parents=True)
+    monkeypatch.setenv("TEMPOFIT_SHARED", str(tmp_path))
+    assert shared_dir() == tmp_path.resolve()
+    assert fixture_dir("mine") == tmp_path.resolve() / "fixtures" / "openpi" / "mine"
+    with pytest.raises(FileNotFoundError, match=r"fixture 'nope' not found .*\['mine'\]"):
+        fixture_dir("nope")
+    monkeypatch.setenv("TEMPOFIT_SHARED", str(tmp_path / "absent"))
+    with pytest.raises(FileNotFoundError, match="set TEMPOFIT_SHARED"):
+        shared_dir()
