@@ -182,8 +182,11 @@ DS = 10  # prefix tokens
 
 @pytest.fixture(scope="module")
 def decoder_setup():
-    llm = gemma.init_decoder_params(jax.random.key(0), (DEC,), (False,), 16)
+    # random weights drawn with NumPy in the decoder's tree (no threefry compile)
     rng = np.random.default_rng(0)
+    shapes = jax.eval_shape(lambda: gemma.init_decoder_params(jax.random.key(0), (DEC,), (False,), 16))
+    llm = jax.tree.map(lambda s: jnp.asarray(rng.normal(size=s.shape) / np.sqrt(s.shape[-2] if len(s.shape) > 1 else 10),
+                                             s.dtype), shapes)
     x = jnp.asarray(rng.normal(size=(B, DS, DEC.width)), jnp.float32)
     mask = np.ones((B, DS), bool)
     mask[0, -3:] = False
