@@ -237,3 +237,42 @@ def test_find_batch_axes_gather_scatter():
         find_batch_axes(lambda n: {"x": jnp.zeros((n, n))})
     assert default_buckets(16) == (1, 2, 4, 8, 16) and default_buckets(6) == (1, 2, 4, 6)
     assert default_buckets(1) == (1,)
+
+
+# -- prompt encoders -----------------------------------------------------------------------------
+def test_prompt_encoder_openpi_format(tmp_path):
+    import sentencepiece as spm
+
+    from tempofit_jax.config import get_model_config
+    from tempofit_jax.models.tokenizer import train_sentencepiece
+    from tempofit_jax.serving.prompts import load_encoder
+
+    path = tmp_path / "tok.model"
+    train_sentencepiece(["open the drawer", "Task: stack blocks, State: 1 2 3;\nAction: "] * 4, 128, path)
+    sp = spm.SentencePieceProcessor(model_file=str(path))
+    state = np.array([-1.0, -0.2, 0.3, 0.999], np.float32)
+    for pi05 in (False, True):
+        cfg = get_model_config("pi05_tiny" if pi05 else "pi0_tiny", max_token_len=64)
+        tok, mask = load_encoder(path, cfg)("open the drawer", state)
+        if pi05:  # openpi: 256 bins over [-1, 1], "Task: ..., State: ...;\nAction: "
+            bins = np.digitize(state, np.linspace(-1, 1, 257)[:-1]) - 1
+            text = f"Task: open the drawer, State: {' '.join(map(str, bins))};\nAction: "
+            want = [sp.bos_id()] + sp.encode(text)
+        else:
+            want = [sp.bos_id()] + sp.encode("open the drawer") + sp.encode("\n")
+        assert tok.dtype == np.int32 and tok.shape == mask.shape == (64,)
+        assert tok[: mask.sum()].tolist() == want and not tok[mask.sum():].any()
+        # over-long prompts are an error through the observation mapping, never truncated
+        short = ModelIO(MODEL.cameras, (6, 5), 16, 4, 8, cfg.vocab_size)
+        enc = load_encoder(path, cfg.replace(max_token_len=8))
+        with pytest.raises(InputError, match="exceed max_token_len=8"):
+            parse_observation(libero_obs(np.random.default_rng(0), prompt="open the drawer"), LIBERO, short, enc)
+
+
+def test_launch_argument_errors():
+    from tempofit_jax.serving.launch import ServeArgs, make_server
+
+    with pytest.raises(ValueError, match="need --config and --tokenizer"):
+        make_server(ServeArgs(random_init=True))
+    with pytest.raises(ValueError, match="pass --bundle, --checkpoint or --random-init"):
+        make_server(ServeArgs(bundle=None))

@@ -48,7 +48,7 @@ class ServeArgs:
     dtype: Literal["float32", "bfloat16"] | None = None
     """Cast params while loading."""
     tempofit: TempoFitConfig = TempoFitConfig()
-    """TempoFit memory (--tempofit.enabled False for the memoryless policy)."""
+    """TempoFit memory (--tempofit.no-enabled for the memoryless policy)."""
     num_steps: int = 10
     """Flow-matching Euler steps."""
     max_sessions: int = 4
@@ -63,14 +63,17 @@ class ServeArgs:
 
 
 def make_server(args: ServeArgs) -> PolicyServer:
+    explicit = args.checkpoint is not None or args.random_init
+    if explicit and (args.config is None or args.tokenizer is None):
+        raise ValueError("--checkpoint / --random-init need --config and --tokenizer")
+    if not explicit and args.bundle is None:
+        raise ValueError("pass --bundle, --checkpoint or --random-init")
     from tempofit_jax.convert.pipeline import model_config as resolve_config
     from tempofit_jax.policy import make_policy
 
     norm = None
     meta: dict = {"tempofit": dataclasses.asdict(args.tempofit), "num_steps": args.num_steps}
-    if args.checkpoint is not None or args.random_init:
-        if args.config is None or args.tokenizer is None:
-            raise ValueError("--checkpoint / --random-init need --config and --tokenizer")
+    if explicit:
         cfg = resolve_config(args.config)
         if args.dtype == "bfloat16":
             cfg = cfg.replace(dtype="bfloat16")
@@ -88,8 +91,6 @@ def make_server(args: ServeArgs) -> PolicyServer:
             norm = load_norm_stats(args.norm_stats, mode)
         meta.update(model=args.config, source=args.checkpoint or "random-init")
     else:
-        if args.bundle is None:
-            raise ValueError("pass --bundle, --checkpoint or --random-init")
         from tempofit_jax.eval.bundle import load_bundle
 
         b = load_bundle(args.bundle, dtype=args.dtype or "float32")
