@@ -190,7 +190,7 @@ def convert(src: str | os.PathLike, dst: str | os.PathLike, *, dst_format: str |
         config_name = config if not Path(config).exists() else None
         expected = expected if expected is not None else expected_tree(cfg)
         dims = pytorch.TorchDims.from_config(cfg)
-    elif expected is not None:
+    elif expected is not None and src_format == "safetensors":
         dims = pytorch.TorchDims.from_params(expected)
     log(f"reading {src} ({src_format})")
     params, subset = read_params(src, src_format, dtype=dtype, dims=dims, show_progress=show_progress)
