@@ -184,3 +184,22 @@ def test_failure_mid_write_leaves_nothing(flat, tmp_path, monkeypatch):
     with pytest.raises(OSError, match="simulated"):
         convert(fixture_dir(NAME) / "params", tmp_path / "old", dst_format="ours", force=True)
     assert (tmp_path / "old" / "keep.txt").read_text() == "old" and not _leftovers(tmp_path)
+
+
+def test_orbax_save_makes_no_host_copy(tmp_path):
+    """Our orbax saves must not duplicate the params in memory (orbax deep-copies host arrays by
+    default; a 3B float32 model would need twice 13 GB). NumPy allocations are traced."""
+    import tracemalloc
+
+    from tempofit_jax.convert.openpi import save_openpi_params
+
+    params = {f"layer{i}": {"w": np.ones(2**20, np.float32)} for i in range(8)}  # 32 MiB
+    tracemalloc.start()
+    try:
+        save_openpi_params(params, tmp_path / "p")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 * 2**20, f"save allocated {peak / 2**20:.1f} MiB of NumPy memory for 32 MiB of params"
+    back = flatten(load_openpi_params(tmp_path / "p"))
+    assert back.keys() == {f"layer{i}/w" for i in range(8)} and all((v == 1).all() for v in back.values())
