@@ -107,3 +107,18 @@ def test_shared_dir_env_override(tmp_path, monkeypatch):
     monkeypatch.setenv("TEMPOFIT_SHARED", str(tmp_path / "absent"))
     with pytest.raises(FileNotFoundError, match="set TEMPOFIT_SHARED"):
         shared_dir()
+
+
+@pytest.mark.parametrize("fixture", ["params", "params_nnx_state"])
+def test_grouped_partial_restores_same_values(fixture, pi0_flat):
+    groups = []
+    small = flatten(load_openpi_params(fixture_dir("pi0") / fixture, max_batch_bytes=64 * 1024,
+                                       progress=lambda it: groups.extend(it) or groups))
+    biggest = max(v.nbytes for v in pi0_flat.values())
+    assert len(groups) > 5 and sum(len(g) for g in groups) == len(pi0_flat)
+    for g in groups:  # every group fits the budget, or is one leaf too big for it
+        nbytes = sum(pi0_flat[k.removesuffix("/value")].nbytes for k in g)
+        assert nbytes <= 64 * 1024 or (len(g) == 1 and nbytes <= biggest)
+    assert small.keys() == pi0_flat.keys()
+    for k, v in pi0_flat.items():
+        np.testing.assert_array_equal(small[k], v, err_msg=k)
