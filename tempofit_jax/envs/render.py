@@ -258,15 +258,12 @@ def _t_capsule(o, d, size):
 
 
 def _t_box(o, d, size):
-    par = jnp.abs(d) < 1e-12                                 # ray parallel to a slab
-    inv = 1.0 / jnp.where(par, 1.0, d)
-    ta, tb = (-size - o) * inv, (size - o) * inv
-    tlo = jnp.where(par, -jnp.inf, jnp.minimum(ta, tb))
-    thi = jnp.where(par, jnp.inf, jnp.maximum(ta, tb))
-    inside_par = jnp.all(jnp.where(par, jnp.abs(o) <= size, True))
-    tnear, tfar = jnp.max(tlo), jnp.min(thi)
-    ok = inside_par & (tnear <= tfar)
-    return _first_nonneg(ok, tnear, tfar)
+    # slab method; a (near-)parallel axis gets |1/d| = 1e12: its slab interval is then
+    # +-huge around 0 when the origin lies inside the slab, and entirely out of reach otherwise
+    inv = 1.0 / jnp.where(jnp.abs(d) < 1e-12, 1e-12, d)
+    mid, half = -o * inv, jnp.abs(size * inv)
+    tnear, tfar = jnp.max(mid - half), jnp.min(mid + half)
+    return _first_nonneg(tnear <= tfar, tnear, tfar)
 
 
 _T_FN = {_PLANE: _t_plane, _SPHERE: _t_sphere, _CAPSULE: _t_capsule,
@@ -332,12 +329,25 @@ def _field(data, name: str, shape: tuple, alt: tuple | None = None) -> jax.Array
     return x.astype(jnp.float32)
 
 
-def _nearest(scene: _Scene, poses: _Poses, o: jax.Array, d: jax.Array):
-    """One world ray (o, d [3], d unit) vs all geoms -> (t scalar, index into scene or -1)."""
+def _to_local_points(poses: _Poses, o: jax.Array) -> jax.Array:
+    """World point o [3] in every geom frame: R^T (o - p), [G,3]."""
+    return jnp.einsum("gji,gj->gi", poses.mat, o[None, :] - poses.pos)
+
+
+def _to_local_dirs(poses: _Poses, d: jax.Array) -> jax.Array:
+    """World direction d [3] in every geom frame: R^T d, [G,3]."""
+    return jnp.einsum("gji,j->gi", poses.mat, d)
+
+
+def _nearest(scene: _Scene, poses: _Poses, o: jax.Array, d: jax.Array, *,
+             lo: jax.Array | None = None, ld: jax.Array | None = None):
+    """One world ray (o, d [3], d unit) vs all geoms -> (t scalar, index into scene or -1).
+    lo / ld: the ray origin / direction already in the geom frames ([G,3]) when they are
+    shared by many rays (a perspective camera's eye, the light direction): computed once."""
     if scene.ids.size == 0:
         return jnp.asarray(_MISS, jnp.float32), jnp.asarray(-1, jnp.int32)
-    lo = jnp.einsum("gji,gj->gi", poses.mat, o[None, :] - poses.pos)   # R^T (o - p)
-    ld = jnp.einsum("gji,j->gi", poses.mat, d)
+    lo = _to_local_points(poses, o) if lo is None else lo
+    ld = _to_local_dirs(poses, d) if ld is None else ld
     size = jnp.asarray(scene.size)
     ts = [jax.vmap(_T_FN[t])(lo[a:b], ld[a:b], size[a:b]) for t, a, b in scene.spans]
     ts = jnp.concatenate(ts)
@@ -362,11 +372,19 @@ def _hit_normal(scene: _Scene, poses: _Poses, o, d, t, k, *, face_ray: bool):
 
 
 def _map_rays(fn: Callable, xs, chunk: int | None):
-    """Apply a per-ray fn over leading axis N, in chunks of `chunk` rays (None: all at once)."""
+    """Apply a per-ray fn over leading axis N, in chunks of `chunk` rays (None: all at once).
+
+    N is padded (edge rays repeated, results dropped) to whole chunks, so there is exactly one
+    compiled loop body and no remainder copy."""
     n = jax.tree.leaves(xs)[0].shape[0]
     if chunk is None or chunk >= n:
         return jax.vmap(fn)(*xs)
-    return jax.lax.map(lambda x: fn(*x), xs, batch_size=chunk)
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+    xs = jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, 0)])
+                      .reshape((n_chunks, chunk) + a.shape[1:]), xs)
+    out = jax.lax.map(lambda x: jax.vmap(fn)(*x), xs)
+    return jax.tree.map(lambda a: a.reshape((n_chunks * chunk,) + a.shape[2:])[:n], out)
 
 
 def make_ray_caster(mj_model: mujoco.MjModel, *, geom_groups: Sequence[int] = (0, 1, 2),
@@ -425,8 +443,9 @@ def _camera_rays(m: mujoco.MjModel, cam: int, height: int, width: int):
 
 
 def _camera_rig(m: mujoco.MjModel, cam_ids: Sequence[int], height: int, width: int):
-    """Returns world_rays(data) -> (origins, dirs), each float32 [n_cams*H*W, 3] (camera-major,
-    then row-major pixels), from data.cam_xpos [ncam,3] / cam_xmat [ncam,3,3]."""
+    """Returns world_rays(data) -> (origins, dirs), each float32 [n_cams, H*W, 3] (row-major
+    pixels), from data.cam_xpos [ncam,3] / cam_xmat [ncam,3,3]; and a static tuple telling
+    per camera whether all its rays share one origin (perspective)."""
     rays = [_camera_rays(m, c, height, width) for c in cam_ids]
     off = jnp.asarray(np.stack([r[0] for r in rays]))           # [C, HW, 3]
     ldir = jnp.asarray(np.stack([r[1] for r in rays]))          # [C, HW, 3]
@@ -438,9 +457,36 @@ def _camera_rig(m: mujoco.MjModel, cam_ids: Sequence[int], height: int, width: i
         cmat = _field(data, "cam_xmat", (ncam, 3, 3), alt=(ncam, 9)).reshape(ncam, 3, 3)[idx]
         origins = cpos[:, None, :] + jnp.einsum("cij,cnj->cni", cmat, off)
         dirs = jnp.einsum("cij,cnj->cni", cmat, ldir)
-        return origins.reshape(-1, 3), dirs.reshape(-1, 3)
+        return origins, dirs
 
-    return world_rays
+    perspective = tuple(int(m.cam_projection[c]) != int(mujoco.mjtProjection.mjPROJ_ORTHOGRAPHIC)
+                        for c in cam_ids)
+    return world_rays, perspective
+
+
+def _per_camera(poses: _Poses, origins, dirs, perspective, fn, chunk):
+    """Run fn(o, d, lo) over each camera's rays ([C, HW, 3] each) -> outputs with a leading
+    camera axis. lo: the eye in the geom frames for a perspective camera (shared by all its
+    rays, computed once), else None. Cameras of one projection share one compiled body
+    (lax.map over cameras)."""
+    persp = np.asarray(perspective, bool)
+    parts, order = [], []
+    for flag in (True, False):
+        idx = np.nonzero(persp == flag)[0]
+        if idx.size == 0:
+            continue
+
+        def one_cam(od, flag=flag):
+            o, d = od
+            lo = _to_local_points(poses, o[0]) if flag else None
+            return _map_rays(lambda oo, dd: fn(oo, dd, lo), (o, d), chunk)
+
+        parts.append(jax.lax.map(one_cam, (origins[idx], dirs[idx])))
+        order += idx.tolist()
+    out = jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
+    inv = np.argsort(np.asarray(order))
+    return out if np.array_equal(inv, np.arange(len(inv))) else jax.tree.map(
+        lambda a: a[inv], out)
 
 
 def make_camera_caster(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int,
@@ -452,18 +498,19 @@ def make_camera_caster(mj_model: mujoco.MjModel, cameras: Sequence[str], height:
     _check_image_args(height, width, pixel_chunk)
     cam_ids = _camera_ids(mj_model, cameras)
     scene = _build_scene(mj_model, geom_groups)
-    world_rays = _camera_rig(mj_model, cam_ids, height, width)
+    world_rays, perspective = _camera_rig(mj_model, cam_ids, height, width)
     ids = jnp.asarray(np.append(scene.ids, -1).astype(np.int32))
     shape = (len(cam_ids), height, width)
 
     def cast(data) -> RayHits:
         poses = _poses(scene, data)
 
-        def one(o, d):
-            t, k = _nearest(scene, poses, o, d)
+        def one(o, d, lo):
+            t, k = _nearest(scene, poses, o, d, lo=lo)
             return t, k, _hit_normal(scene, poses, o, d, t, k, face_ray=False)
 
-        t, k, n = _map_rays(one, world_rays(data), pixel_chunk)
+        origins, dirs = world_rays(data)
+        t, k, n = _per_camera(poses, origins, dirs, perspective, one, pixel_chunk)
         return RayHits(t.reshape(shape), ids[k].reshape(shape), n.reshape(shape + (3,)))
 
     return _jit_on_fields(cast, _GEOM_FIELDS + _CAM_FIELDS)
@@ -539,7 +586,7 @@ def make_renderer(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int,
     to_light = jnp.asarray(-light / np.linalg.norm(light), jnp.float32)
     bg = jnp.asarray(_vec3("background", background, unit_range=True), jnp.float32)
     scene = _build_scene(mj_model, geom_groups)
-    world_rays = _camera_rig(mj_model, cam_ids, height, width)
+    world_rays, perspective = _camera_rig(mj_model, cam_ids, height, width)
     n_cams = len(cam_ids)
     rgb = jnp.asarray(scene.rgb)
     tex_rgb = jnp.asarray(scene.tex_rgb)
@@ -562,19 +609,20 @@ def make_renderer(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int,
     def render(data) -> jax.Array:
         poses = _poses(scene, data)
         origins, dirs = world_rays(data)
+        light_local = _to_local_dirs(poses, to_light) if shadows else None
 
-        def shade(o, d):
-            t, k = _nearest(scene, poses, o, d)
+        def shade(o, d, lo):
+            t, k = _nearest(scene, poses, o, d, lo=lo)
             n = _hit_normal(scene, poses, o, d, t, k, face_ray=True)
             p = o + jnp.where(k >= 0, t, 0.0) * d
             lam = jnp.maximum(jnp.dot(n, to_light), 0.0)
             if shadows:
-                ts, _ = _nearest(scene, poses, p + shadow_bias * n, to_light)
+                ts, _ = _nearest(scene, poses, p + shadow_bias * n, to_light, ld=light_local)
                 lam = lam * jnp.where(jnp.isfinite(ts), 1.0 - shadow_strength, 1.0)
             c = base_colour(poses, p, k) * (ambient + diffuse * lam)
             return jnp.where(k >= 0, c, bg)
 
-        col = _map_rays(shade, (origins, dirs), pixel_chunk)
+        col = _per_camera(poses, origins, dirs, perspective, shade, pixel_chunk)
         img = jnp.round(jnp.clip(col, 0.0, 1.0) * 255.0).astype(jnp.uint8)
         return img.reshape(n_cams, height, width, 3)
 
