@@ -5,10 +5,13 @@ primary ray per pixel from the MuJoCo camera pose (camera looks along its local 
 vertical field of view `cam_fovy`), the nearest hit over all visible geoms by analytic
 intersection (plane, sphere, capsule, ellipsoid, cylinder, box), an analytic normal, Lambert +
 ambient shading under one fixed directional light and, optionally, one shadow ray per pixel.
-`render` is pure: it reads only `geom_xpos [ngeom,3]`, `geom_xmat [ngeom,3,3]`, `cam_xpos
-[ncam,3]`, `cam_xmat [ncam,3,3]` of the data (an `mjx.Data` or anything with those fields), so
-it jits once and vmaps over a batch of episodes. Pixels are processed in chunks of
-`pixel_chunk` rays with `lax.map(batch_size=...)` to bound memory.
+`render` is pure: it reads only `geom_xpos [ngeom,3]`, `geom_xmat [ngeom,3,3]` (or MjData's
+`[ngeom,9]`), `cam_xpos [ncam,3]`, `cam_xmat [ncam,3,3]` of the data (an `mjx.Data`, a
+`mujoco.MjData` or any object with those fields). The returned function is already jitted on
+those arrays (it compiles once per input shape; jit / vmap it again freely, e.g.
+`jax.vmap(render)` over a batch of episodes). Pixels are processed in chunks of `pixel_chunk`
+rays (`lax.map` over whole chunks; the last chunk is padded) to bound memory; a perspective
+camera's eye and the light direction are moved into the geom frames once, not per ray.
 
 Everything about the model (geom types, sizes, colours, textures, camera intrinsics) is read
 once into NumPy constants; nothing is re-read per call.
