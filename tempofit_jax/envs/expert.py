@@ -4,7 +4,8 @@
 ``policy_fn(state, obs_batch) -> (actions [B, horizon, 4], state)``. The expert reads
 ``obs_batch["info"]`` (privileged; ``rollout(..., privileged=True)`` adds it), recomputes its
 waypoint plan from the current object positions, and simulates its own target integrator
-``horizon`` steps ahead; its state (waypoint index and hold counter, int32 [B]) advances by the
+``horizon`` steps ahead (straight lines between waypoints, the largest axis at full speed);
+its state (waypoint index and hold counter, int32 [B]) advances by the
 ``advance`` steps that the rollout executes (= ``replan_every``).
 """
 
@@ -32,7 +33,8 @@ def _plan_one(task, max_delta, horizon, advance, info, idx, count):
         target, idx, count = carry
         done = idx >= n
         j = jnp.minimum(idx, n - 1)
-        delta = jnp.clip((pos[j] - target) / max_delta, -1.0, 1.0)
+        v = (pos[j] - target) / max_delta  # straight line at full speed on the major axis
+        delta = v / jnp.maximum(1.0, jnp.max(jnp.abs(v)))
         delta = jnp.where(done, 0.0, delta)
         g = jnp.where(done, -1.0, grip[j])
         new_target = jnp.clip(target + delta * max_delta, lo, hi)

@@ -104,7 +104,7 @@ class Scene:
             f'diffuse="0.8 0.8 0.8"/>'
             f'<geom name="table" type="plane" size="0.8 0.8 0.02" rgba="0.55 0.45 0.35 1" '
             f'contype="0" conaffinity="0"/>'
-            f'<camera name="base" pos="0 0.55 0.75" xyaxes="-1 0 0 0 -0.8166 0.5772" fovy="48"/>'
+            f'<camera name="base" pos="0 0.55 0.75" xyaxes="-1 0 0 0 -0.8166 0.5772" fovy="42"/>'
             + "".join(self.world)
             + gripper
             + "".join(self.bodies)

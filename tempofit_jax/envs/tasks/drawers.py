@@ -53,7 +53,7 @@ def _cabinet(sc, i, xy):
     ]
     sc.raw_body(
         f'<body name="drawer{i}" pos="{x} {y} 0">'
-        f'<joint name="drawer{i}" type="slide" axis="0 -1 0" range="0 {OPEN}" damping="15"/>'
+        f'<joint name="drawer{i}" type="slide" axis="0 -1 0" range="0 {OPEN}" damping="8"/>'
         '<inertial pos="0 0 0.02" mass="0.2" diaginertia="1e-4 1e-4 1e-4"/>'
         + "".join(geoms) + "</body>"
     )

@@ -1,0 +1,188 @@
+"""Per task (one compile each, module-scoped): the scripted expert succeeds, the observation
+contract holds, finished episodes freeze, and the task's ambiguity is real: two reachable states
+that need different expert actions render to (nearly) identical images with the real renderer.
+
+Position jitter is 0 here so that episodes differing only in the hidden variable can be
+compared pixel for pixel; ``scripts/bench_envs.py --expert-success`` measures the expert with
+the default jitter over 256 episodes.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tempofit_jax.envs import CAMERAS, TASK_NAMES, EnvConfig, make_env
+from tempofit_jax.envs import scene as S
+from tempofit_jax.envs.expert import expert_state, make_expert
+from tempofit_jax.envs.rollout import make_rollout
+from tempofit_jax.envs.tasks import bin as binmod
+from tempofit_jax.envs.tasks import drawers, pads
+
+B = 16
+RES = 32
+SAME = 1.5  # mean |diff| (0-255) below which two images count as the same view
+DIFFERENT = 4.0
+
+TASKS = [t for t in TASK_NAMES if t != "two_in_bin_open"]
+
+
+@pytest.fixture(scope="module", params=TASKS)
+def run(request):
+    env = make_env(EnvConfig(task=request.param, image_size=RES, position_jitter=0.0))
+    pf, rf = make_expert(env, 5)
+    roll = make_rollout(env, pf, B, reset_fn=rf, privileged=True, record=True)
+    res = jax.device_get(roll(expert_state(B), jax.random.key(7)))
+    return env, res
+
+
+def _img(res, t, b):
+    return np.concatenate([res.frames[c][t, b] for c in CAMERAS]).astype(np.float32)
+
+
+def _diff(res, tb1, tb2):
+    return float(np.abs(_img(res, *tb1) - _img(res, *tb2)).mean())
+
+
+def _at(info, t, b, key):
+    return np.asarray(info[key][t, b])
+
+
+def _last(mask_tb, b):
+    ts = np.flatnonzero(mask_tb[:, b])
+    assert ts.size, f"episode {b}: the expected moment never occurred"
+    return int(ts[-1])
+
+
+def _near(x, y, tol=2e-3):
+    return np.linalg.norm(np.asarray(x) - np.asarray(y), axis=-1) < tol
+
+
+def test_expert_succeeds(run):
+    env, res = run
+    assert res.success.sum() >= B - 1, (env.config.task, res.success, res.length)
+    assert np.all(res.length[res.success] <= env.max_steps)
+
+
+def test_observation_contract(run):
+    env, res = run
+    T = res.actions.shape[0]
+    for c in CAMERAS:
+        assert res.frames[c].shape == (T, B, RES, RES, 3) and res.frames[c].dtype == np.uint8
+    assert res.proprio.shape == (T, B, 4) and res.proprio.dtype == np.float32
+    obs = res.final_state.obs
+    assert set(obs) == {"images", "proprio", "instruction", "task_id"}  # no step/phase/counter
+    assert np.all(obs["task_id"] == TASK_NAMES.index(env.config.task))
+    # proprio is the hand position and finger offset (privileged info agrees)
+    np.testing.assert_allclose(res.proprio[..., :3], res.info["hand"], atol=1e-6)
+    np.testing.assert_allclose(res.proprio[..., 3], res.info["fingers"].mean(-1), atol=1e-6)
+    # images actually vary over an episode (the renderer sees the hand move)
+    assert _diff(res, (0, 0), (T // 3, 0)) > DIFFERENT
+
+
+def test_finished_episodes_stop(run):
+    env, res = run
+    for b in range(B):
+        L = int(res.length[b])
+        assert not res.done[:L, b].any() and res.done[L:, b].all()
+        assert np.all(res.actions[L:, b] == 0)
+        if L + 1 < res.actions.shape[0]:
+            np.testing.assert_array_equal(res.proprio[L:, b], np.broadcast_to(res.proprio[L, b],
+                                                                             res.proprio[L:, b].shape))
+
+
+def _assert_ambiguous(res, tb1, tb2):
+    d = _diff(res, tb1, tb2)
+    a1, a2 = res.actions[tb1], res.actions[tb2]
+    assert d < SAME, f"views differ by {d:.2f}"
+    assert np.abs(a1 - a2).max() > 0.5, f"expert actions agree: {a1} vs {a2}"
+
+
+def _cross_episode(res, key, moment):
+    """Episodes with different hidden ``info[key]`` at the same moment: same view."""
+    hidden = res.info[key][0]
+    vals = np.unique(hidden)
+    assert vals.size >= 2, f"batch has only {key}={vals}"
+    picks = [int(np.flatnonzero((hidden == v) & res.success)[0]) for v in vals[:2]]
+    t = [_last(moment, b) for b in picks]
+    _assert_ambiguous(res, (t[0], picks[0]), (t[1], picks[1]))
+
+
+def test_ambiguity(run):
+    env, res = run
+    info, task = res.info, env.config.task
+    home = _near(info["hand"], S.HAND_HOME) & _near(info["target"], S.HAND_HOME)
+    b = int(np.flatnonzero(res.success)[0])
+    if task == "stove_toggle":  # home before vs after the switch press
+        t1 = _last(home & (info["switch_count"][..., 0] == 1), b)
+        _assert_ambiguous(res, (0, b), (t1, b))
+    elif task == "button_sequence":  # home after one press vs after two
+        t1 = _last(home & (info["progress"] == 1), b)
+        t2 = _last(home & (info["progress"] == 2), b)
+        _assert_ambiguous(res, (t1, b), (t2, b))
+    elif task == "cup_shell_game":  # home after covering, cube under different cups
+        _cross_episode(res, "cube_slot", home & info["covered"])
+    elif task == "return_to_pad":  # cube lifted off the tray after the press, different pads
+        hand = info["hand"]
+        moment = ((info["button_count"][..., 0] > 0) & _near(hand[..., :2], pads.TRAY)
+                  & (info["objects"][..., 0, 2] > 0.1) & (np.abs(hand[..., 2] - 0.22) < 2e-3))
+        _cross_episode(res, "start_pad", moment)
+    elif task == "two_drawers":  # above the button after the press, cube in different drawers
+        hand = info["hand"]
+        moment = ((info["button_count"][..., 0] > 0) & _near(hand[..., :2], drawers.BUTTON)
+                  & (hand[..., 2] > 0.125))
+        _cross_episode(res, "drawer", moment)
+    elif task == "two_in_bin":
+        _bin_ambiguity(env, res, opaque=True)
+
+
+def _bin_states(env, res):
+    """One vs two cubes in the bin with the same two cubes left on the table."""
+    b = 0
+    inb = np.array([binmod.BIN[0], binmod.BIN[1], S.CUBE_HALF], np.float32)
+    s0, s1 = (np.append(binmod.SLOTS[i], S.CUBE_HALF) for i in (0, 1))
+    parked = np.array([0.0, -2.5, S.CUBE_HALF], np.float32)
+    one_in = np.stack([inb, s0, s1, parked])  # 3 cubes, one already in the bin
+    two_in = np.stack([inb, inb, s0, s1])  # 4 cubes, two already in the bin
+    data = jax.tree.map(lambda x: x[b], res.final_state.data)
+    qpos0 = env.view.set_hand(jnp.asarray(data.qpos), jnp.asarray(S.HAND_HOME), S.FINGER_OPEN)
+    render = jax.jit(env.render_qpos)
+    imgs = [np.asarray(render(data, env.view.set_objects(qpos0, jnp.asarray(p)))).astype(np.float32)
+            for p in (one_in, two_in)]
+
+    def press_done(objects):  # the privileged outcome of pressing "done" in that state
+        info = {"hand": jnp.array([*binmod.DONE, S.HAND_LOW[2]]), "objects": jnp.asarray(objects),
+                "grip": jnp.float32(1.0), "fingers": jnp.zeros(2)}
+        out = env.task.update(info, env.config)
+        return bool(out["success"]), bool(out["failure"])
+
+    return imgs, press_done(one_in), press_done(two_in)
+
+
+def _bin_ambiguity(env, res, opaque):
+    imgs, one, two = _bin_states(env, res)
+    assert one == (False, True) and two == (True, False)  # "done" is wrong in one, right in two
+    d = float(np.abs(imgs[0] - imgs[1]).mean())
+    assert d < SAME, d
+    # the view does see cubes: removing the table cubes changes it
+    assert _diff(res, (0, 0), (res.length[0] - 1, 0)) > DIFFERENT
+
+
+def test_open_bin_control_shows_the_count():
+    """The Markovian control: fixed count, open bin; the same construction is not ambiguous
+    there (only 3 cubes exist, so 'two in' leaves one on the table)."""
+    env = make_env(EnvConfig(task="two_in_bin_open", image_size=RES, position_jitter=0.0))
+    st = jax.jit(env.reset)(jax.random.key(0))
+    assert int(st.info["n_cubes"]) == 3
+    inb = np.array([binmod.BIN[0], binmod.BIN[1], S.CUBE_HALF], np.float32)
+    s0, s1 = (np.append(binmod.SLOTS[i], S.CUBE_HALF) for i in (0, 1))
+    parked = np.array([0.0, -2.5, S.CUBE_HALF], np.float32)
+    render = jax.jit(env.render_qpos)
+    q = env.view.set_hand(st.data.qpos, jnp.asarray(S.HAND_HOME), S.FINGER_OPEN)
+    one = np.asarray(render(st.data, env.view.set_objects(q, jnp.asarray(np.stack([inb, s0, s1, parked])))))
+    two = np.asarray(render(st.data, env.view.set_objects(q, jnp.asarray(np.stack([inb, inb, s0, parked])))))
+    assert np.abs(one.astype(np.float32) - two).mean() > 0.5
+    # bin contents are visible from the base camera in the open bin: a cube in it changes the view
+    empty = np.asarray(render(st.data, env.view.set_objects(q, jnp.asarray(np.stack([s0, s1, parked, parked])))))
+    inside = np.asarray(render(st.data, env.view.set_objects(q, jnp.asarray(np.stack([s0, s1, inb, parked])))))
+    assert np.abs(empty[0].astype(np.float32) - inside[0]).max() > 30

@@ -1,0 +1,108 @@
+"""rollout(): replanning, done masks, reset_fn, batch independence, errors, and the hand's
+response to actions (one env, one compile per rollout configuration)."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tempofit_jax.envs import EnvConfig, make_env
+from tempofit_jax.envs import scene as S
+from tempofit_jax.envs.rollout import make_rollout
+
+B, K, AH, MAX = 4, 3, 5, 14
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env(EnvConfig(task="button_sequence", image_size=8, max_steps=MAX))
+
+
+def _policy(state, obs):
+    """Chunk whose action j of call c is (dx, dy, dz, grip) = per-episode pattern scaled by
+    (c, j); also records how often it was called and what reset_fn saw."""
+    c = state["calls"]
+    b = jnp.arange(obs["proprio"].shape[0], dtype=jnp.float32)
+    j = jnp.arange(AH, dtype=jnp.float32)
+    dx = jnp.where(b[:, None] == 1, -1.0, 0.5) * jnp.ones((1, AH))
+    dz = (0.1 * c[:, None].astype(jnp.float32) + 0.01 * j[None]) * jnp.ones_like(dx)
+    chunk = jnp.stack([dx, jnp.zeros_like(dx), -dz, -jnp.ones_like(dx)], -1)
+    return chunk, dict(state, calls=c + 1)
+
+
+def _reset(state, done):
+    return dict(state, resets=state["resets"] + done.astype(jnp.int32))
+
+
+@pytest.fixture(scope="module")
+def result(env):
+    run = make_rollout(env, _policy, B, replan_every=K, reset_fn=_reset, record=True)
+    ps = {"calls": jnp.zeros(B, jnp.int32), "resets": jnp.zeros(B, jnp.int32)}
+    return jax.device_get(run(ps, jax.random.key(0)))
+
+
+def test_replanning_executes_first_k_of_each_chunk(result):
+    n_calls = math.ceil(MAX / K)
+    assert np.all(result.policy_state["calls"] == n_calls)
+    T = n_calls * K
+    assert result.actions.shape == (T, B, 4)
+    for t in range(T):
+        c, j = divmod(t, K)
+        live = ~result.done[t]
+        want_dz = -(0.1 * c + 0.01 * j)
+        np.testing.assert_allclose(result.actions[t, live, 2], want_dz, atol=1e-6)
+
+
+def test_done_masks_and_reset_fn(result):
+    # nothing succeeds with this policy: every episode ends at the step budget
+    assert np.all(result.length == MAX) and not result.success.any()
+    assert np.all(result.final_state.done)
+    assert np.all(result.actions[MAX:] == 0)
+    # reset_fn is called after every chunk with all finished episodes: finished once the
+    # budget is spent, i.e. after the chunk that contains step MAX and every chunk after it
+    n_calls = math.ceil(MAX / K)
+    assert np.all(result.policy_state["resets"] == n_calls - (MAX - 1) // K)
+
+
+def test_hand_follows_integrated_target(result):
+    """Episode 0 moves +x at 0.5 * max_delta per step: the commanded target is the exact
+    integral (clipped to the workspace) and the hand tracks it within a few mm."""
+    d = 0.5 * 0.02
+    tx = np.minimum(S.HAND_HOME[0] + d * np.arange(1, MAX + 1), S.HAND_HIGH[0])
+    hand = result.proprio[1:MAX, 0, 0]
+    np.testing.assert_allclose(result.final_state.info["target"][0, 0], tx[-1], atol=1e-6)
+    assert np.all(np.diff(hand) > 0)  # monotone
+    assert abs(hand[-1] - tx[-2]) < 0.02  # lag below one second of motion
+    # episode 1 moves -x at full speed and is clipped at the workspace limit
+    np.testing.assert_allclose(result.final_state.info["target"][1, 0],
+                               max(S.HAND_HOME[0] - 0.02 * MAX, S.HAND_LOW[0]), atol=1e-6)
+
+
+def test_episodes_are_independent(env):
+    """Changing episode 1's actions leaves episode 0's trajectory bit-identical."""
+    def pol(state, obs):
+        a = jnp.zeros((B, AH, 4)).at[:, :, 0].set(0.5).at[1, :, 1].set(state["scale"])
+        return a, state
+
+    run = make_rollout(env, pol, B, replan_every=AH, max_steps=5, record=True)
+    outs = [jax.device_get(run({"scale": jnp.float32(s)}, jax.random.key(1))) for s in (1.0, -1.0)]
+    np.testing.assert_array_equal(outs[0].proprio[:, 0], outs[1].proprio[:, 0])
+    np.testing.assert_array_equal(outs[0].frames["base"][:, 0], outs[1].frames["base"][:, 0])
+    assert not np.array_equal(outs[0].proprio[:, 1], outs[1].proprio[:, 1])
+
+
+def test_bad_chunk_shapes_raise(env):
+    def short(state, obs):
+        return jnp.zeros((B, 2, 4)), state
+
+    def wide(state, obs):
+        return jnp.zeros((B, 5, 7)), state
+
+    with pytest.raises(ValueError, match="horizon 2 < replan_every=3"):
+        make_rollout(env, short, B, replan_every=3)({}, jax.random.key(0))
+    with pytest.raises(ValueError, match=r"shape \[B=4, AH, 4\], got \(4, 5, 7\)"):
+        make_rollout(env, wide, B)({}, jax.random.key(0))
+    with pytest.raises(ValueError, match="replan_every must be >= 1"):
+        make_rollout(env, wide, B, replan_every=0)
