@@ -254,3 +254,23 @@ def test_decoder_disabling_one_layer_changes_only_that_layer(decoder_setup):
     assert not np.allclose(vf[1], auxf[1].v, atol=1e-3)
     # layer 2 is still a memory layer in both runs (it differs from its raw projection)
     assert not np.allclose(vo[2], auxo[2].v, atol=1e-3)
+
+
+@pytest.mark.parametrize("name", ["paper", "qk", "concat"])
+def test_bfloat16_hook_keeps_dtypes(name):
+    """A bfloat16 model with a bfloat16 memory: the hook returns bfloat16 K/V (the decoder
+    requires the projection's dtype) close to the float32 result."""
+    cfg = VARIANTS[name]
+    mem = filled_memory(2, seed=6)
+    mem16 = mem.replace(k=mem.k.astype(jnp.bfloat16), v=mem.v.astype(jnp.bfloat16))
+    q, k, v, mask, pos = current(7)
+    res16 = TempoFitHook.create(cfg, mem16, DEPTH)(1, *(a.astype(jnp.bfloat16) for a in (q, k, v)), mask, pos)
+    res32 = TempoFitHook.create(cfg, mem16.replace(k=mem16.k.astype(jnp.float32), v=mem16.v.astype(jnp.float32)),
+                                DEPTH)(1, *(a.astype(jnp.bfloat16).astype(jnp.float32) for a in (q, k, v)), mask, pos)
+    for f in ("k", "v", "extra_k", "extra_v"):
+        got, want = getattr(res16, f), getattr(res32, f)
+        if got is None:
+            continue
+        assert got.dtype == jnp.bfloat16, f
+        np.testing.assert_allclose(np.asarray(got, np.float32), want, rtol=3e-2, atol=3e-2)
+    assert res16.aux.k.dtype == jnp.bfloat16
