@@ -106,6 +106,7 @@ def _run_clients(port, n, calls, size, prompts, seed):
     from openpi_client import websocket_client_policy
 
     lat: list[list[float]] = [[] for _ in range(n)]
+    spans: list[tuple[float, float]] = []
     errors: list[BaseException] = []
     barrier = threading.Barrier(n, timeout=120)
 
@@ -116,25 +117,26 @@ def _run_clients(port, n, calls, size, prompts, seed):
             for _ in range(2):
                 client.infer(_obs(rng, size, prompts[i % len(prompts)]))
             barrier.wait()
+            start = time.perf_counter()
             for _ in range(calls):
                 o = _obs(rng, size, prompts[i % len(prompts)])
                 t0 = time.perf_counter()
                 client.infer(o)
                 lat[i].append((time.perf_counter() - t0) * 1e3)
+            spans.append((start, time.perf_counter()))
             client._ws.close()
         except BaseException as e:  # noqa: BLE001
             errors.append(e)
             barrier.abort()
 
     threads = [threading.Thread(target=worker, args=(i,), daemon=True) for i in range(n)]
-    t0 = time.perf_counter()
     for t in threads:
         t.start()
     for t in threads:
         t.join(600)
     if errors or any(t.is_alive() for t in threads):
         raise RuntimeError(f"benchmark clients failed: {errors[:3]}")
-    return lat, time.perf_counter() - t0
+    return lat, max(e for _, e in spans) - min(s for s, _ in spans)  # timed calls only
 
 
 def main(args: Args) -> dict:
