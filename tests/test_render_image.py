@@ -316,3 +316,25 @@ def test_warp_backend_guarded():
         pytest.skip("warp is installed: the ImportError guard does not apply")
     with pytest.raises(ImportError, match="warp-lang"):
         make_renderer(m, CAMS, 8, 8, backend="warp", n_worlds=2)
+
+
+def test_camera_inside_a_solid_sees_through_it():
+    """Camera rays cull the solid around the eye (like MuJoCo's GL renderer); the mj_ray-style
+    caster still reports that solid's exit point."""
+    xml = """<mujoco><worldbody>
+      <camera name="in" pos="0 0 0" xyaxes="1 0 0 0 0 1"/>
+      <geom name="shell" type="box" size=".2 .2 .2" rgba="0 0 1 1"/>
+      <geom name="cap" type="capsule" size=".1 .1" pos="0 0 0" rgba="0 1 1 1"/>
+      <geom name="target" type="sphere" size=".3" pos="0 2 0" rgba="1 0 0 1"/>
+    </worldbody></mujoco>"""
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    img = np.asarray(make_renderer(m, ["in"], 9, 9, pixel_chunk=None)(d))[0]
+    assert img[4, 4, 0] > 0 and img[4, 4, 1] == 0 and img[4, 4, 2] == 0       # the red sphere
+    seg = np.asarray(make_camera_caster(m, ["in"], 9, 9)(d).geom_id)[0]
+    assert seg[4, 4] == _gid(m, "target") and not np.isin(seg, [0, 1]).any()
+    from tempofit_jax.envs.render import make_ray_caster
+    h = make_ray_caster(m)(d, np.zeros((1, 3)), np.array([[0.0, 1.0, 0.0]]))
+    t, g, _ = _mj_ray(m, d, np.zeros(3), np.array([0.0, 1.0, 0.0]))
+    assert int(h.geom_id[0]) == g and abs(float(h.dist[0]) - t) < 1e-5 and g in (0, 1)

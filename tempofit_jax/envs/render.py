@@ -24,6 +24,9 @@ skipped).
 
 `make_camera_caster(mj_model, cameras, H, W)` casts the renderer's own pixel rays and returns
 per-pixel distance, geom id (a segmentation image) and normal, each [n_cams, H, W(, 3)].
+Camera rays (renderer and camera caster) cull back faces: a solid that contains the camera is
+invisible to it (as in MuJoCo's OpenGL and Warp renderers); shadow rays and make_ray_caster
+keep mj_ray's exit hits.
 
 `backend="warp"` delegates to `mujoco.mjx.render` (MuJoCo Warp; needs `warp-lang` and a CUDA
 GPU). It cannot be vmapped: the render context is built for a fixed `n_worlds`, and its
@@ -33,6 +36,7 @@ GPU). It cannot be vmapped: the render context is built for a fixed `n_worlds`, 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 from typing import Callable, NamedTuple, Sequence
@@ -161,8 +165,11 @@ def _build_scene(m: mujoco.MjModel, geom_groups: Sequence[int]) -> _Scene:
 
 
 def _material_texture(m: mujoco.MjModel, mat: int) -> int:
-    """Id of a 2-D RGB(A) texture bound to material `mat` (any role), or -1."""
+    """Id of the 2-D colour texture of material `mat` (role RGB, else USER), or -1."""
     texids = np.atleast_1d(np.asarray(m.mat_texid[mat]))
+    if texids.size > int(mujoco.mjtTextureRole.mjTEXROLE_RGB):
+        texids = texids[[int(mujoco.mjtTextureRole.mjTEXROLE_RGB),
+                         int(mujoco.mjtTextureRole.mjTEXROLE_USER)]]
     for tex in texids:
         tex = int(tex)
         if tex >= 0 and int(m.tex_type[tex]) == int(mujoco.mjtTexture.mjTEXTURE_2D) \
@@ -273,6 +280,26 @@ _T_FN = {_PLANE: _t_plane, _SPHERE: _t_sphere, _CAPSULE: _t_capsule,
          _ELLIPSOID: _t_ellipsoid, _CYLINDER: _t_cylinder, _BOX: _t_box}
 
 
+def _inside(t: int, q: jax.Array, size: jax.Array) -> jax.Array:
+    """Whether local point q [3] lies strictly inside a solid of static type t. Planes: never
+    (they are one-sided already). Excluding solids that contain the ray origin is backface
+    culling for convex primitives: what a camera (and MuJoCo's OpenGL / Warp renderers) shows."""
+    r, h = size[0], size[1]
+    if t == _SPHERE:
+        return jnp.dot(q, q) < r * r
+    if t == _ELLIPSOID:
+        qs = q / size
+        return jnp.dot(qs, qs) < 1.0
+    if t == _BOX:
+        return jnp.all(jnp.abs(q) < size)
+    if t == _CYLINDER:
+        return (q[0] * q[0] + q[1] * q[1] < r * r) & (jnp.abs(q[2]) < h)
+    if t == _CAPSULE:
+        a = q - jnp.array([0.0, 0.0, 1.0]) * jnp.clip(q[2], -h, h)
+        return jnp.dot(a, a) < r * r
+    return jnp.asarray(False)
+
+
 def _local_normal(t: jax.Array, q: jax.Array, size: jax.Array) -> jax.Array:
     """Outward normal [3] at local surface point q of a geom of type t (traced int)."""
     r, h = size[0], size[1]
@@ -343,16 +370,20 @@ def _to_local_dirs(poses: _Poses, d: jax.Array) -> jax.Array:
 
 
 def _nearest(scene: _Scene, poses: _Poses, o: jax.Array, d: jax.Array, *,
-             lo: jax.Array | None = None, ld: jax.Array | None = None):
+             lo: jax.Array | None = None, ld: jax.Array | None = None, cull: bool = False):
     """One world ray (o, d [3], d unit) vs all geoms -> (t scalar, index into scene or -1).
     lo / ld: the ray origin / direction already in the geom frames ([G,3]) when they are
-    shared by many rays (a perspective camera's eye, the light direction): computed once."""
+    shared by many rays (a perspective camera's eye, the light direction): computed once.
+    cull: ignore solids that contain the origin (camera rays); else mj_ray's exit hits."""
     if scene.ids.size == 0:
         return jnp.asarray(_MISS, jnp.float32), jnp.asarray(-1, jnp.int32)
     lo = _to_local_points(poses, o) if lo is None else lo
     ld = _to_local_dirs(poses, d) if ld is None else ld
     size = jnp.asarray(scene.size)
     ts = [jax.vmap(_T_FN[t])(lo[a:b], ld[a:b], size[a:b]) for t, a, b in scene.spans]
+    if cull:
+        ts = [jnp.where(jax.vmap(functools.partial(_inside, t))(lo[a:b], size[a:b]), _MISS,
+                        tt) for tt, (t, a, b) in zip(ts, scene.spans)]
     ts = jnp.concatenate(ts)
     k = jnp.argmin(ts)
     tk = ts[k]
@@ -509,7 +540,7 @@ def make_camera_caster(mj_model: mujoco.MjModel, cameras: Sequence[str], height:
         poses = _poses(scene, data)
 
         def one(o, d, lo):
-            t, k = _nearest(scene, poses, o, d, lo=lo)
+            t, k = _nearest(scene, poses, o, d, lo=lo, cull=True)
             return t, k, _hit_normal(scene, poses, o, d, t, k, face_ray=False)
 
         origins, dirs = world_rays(data)
@@ -615,7 +646,7 @@ def make_renderer(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int,
         light_local = _to_local_dirs(poses, to_light) if shadows else None
 
         def shade(o, d, lo):
-            t, k = _nearest(scene, poses, o, d, lo=lo)
+            t, k = _nearest(scene, poses, o, d, lo=lo, cull=True)
             n = _hit_normal(scene, poses, o, d, t, k, face_ray=True)
             p = o + jnp.where(k >= 0, t, 0.0) * d
             lam = jnp.maximum(jnp.dot(n, to_light), 0.0)
