@@ -52,14 +52,17 @@ def _batch(m: mujoco.MjModel, b: int, seed: int):
     return jax.tree.map(lambda *x: jnp.stack(x), *ds)
 
 
-def _time(fn, x, reps: int) -> float:
+def _time(fn, x, reps: int) -> tuple[float, float]:
+    """Median (wall, process CPU) seconds per call; CPU time is the steadier figure on a
+    shared host (it counts all of XLA's threads, not other processes)."""
     jax.block_until_ready(fn(x))                    # compile + warm-up
-    ts = []
+    wall, cpu = [], []
     for _ in range(reps):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn(x))
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return float(np.median(wall)), float(np.median(cpu))
 
 
 def main(args: Args) -> dict:
@@ -71,10 +74,11 @@ def main(args: Args) -> dict:
                                pixel_chunk=args.pixel_chunk)
         fn = jax.jit(jax.vmap(render))
         for b in args.batches:
-            sec = _time(fn, _batch(m, b, args.seed), args.reps)
+            sec, cpu = _time(fn, _batch(m, b, args.seed), args.reps)
             n_img = b * len(CAMERAS)
             rows.append({"size": size, "batch": b, "n_cams": len(CAMERAS), "sec_per_call": sec,
-                         "images_per_s": n_img / sec, "ms_per_image": 1e3 * sec / n_img})
+                         "images_per_s": n_img / sec, "ms_per_image": 1e3 * sec / n_img,
+                         "cpu_sec_per_call": cpu, "cpu_ms_per_image": 1e3 * cpu / n_img})
     dev = jax.devices()[0]
     result = {"task": args.task, "ngeom": int(m.ngeom), "shadows": args.shadows,
               "pixel_chunk": args.pixel_chunk, "reps": args.reps,
@@ -83,10 +87,12 @@ def main(args: Args) -> dict:
               "jax": jax.__version__, "rows": rows}
     print(f"renderer on {result['device']} ({args.task}, {m.ngeom} geoms, cameras {CAMERAS}, "
           f"shadows={args.shadows}, pixel_chunk={args.pixel_chunk})")
-    print(f"{'H=W':>5} {'B':>5} {'s/call':>9} {'images/s':>10} {'ms/image':>9}")
+    print(f"{'H=W':>5} {'B':>5} {'s/call':>9} {'images/s':>10} {'ms/image':>9} "
+          f"{'cpu ms/image':>13}")
     for r in rows:
         print(f"{r['size']:>5} {r['batch']:>5} {r['sec_per_call']:>9.3f} "
-              f"{r['images_per_s']:>10.1f} {r['ms_per_image']:>9.2f}")
+              f"{r['images_per_s']:>10.1f} {r['ms_per_image']:>9.2f} "
+              f"{r['cpu_ms_per_image']:>13.2f}")
     if args.out:
         out_dir = os.path.dirname(os.path.abspath(args.out))
         fd, tmp = tempfile.mkstemp(prefix=".bench_render.", suffix=".json", dir=out_dir)
