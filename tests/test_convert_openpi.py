@@ -122,3 +122,15 @@ def test_grouped_partial_restores_same_values(fixture, pi0_flat):
     assert small.keys() == pi0_flat.keys()
     for k, v in pi0_flat.items():
         np.testing.assert_array_equal(small[k], v, err_msg=k)
+
+
+def test_relative_paths_read_and_write(pi0_flat, tmp_path, monkeypatch):
+    """orbax needs absolute paths; a user's relative path (the README's command) must still work."""
+    monkeypatch.chdir(fixture_dir("pi0").parent)
+    flat = flatten(load_openpi_params("pi0/params"))
+    assert flat.keys() == pi0_flat.keys()
+    assert all(np.array_equal(flat[k], pi0_flat[k]) for k in flat)
+    monkeypatch.chdir(tmp_path)
+    save_openpi_params(unflatten(flat), "rel_out")
+    back = flatten(load_openpi_params("rel_out"))
+    assert all(np.array_equal(back[k], pi0_flat[k]) for k in flat)

@@ -27,8 +27,10 @@ _NNX_SUFFIX = "value"
 
 
 def resolve_checkpoint_dir(path: str | os.PathLike) -> Path:
-    """The orbax directory for ``path``: ``path`` itself, or ``path/params`` (an openpi step dir)."""
-    path = Path(path)
+    """The orbax directory for ``path``: ``path`` itself, or ``path/params`` (an openpi step dir).
+
+    Always absolute: orbax silently fails to read the metadata of a relative path."""
+    path = Path(path).expanduser().absolute()
     if not path.exists():
         raise FileNotFoundError(f"openpi checkpoint {path} does not exist")
     if (path / "_METADATA").is_file():
@@ -153,7 +155,7 @@ def save_openpi_params(params: dict[str, Any], path: str | os.PathLike, *, layou
     """
     if layout not in ("openpi", "openpi-nnx"):
         raise ValueError(f"layout: expected 'openpi' or 'openpi-nnx', got {layout!r}")
-    dst = Path(path)
+    dst = Path(path).expanduser().absolute()
     suffix = "/" + _NNX_SUFFIX if layout == "openpi-nnx" else ""
     leaves = {k + suffix: np.asarray(v) for k, v in as_flat(params).items()}
     with atomic_path(dst, force=force) as tmp:

@@ -79,7 +79,7 @@ def save_ours(params: dict[str, Any], path: str | os.PathLike, *, config: str | 
     flat = as_flat(params)
     meta = {"format": FORMAT, "version": VERSION, "config": config, "dtype": _dtype_of(flat), "subset": subset,
             "num_leaves": len(flat), "num_params": int(sum(int(np.prod(v.shape)) for v in flat.values()))}
-    dst = Path(path)
+    dst = Path(path).expanduser().absolute()
     with atomic_path(dst, force=force) as tmp:
         tmp.mkdir()
         save_openpi_params(params, tmp / PARAMS_DIR)
@@ -95,7 +95,7 @@ def load_ours(path: str | os.PathLike, *, dtype: str | None = None,
     while reading (the returned metadata then has the new dtype).
     """
     meta = read_ours_meta(path)
-    shapes = openpi_param_shapes(Path(path) / PARAMS_DIR)  # metadata only, no array data
+    shapes = openpi_param_shapes(Path(path).expanduser().absolute() / PARAMS_DIR)  # metadata only, no array data
     names = sorted({dt.name for _, dt in shapes.values()})
     n = int(sum(int(np.prod(shape)) for shape, _ in shapes.values()))
     if names != [meta["dtype"]] or len(shapes) != meta["num_leaves"] or n != meta["num_params"]:
