@@ -26,7 +26,7 @@ import dataclasses
 import functools
 import json
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +36,7 @@ from tempofit_jax.config import Pi0Config
 from tempofit_jax.models import pi0
 
 F32_RTOL = 1e-5
-BF16_RTOL = 0.06
+BF16_RTOL = 0.03
 
 # Arrays of reference.npz that are inputs, not outputs.
 INPUT_KEYS = ("state", "tokenized_prompt", "tokenized_prompt_mask", "sample_noise", "velocity_x_t",
@@ -93,7 +93,6 @@ def draw_loss_noise_time(loss_key_data, shape: tuple[int, ...]):
     return pi0.draw_loss_noise_time(jax.random.wrap_key_data(loss_key_data), shape)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "num_steps"))
 def model_outputs(params, config: Pi0Config, obs: pi0.Observation, x_t, time, noise, loss_actions,
                   ref_loss_noise, ref_loss_time, our_loss_noise, our_loss_time, num_steps: int = 10) -> dict:
     """All outputs of the fixture format under the reference's key names (one compile).
@@ -133,8 +132,18 @@ def model_outputs(params, config: Pi0Config, obs: pi0.Observation, x_t, time, no
     return out
 
 
-def run_fixture_model(fixture_dir: str | Path, dtype: str = "float32", params: dict | None = None):
-    """(config, our outputs as numpy, float32 reference) for a fixture directory."""
+@functools.lru_cache(maxsize=None)
+def _jitted_model_outputs(compiler_options: tuple[tuple[str, Any], ...]):
+    return jax.jit(model_outputs, static_argnames=("config", "num_steps"),
+                   compiler_options=dict(compiler_options) or None)
+
+
+def run_fixture_model(fixture_dir: str | Path, dtype: str = "float32", params: dict | None = None,
+                      compiler_options: Mapping[str, Any] | None = None):
+    """(config, our outputs as numpy, float32 reference) for a fixture directory.
+
+    ``compiler_options``: XLA options for the one compile (tests pass
+    ``{"xla_backend_optimization_level": 0}`` to halve CPU compile time)."""
     fixture_dir = Path(fixture_dir)
     config = Pi0Config.from_fixture(fixture_dir / "config.json").replace(dtype=dtype)
     ref = load_reference(fixture_dir, "float32")
@@ -146,7 +155,8 @@ def run_fixture_model(fixture_dir: str | Path, dtype: str = "float32", params: d
     our_noise, our_time = draw_loss_noise_time(key, tuple(ref["loss_actions"].shape))
     a = {k: jnp.asarray(ref[k]) for k in ("velocity_x_t", "velocity_time", "sample_noise", "loss_actions",
                                           "loss_noise", "loss_time")}
-    ours = model_outputs(params, config, obs, a["velocity_x_t"], a["velocity_time"], a["sample_noise"],
+    fn = _jitted_model_outputs(tuple(sorted((compiler_options or {}).items())))
+    ours = fn(params, config, obs, a["velocity_x_t"], a["velocity_time"], a["sample_noise"],
                          a["loss_actions"], a["loss_noise"], a["loss_time"], our_noise, our_time, num_steps=steps)
     return config, {k: np.asarray(jax.device_get(v)) for k, v in ours.items()}, ref
 
@@ -179,13 +189,13 @@ def output_keys(ref: Mapping[str, np.ndarray]) -> list[str]:
 
 
 def check_fixture(fixture_dir: str | Path, dtype: str = "float32", *, rtol: float | None = None,
-                  params: dict | None = None) -> list[Row]:
+                  params: dict | None = None, compiler_options: Mapping[str, Any] | None = None) -> list[Row]:
     """Compare every output of the fixture's reference (float32: reference.npz; bfloat16:
     reference_bf16.npz) with our model run at ``dtype``. Returns one Row per output, plus
     ``loss_from_key`` (our loss at our own draws from ``loss_rng_key_data`` vs the reference loss)."""
     if dtype not in ("float32", "bfloat16"):
         raise ValueError(f"dtype must be 'float32' or 'bfloat16', got {dtype!r}")
-    _, ours, ref32 = run_fixture_model(fixture_dir, dtype, params)
+    _, ours, ref32 = run_fixture_model(fixture_dir, dtype, params, compiler_options)
     ref = ref32 if dtype == "float32" else load_reference(fixture_dir, "bfloat16")
     tol = rtol if rtol is not None else (F32_RTOL if dtype == "float32" else BF16_RTOL)
     rows = [compare_arrays(k, ours.get(k), ref[k], tol) for k in output_keys(ref)]
