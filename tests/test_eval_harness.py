@@ -28,7 +28,7 @@ from tempofit_jax.train.text import SuiteTokenizer
 
 TASK = "stove_toggle"
 CFG = EvalConfig(tasks=(TASK,), episodes=2, batch=2, max_steps=10, num_flow_steps=2)
-TF = TempoFitConfig(layers=(1, 2), capacity=2)
+TF = TempoFitConfig()  # the paper default: for depth 4, layer 1, C = 8 (also the CLI's "tempofit" row)
 
 
 @pytest.fixture(scope="module")
@@ -96,9 +96,9 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
     printed = []
     cli_args = EvaluateArgs(out_dir=tmp_path / "cli", variants=("memoryless", "tempofit"), tasks=(TASK,),
                             episodes=2, batch=2, max_steps=10, num_flow_steps=2, progress=False)
-    # the CLI's "tempofit" row is the paper default (layers 1-1 for depth 4); evaluate it via the
-    # same cache -- a new config, hence one more compile
+    # the CLI's rows are the same configs: no new compile, the same outcomes
     cli_res, _ = cli_run(cli_args, bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
     assert "| stove_toggle |" in printed[0] and (tmp_path / "cli" / "success.png").exists()
-    assert cli_res["memoryless"][TASK].n == 2 and "Markovian control" not in printed[0]  # control task not run
-    assert len(cache) == n_compiled + 1
+    assert cli_res["memoryless"][TASK] == res["memoryless"][TASK] and cli_res["tempofit"][TASK] == res["tf"][TASK]
+    assert "Markovian control" not in printed[0]  # the control task was not run
+    assert len(cache) == n_compiled

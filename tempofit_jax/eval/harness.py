@@ -35,7 +35,9 @@ VAL_SEED = 20_000
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """Attributes:
+    """Which episodes an evaluation runs.
+
+    Attributes:
       tasks: suite tasks to evaluate.
       episodes: N seeded episodes per task (and variant).
       batch: episodes simulated in parallel (a divisor is not needed: the last batch is cut).

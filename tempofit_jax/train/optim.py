@@ -9,7 +9,9 @@ import optax
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-    """Attributes:
+    """AdamW with warm-up + cosine decay, after global-norm clipping.
+
+    Attributes:
       peak_lr: learning rate reached at the end of warm-up.
       warmup_steps: linear ramp 0 -> peak_lr over these steps.
       decay_steps: total schedule length (warm-up included); cosine from peak_lr to end_lr.
