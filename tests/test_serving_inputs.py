@@ -276,3 +276,20 @@ def test_launch_argument_errors():
         make_server(ServeArgs(random_init=True))
     with pytest.raises(ValueError, match="pass --bundle, --checkpoint or --random-init"):
         make_server(ServeArgs(bundle=None))
+
+
+def test_load_params_openpi_fixture_both_layouts_and_mismatch():
+    from tempofit_jax.convert.paths import fixture_dir
+    from tempofit_jax.convert.pipeline import model_config
+    from tempofit_jax.convert.tree import ConversionError
+    from tempofit_jax.serving.loading import load_params
+
+    d = fixture_dir("pi0")
+    cfg = model_config(str(d / "config.json"))
+    a = load_params(d / "params", cfg)
+    b = load_params(d / "params_nnx_state", cfg)
+    wq = a["PaliGemma"]["llm"]["layers"]["attn"]["q_einsum"]["w"]
+    np.testing.assert_array_equal(wq, b["PaliGemma"]["llm"]["layers"]["attn"]["q_einsum"]["w"])
+    assert wq.shape[0] == cfg.depth
+    with pytest.raises(ConversionError, match="missing key 'PaliGemma/llm/final_norm_1/Dense_0/bias'"):
+        load_params(d / "params", model_config(str(fixture_dir("pi05") / "config.json")))
