@@ -47,6 +47,9 @@ else
 fi
 "$PY" -m pip install -q --upgrade pip
 "$PY" -m pip install -q -e '.[dev]'
+# The stock openpi client, for the serving tests. Its metadata pins numpy<2 but it works with
+# numpy 2, so it is installed without its pins; dm-tree gives the `tree` module its broker imports.
+"$PY" -m pip install -q --no-deps openpi-client==0.1.2 dm-tree==0.1.10
 echo "setup.sh: installed into .venv ($("$PY" --version 2>&1))"
 
 if [[ "${1:-}" != "--no-run" ]]; then
