@@ -164,7 +164,10 @@ def test_posemb_sincos():
     period = 4e-3 * (4.0 / 4e-3) ** np.linspace(0, 1, dim // 2)
     ang = np.float64(t)[:, None] * (2 * np.pi / period)[None, :]
     want = np.concatenate([np.sin(ang), np.cos(ang)], -1)
-    np.testing.assert_allclose(np.asarray(pi0.posemb_sincos(jnp.asarray(t), dim, 4e-3, 4.0)), want, atol=2e-6)
+    # float32 angles reach 2*pi/4e-3 = 1571 rad, where one ulp is 1.2e-4: that bounds sin/cos errors.
+    got = np.asarray(pi0.posemb_sincos(jnp.asarray(t), dim, 4e-3, 4.0))
+    np.testing.assert_allclose(got, want, atol=4 * 1571 * 2.0 ** -23)
+    np.testing.assert_allclose(got[:, [3, 7]], want[:, [3, 7]], atol=1e-6)   # the longest period: exact
 
 
 def test_siglip_layer_norm():
