@@ -69,7 +69,8 @@ def bench_steps(task: str, batch: int, steps: int, image_size: int, render: bool
 
 
 def expert_success(task: str, episodes: int, batch: int, seed: int, image_size: int) -> dict:
-    env = make_env(EnvConfig(task=task, image_size=image_size))
+    # the expert reads privileged state only, so its statistics need no images
+    env = make_env(EnvConfig(task=task, image_size=image_size), renderer_factory=_no_render)
     b = min(batch, episodes)
     pf, rf = make_expert(env, 5)
     run = make_rollout(env, pf, b, reset_fn=rf, privileged=True)

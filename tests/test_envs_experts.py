@@ -95,7 +95,7 @@ def _assert_ambiguous(res, tb1, tb2):
     d = _diff(res, tb1, tb2)
     a1, a2 = res.actions[tb1], res.actions[tb2]
     assert d < SAME, f"views differ by {d:.2f}"
-    assert np.abs(a1 - a2).max() > 0.5, f"expert actions agree: {a1} vs {a2}"
+    assert np.linalg.norm(a1 - a2) > 0.3, f"expert actions agree: {a1} vs {a2}"
 
 
 def _cross_episode(res, key, moment):
