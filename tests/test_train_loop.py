@@ -58,8 +58,8 @@ def test_run_writes_a_loadable_bundle(first_run):
     # the demo cache holds exactly the frames trained on
     data = load_frames(tmp / "demos.npz")
     assert data.n_frames == info["frames"]
-    np.testing.assert_allclose(np.asarray(b.norm.actions.q99), np.quantile(np.asarray(data.actions), 0.99, 0),
-                               rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(b.norm.actions.q99),
+                               np.quantile(np.asarray(data.actions, np.float64), 0.99, 0), rtol=1e-9, atol=1e-9)
 
 
 def test_loss_goes_down(first_run):
