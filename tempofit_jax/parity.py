@@ -100,18 +100,25 @@ def model_outputs(params, config: Pi0Config, obs: pi0.Observation, x_t, time, no
     The loss rows (``loss``, ``loss_x_t``, ``loss_u_t``, ``loss_v_t``) are evaluated at the
     reference's drawn noise/time, so they test the model; ``loss_noise`` / ``loss_time`` are our
     draws from the key (RNG parity); ``loss_from_key`` is the loss at our own draws (end to end).
-    Both loss evaluations run as one batch of 2B (examples are independent).
+    The loss is assembled from the same pieces as ``pi0.loss_terms_from_draws``
+    (``flow_matching_targets``, ``forward_uncached``, mean over AD of (v_t - u_t)²).
     """
     po = pi0.prefix_forward(params, config, obs)
     so = pi0.suffix_forward(params, config, po.cache, x_t, time)
-    unc = pi0.forward_uncached(params, config, obs, x_t, time)
     actions, traj = pi0.sample_from_cache(params, config, po.cache, noise, num_steps=num_steps,
                                           return_trajectory=True)
+    # One uncached pass over a batch of 3B (examples are independent): the velocity inputs, the
+    # loss at the reference's draws, the loss at our own draws.
     b = loss_actions.shape[0]
-    two = lambda a, c: jnp.concatenate([a, c], axis=0)  # noqa: E731
-    obs2 = jax.tree.map(lambda a: two(a, a), obs)
-    lt = pi0.loss_terms_from_draws(params, config, obs2, two(loss_actions, loss_actions),
-                                   two(ref_loss_noise, our_loss_noise), two(ref_loss_time, our_loss_time))
+    la = loss_actions.astype(jnp.float32)
+    x_ref, u_ref = pi0.flow_matching_targets(la, ref_loss_noise, ref_loss_time)
+    x_own, u_own = pi0.flow_matching_targets(la, our_loss_noise, our_loss_time)
+    obs3 = jax.tree.map(lambda a: jnp.concatenate([a, a, a], axis=0), obs)
+    unc = pi0.forward_uncached(params, config, obs3, jnp.concatenate([x_t, x_ref, x_own]),
+                               jnp.concatenate([time, ref_loss_time, our_loss_time]))
+    v_vel, v_ref, v_own = unc["v_t"][:b], unc["v_t"][b:2 * b], unc["v_t"][2 * b:]
+    lt = {"loss": jnp.mean(jnp.square(v_ref - u_ref), axis=-1), "x_t": x_ref, "u_t": u_ref, "v_t": v_ref}
+    loss_own = jnp.mean(jnp.square(v_own - u_own), axis=-1)
     out = {
         "prefix_tokens": po.tokens, "prefix_mask": po.mask, "prefix_ar_mask": po.ar_mask,
         "prefix_attn_mask": po.attn_mask, "prefix_positions": po.positions,
@@ -120,12 +127,12 @@ def model_outputs(params, config: Pi0Config, obs: pi0.Observation, x_t, time, no
         "velocity_suffix_ar_mask": so.ar_mask, "velocity_suffix_attn_mask": so.attn_mask,
         "velocity_full_attn_mask": so.full_attn_mask, "velocity_suffix_positions": so.positions,
         "velocity_suffix_out": so.out, "velocity_v_t": so.v_t,
-        "velocity_v_t_full_forward": unc["v_t"], "full_attn_mask_uncached": unc["attn_mask"],
-        "full_positions_uncached": unc["positions"],
+        "velocity_v_t_full_forward": v_vel, "full_attn_mask_uncached": unc["attn_mask"][:b],
+        "full_positions_uncached": unc["positions"][:b],
         "sample_trajectory_x": traj.x, "sample_trajectory_v": traj.v, "sample_times": traj.times,
         "sample_actions": actions,
-        "loss": lt["loss"][:b], "loss_x_t": lt["x_t"][:b], "loss_u_t": lt["u_t"][:b], "loss_v_t": lt["v_t"][:b],
-        "loss_noise": our_loss_noise, "loss_time": our_loss_time, "loss_from_key": lt["loss"][b:],
+        "loss": lt["loss"], "loss_x_t": lt["x_t"], "loss_u_t": lt["u_t"], "loss_v_t": lt["v_t"],
+        "loss_noise": our_loss_noise, "loss_time": our_loss_time, "loss_from_key": loss_own,
     }
     if so.adarms_cond is not None:
         out["velocity_adarms_cond"] = so.adarms_cond

@@ -47,6 +47,9 @@ class KVHook(Protocol):
 
     ``__call__(layer, q [B,S,N,H], k [B,S,K,H], v [B,S,K,H], mask [B,S] bool, positions [B,S] int32)``
     with pre-RoPE, unscaled q and pre-RoPE k/v projections; returns a :class:`HookResult`.
+    The returned k/v get RoPE at ``positions`` and go into the prefix cache; extra keys get RoPE
+    at ``extra_positions``, are attended (where ``extra_mask``) by the valid prefix tokens of
+    that layer only, and are not cached. Shapes/dtypes are checked at trace time.
     """
 
     layers: tuple[int, ...]

@@ -406,6 +406,12 @@ def draw_loss_noise_time(rng, actions_shape: tuple[int, ...]) -> tuple[Array, Ar
     return noise, time
 
 
+def flow_matching_targets(actions: Array, noise: Array, time: Array) -> tuple[Array, Array]:
+    """x_t = t·noise + (1-t)·actions and u_t = noise - actions. [B,AH,AD] x2, time [B]."""
+    te = time[..., None, None]
+    return te * noise + (1 - te) * actions, noise - actions
+
+
 def loss_terms_from_draws(params: dict, config: Pi0Config, obs: Observation, actions: Array,
                           noise: Array, time: Array) -> dict:
     """Flow-matching loss at given noise [B,AH,AD] and time [B]: x_t = t·noise + (1-t)·actions,
@@ -417,10 +423,7 @@ def loss_terms_from_draws(params: dict, config: Pi0Config, obs: Observation, act
     for name, x, shape in (("actions", actions, want), ("noise", noise, want), ("time", time, want[:1])):
         if tuple(np.shape(x)) != shape:
             raise ValueError(f"{name}: expected {list(shape)}, got {tuple(np.shape(x))}")
-    actions = actions.astype(F32)
-    te = time[..., None, None]
-    x_t = te * noise + (1 - te) * actions
-    u_t = noise - actions
+    x_t, u_t = flow_matching_targets(actions.astype(F32), noise, time)
     v_t = forward_uncached(params, config, obs, x_t, time)["v_t"]
     loss = jnp.mean(jnp.square(v_t - u_t), axis=-1)
     return {"loss": loss, "noise": noise, "time": time, "x_t": x_t, "u_t": u_t, "v_t": v_t}
