@@ -99,7 +99,7 @@ def bench_small(args: Args, counts: list[int]) -> list[dict]:
         ss = (sh.param_shardings(bundle.params, mesh), sh.episode_shardings(pstate, mesh, b),
               sh.episode_sharding(mesh, 1))
         run = sh.make_sharded_rollout(env, policy_fn, b, mesh, ss, reset_fn=reset_fn, replan_every=args.replan_every,
-                                      max_steps=args.max_steps, donate_state=True)
+                                      max_steps=args.max_steps)  # no donation: the state holds the params
         wipe = jax.numpy.zeros((b,), bool)
 
         def once(i):

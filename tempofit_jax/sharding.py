@@ -185,6 +185,7 @@ class ShardedPolicy:
     """A policy's step / init / reset compiled for a mesh (B episodes split over all devices).
 
     step(params, state, obs) -> (actions [B,AH,AD], state'): jitted once, donates ``state``;
+    obs: host arrays / uncommitted arrays, or placed with ``shard(obs, observation_shardings(..))``;
     init_state(rng) -> PolicyState already sharded; reset(state, done_mask [B]) -> state.
     ``params_shardings`` / ``state_shardings`` are the layouts used (put params with
     ``shard(params, sp.params_shardings)`` once).
@@ -240,7 +241,8 @@ def make_sharded_rollout(env, policy_fn: Callable, n_episodes: int, mesh: Mesh, 
       state_shardings: shardings of the rollout's policy state (e.g. ``(param_shardings(params),
         episode_shardings(pstate, mesh, B), episode_sharding(mesh, 1))`` for the eval harness's
         ``(params, PolicyState, wipe)``).
-      donate_state: donate the policy-state argument (its buffers are reused for the output).
+      donate_state: donate the policy-state argument (its buffers are reused for the output);
+        every buffer in it is donated, so leave it off when the state holds params reused later.
     Returns: ``run(policy_state, rng) -> RolloutResult`` (jitted once; B-leading outputs split
     over the mesh, recorded ``[T, B, ...]`` outputs split along B; ``rng`` replicated). The
     policy's observations, action chunks and state are constrained to the episode layout inside

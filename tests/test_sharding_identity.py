@@ -2,14 +2,15 @@
 
 The eval harness's TempoFit rollout (a tiny random-weight π0.5 through ``eval.harness.policy_fns``
 on the ``stove_toggle`` MJX physics with a cheap stand-in camera, 8 episodes, 3 policy calls so
-the memory is read) runs unsharded on one device and through ``make_sharded_rollout`` over an
-8-device mesh. Then ``shard_policy`` on a (data=4, fsdp=2) mesh with FSDP-split params replays
-the observations the one-device rollout recorded and must choose its actions. Asserted:
-identical successes, lengths and recorded frames, final physics state and actions equal to
-1e-5, one episode per device, the FSDP layout rule, one compile for three steps.
+the memory is read) runs unsharded in a process with one device and through
+``make_sharded_rollout`` in a process with 8 forced host devices. There, ``shard_policy`` on a
+(data=4, fsdp=2) mesh with FSDP-split params replays the recorded observations and must choose
+the rollout's actions. Asserted: identical successes, lengths and recorded frames, final physics
+state and actions equal to 1e-5, one episode per device, the FSDP layout rule, one compile for
+three steps.
 
-``XLA_FLAGS=--xla_force_host_platform_device_count=8`` must be set before JAX starts, so the
-work runs in a subprocess (this file's ``__main__``), bounded in time.
+``XLA_FLAGS=--xla_force_host_platform_device_count=N`` must be set before JAX starts, so both
+runs are subprocesses (this file's ``__main__``), started together and bounded in time.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ import numpy as np
 import pytest
 
 N_DEV = 8
+B = N_DEV  # one episode per device
+K = 2  # control steps per policy call: 3 calls, the last two read the memory
 TIMEOUT_S = 420
 
 
@@ -66,126 +69,154 @@ def _cheap_render(size):
     return render
 
 
-def _child(out_path):
-    """Runs under 8 forced host devices; writes a JSON of comparisons to ``out_path``."""
-    import jax
-    import jax.numpy as jnp
-
-    from tempofit_jax import sharding as sh
+def _setup():
+    """The bundle, env and harness policy functions both processes build identically."""
     from tempofit_jax.config import TempoFitConfig
-    from tempofit_jax.envs.rollout import make_rollout
     from tempofit_jax.envs import make_env
     from tempofit_jax.eval.adapter import task_tokenizer
     from tempofit_jax.eval.bundle import make_bundle
     from tempofit_jax.eval.harness import policy_fns
-    from tempofit_jax.models import pi0
     from tempofit_jax.train.configs import PI05_SMALL_TEST
     from tempofit_jax.train.normalize import compute_norm_stats
     from tempofit_jax.train.text import SuiteTokenizer
 
-    assert len(jax.devices()) == N_DEV, jax.devices()
-    t0 = time.time()
-    b = N_DEV
     r = np.random.default_rng(0)
     norm = compute_norm_stats(r.normal(size=(100, 4)) * 0.1, r.uniform(-1, 1, (100, 4)))
     bundle = make_bundle(_numpy_params(PI05_SMALL_TEST, 0), PI05_SMALL_TEST, norm, SuiteTokenizer.load())
     tok = task_tokenizer(bundle.tokenizer.encode, bundle.tokenizer.bos_id, bundle.model.max_token_len,
                          discrete_state=bundle.model.discrete_state_input)
     # the ray-cast renderer compiles for minutes on a loaded CPU: a stand-in camera
-    env = make_env(bundle.env_config("stove_toggle", max_steps=6, substeps=4), tokenizer=tok,
+    env = make_env(bundle.env_config("stove_toggle", max_steps=3 * K, substeps=4), tokenizer=tok,
                    renderer_factory=lambda mj, cams, h, w, **_: _cheap_render(h))
-    tf = TempoFitConfig(capacity=4)
-    policy, policy_fn, reset_fn = policy_fns(bundle, tf, 2)
-    k = 2  # control steps per policy call: 3 calls, the last two read the memory
-    kw = dict(replan_every=k, reset_fn=reset_fn, max_steps=3 * k, record=True, privileged=True)
-    k_env, k_pol = jax.random.key(7), jax.random.key(8)
-    wipe = jnp.zeros((b,), bool)
+    policy, policy_fn, reset_fn = policy_fns(bundle, TempoFitConfig(capacity=4), 2)
+    kw = dict(replan_every=K, reset_fn=reset_fn, max_steps=3 * K, record=True, privileged=True)
+    return bundle, env, policy, policy_fn, kw
+
+
+def _arrays(res) -> dict:
+    """What the parent compares: host arrays of a RolloutResult."""
+    out = {"success": res.success, "length": res.length, "actions": res.actions,
+           "qpos": res.final_state.data.qpos, "memory_k": res.policy_state[1].memory.k}
+    out.update({f"frames_{c}": v for c, v in res.frames.items()})
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def _save(out_dir, name, arrays, meta):
+    np.savez(os.path.join(out_dir, name + ".tmp.npz"), **arrays)
+    os.replace(os.path.join(out_dir, name + ".tmp.npz"), os.path.join(out_dir, name + ".npz"))
+    with open(os.path.join(out_dir, name + ".json.tmp"), "w") as f:
+        json.dump(meta, f)
+    os.replace(os.path.join(out_dir, name + ".json.tmp"), os.path.join(out_dir, name + ".json"))
+
+
+def _child_one_device(out_dir):
+    """The plain (unsharded) harness rollout in a process that has exactly one device."""
+    import jax
+    import jax.numpy as jnp
+
+    from tempofit_jax.envs.rollout import make_rollout
+
+    assert len(jax.devices()) == 1, jax.devices()
+    t0 = time.time()
+    bundle, env, policy, policy_fn, kw = _setup()
+    run = make_rollout(env, policy_fn, B, **kw)
+    res = jax.device_get(run((bundle.params, policy.init_state(B, jax.random.key(8)), jnp.zeros((B,), bool)),
+                             jax.random.key(7)))
+    _save(out_dir, "one", _arrays(res), {"seconds": time.time() - t0})
+
+
+def _child_sharded(out_dir):
+    """The same rollout over 8 devices, then the FSDP policy step replaying its observations."""
+    import jax
+    import jax.numpy as jnp
+
+    from tempofit_jax import sharding as sh
+
+    assert len(jax.devices()) == N_DEV, jax.devices()
+    t0 = time.time()
+    bundle, env, policy, policy_fn, kw = _setup()
     out = {}
-
-    # --- one device (an unsharded jit runs on device 0)
-    ref_run = make_rollout(env, policy_fn, b, **kw)
-    ref = jax.device_get(ref_run((bundle.params, policy.init_state(b, k_pol), wipe), k_env))
-
-    # --- 8 devices
     mesh = sh.make_mesh(N_DEV)
-    pstate0 = policy.init_state(b, k_pol)
-    ss = (sh.param_shardings(bundle.params, mesh), sh.episode_shardings(pstate0, mesh, b),
+    pstate0 = policy.init_state(B, jax.random.key(8))
+    ss = (sh.param_shardings(bundle.params, mesh), sh.episode_shardings(pstate0, mesh, B),
           sh.episode_sharding(mesh, 1))
-    run = sh.make_sharded_rollout(env, policy_fn, b, mesh, ss, **kw)
-    ps = sh.shard((bundle.params, pstate0, wipe), ss)
-    res = run(ps, k_env)
+    run = sh.make_sharded_rollout(env, policy_fn, B, mesh, ss, **kw)
+    res = run(sh.shard((bundle.params, pstate0, jnp.zeros((B,), bool)), ss), jax.random.key(7))
     jax.block_until_ready(res.success)
     out["success_shards"] = [list(s.data.shape) for s in res.success.addressable_shards]
     out["success_devices"] = len(res.success.sharding.device_set)
     out["mem_k_shard"] = list(res.policy_state[1].memory.k.addressable_shards[0].data.shape)
     res = jax.device_get(res)
-    out["success_equal"] = bool(np.array_equal(ref.success, res.success))
-    out["length_equal"] = bool(np.array_equal(ref.length, res.length))
-    out["length"] = np.asarray(res.length).tolist()
-    out["frames_equal"] = all(np.array_equal(ref.frames[c], res.frames[c]) for c in ref.frames)
-    out["qpos_maxdiff"] = float(np.abs(ref.final_state.data.qpos - res.final_state.data.qpos).max())
-    out["actions_maxdiff"] = float(np.abs(ref.actions - res.actions).max())
-    out["actions_spread"] = float(np.abs(ref.actions[:, 1:] - ref.actions[:, :1]).max())
-    out["memory_k_maxdiff"] = float(np.abs(ref.policy_state[1].memory.k - res.policy_state[1].memory.k).max())
     out["rollout_s"] = time.time() - t0
 
-    # --- the policy step alone, params FSDP-split over a (4, 2) mesh, replaying the observations
-    # the one-device rollout recorded: it must choose that rollout's actions
-    mesh2 = sh.make_mesh(N_DEV, fsdp=2)
-    sp = sh.shard_policy(policy, bundle.params, mesh2, b, min_fsdp_size=256)
-    n_split = sum(s.spec != () and any(a is not None for a in s.spec)
-                  for s in jax.tree.leaves(sp.params_shardings, is_leaf=lambda x: isinstance(x, sh.NamedSharding)))
-    out["fsdp_split_leaves"] = int(n_split)
+    # the policy step alone, params FSDP-split over a (4, 2) mesh, replaying the observations
+    # this rollout recorded: it must choose the rollout's actions
+    sp = sh.shard_policy(policy, bundle.params, sh.make_mesh(N_DEV, fsdp=2), B, min_fsdp_size=256)
+    leaves = jax.tree.leaves(sp.params_shardings, is_leaf=lambda x: isinstance(x, sh.NamedSharding))
     out["fsdp_layout"] = [[list(x.shape), [a if a is None else str(a) for a in s.spec]]
-                          for x, s in zip(jax.tree.leaves(bundle.params), jax.tree.leaves(
-                              sp.params_shardings, is_leaf=lambda x: isinstance(x, sh.NamedSharding)))]
+                          for x, s in zip(jax.tree.leaves(bundle.params), leaves)]
     params2 = sh.shard(bundle.params, sp.params_shardings)
-    st = sp.init_state(k_pol)
+    st = sp.init_state(jax.random.key(8))
     diffs = []
     for call in range(3):
-        t = call * k
-        instr = ref.info["instruction"][t]
-        obs = {"images": {c: v[t] for c, v in ref.frames.items()}, "proprio": ref.proprio[t],
+        t = call * K
+        instr = res.info["instruction"][t]
+        obs = {"images": {c: v[t] for c, v in res.frames.items()}, "proprio": res.proprio[t],
                "tokens": env.token_table[instr], "token_mask": env.mask_table[instr]}
         a_sh, st = sp.step(params2, st, bundle.adapter.env_observation(obs))
-        chunk = np.asarray(bundle.adapter.actions_to_env(jax.device_get(a_sh)))[:, :k]  # [B,k,4]
-        diffs.append(float(np.abs(chunk - np.swapaxes(ref.actions[t:t + k], 0, 1)).max()))
+        chunk = np.asarray(bundle.adapter.actions_to_env(jax.device_get(a_sh)))[:, :K]  # [B,K,4]
+        diffs.append(float(np.abs(chunk - np.swapaxes(res.actions[t:t + K], 0, 1)).max()))
     out["step_maxdiff"] = max(diffs)
     out["step_compiles"] = sp.step._cache_size()
     out["step_out_devices"] = len(a_sh.sharding.device_set)
-    out["total_s"] = time.time() - t0
-    tmp = out_path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(out, f)
-    os.replace(tmp, out_path)
+    out["seconds"] = time.time() - t0
+    _save(out_dir, "eight", _arrays(res), out)
 
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    path = str(tmp_path_factory.mktemp("shard") / "report.json")
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={N_DEV}").strip()
-    env["JAX_PLATFORMS"] = "cpu"
-    proc = subprocess.run([sys.executable, __file__, path], env=env, capture_output=True, text=True,
-                          timeout=TIMEOUT_S)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    with open(path) as f:
-        return json.load(f)
+    """Runs both processes concurrently (one device / 8 forced host devices); returns
+    (one-device arrays, 8-device arrays, 8-device measurements)."""
+    out_dir = str(tmp_path_factory.mktemp("shard"))
+    procs = []
+    for mode, n in (("one", 1), ("eight", N_DEV)):
+        env = dict(os.environ, JAX_PLATFORMS="cpu")
+        flags = [f for f in env.get("XLA_FLAGS", "").split() if "force_host_platform_device_count" not in f]
+        env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={n}"])
+        procs.append(subprocess.Popen([sys.executable, __file__, mode, out_dir], env=env, text=True,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE))
+    for p in procs:
+        try:
+            _, err = p.communicate(timeout=TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            raise
+        assert p.returncode == 0, err[-4000:]
+    load = lambda n: dict(np.load(os.path.join(out_dir, n + ".npz")))  # noqa: E731
+    with open(os.path.join(out_dir, "eight.json")) as f:
+        meta = json.load(f)
+    return load("one"), load("eight"), meta
 
 
 def test_sharded_rollout_gives_the_same_episodes(report):
-    assert report["success_equal"] and report["length_equal"] and report["frames_equal"]
-    assert report["length"] == [6] * N_DEV
-    assert report["qpos_maxdiff"] <= 1e-5
-    assert report["actions_maxdiff"] <= 1e-5
-    assert report["actions_spread"] > 1e-3  # the episodes really differ (not a constant policy)
-    assert report["memory_k_maxdiff"] <= 1e-4
+    one, eight, _ = report
+    np.testing.assert_array_equal(one["success"], eight["success"])
+    np.testing.assert_array_equal(one["length"], eight["length"])
+    assert eight["length"].tolist() == [3 * K] * B
+    for cam in ("base", "wrist"):
+        np.testing.assert_array_equal(one[f"frames_{cam}"], eight[f"frames_{cam}"])
+    np.testing.assert_allclose(eight["qpos"], one["qpos"], atol=1e-5)
+    np.testing.assert_allclose(eight["actions"], one["actions"], atol=1e-5)
+    assert np.abs(one["actions"][:, 1:] - one["actions"][:, :1]).max() > 1e-3  # episodes really differ
+    np.testing.assert_allclose(eight["memory_k"], one["memory_k"], atol=1e-4)
 
 
 def test_sharded_rollout_splits_the_episodes(report):
-    assert report["success_devices"] == N_DEV
-    assert report["success_shards"] == [[1]] * N_DEV
-    assert report["mem_k_shard"][1] == 1  # KVMemory k [M,B,C,S,K,H]: one episode per device
+    _, _, meta = report
+    assert meta["success_devices"] == N_DEV
+    assert meta["success_shards"] == [[1]] * N_DEV
+    assert meta["mem_k_shard"][1] == 1  # KVMemory k [M,B,C,S,K,H]: one episode per device
 
 
 def _expected_fsdp_axis(shape, f=2, min_size=256):
@@ -200,17 +231,18 @@ def _expected_fsdp_axis(shape, f=2, min_size=256):
     return best
 
 
-def test_fsdp_policy_step_matches_one_device(report):
-    assert report["fsdp_split_leaves"] > 0
-    for shape, spec in report["fsdp_layout"]:
+def test_fsdp_policy_step_matches_the_rollout(report):
+    _, _, meta = report
+    assert sum(any(a is not None for a in spec) for _, spec in meta["fsdp_layout"]) > 0
+    for shape, spec in meta["fsdp_layout"]:
         axis = _expected_fsdp_axis(shape)
         got = [i for i, a in enumerate(spec) if a is not None]
         assert got == ([] if axis is None else [axis]), (shape, spec)
         assert all(spec[i] == "fsdp" for i in got)
-    assert report["step_maxdiff"] <= 1e-5
-    assert report["step_compiles"] == 1  # three calls, one compile
-    assert report["step_out_devices"] == N_DEV
+    assert meta["step_maxdiff"] <= 1e-5
+    assert meta["step_compiles"] == 1  # three calls, one compile
+    assert meta["step_out_devices"] == N_DEV
 
 
 if __name__ == "__main__":
-    _child(sys.argv[1])
+    {"one": _child_one_device, "eight": _child_sharded}[sys.argv[1]](sys.argv[2])
