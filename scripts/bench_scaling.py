@@ -17,6 +17,8 @@ the batch; efficiency(n) = (episodes/s on n) / (n x episodes/s on 1).
     # CPU smoke run: 4 forced host "devices" SHARE the machine's cores (no real speed-up)
     XLA_FLAGS=--xla_force_host_platform_device_count=4 python scripts/bench_scaling.py \\
         --config pi05_small_test --episodes-per-device 1 --max-steps 4 --repeats 1
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 python scripts/bench_scaling.py --full-size \\
+        --full-config pi05_tiny --devices 1 2 --episodes-per-device 1 --calls 2 --repeats 1
 
 Writes ``bench_scaling.json`` and ``bench_scaling.md`` (atomically) to ``--out-dir``, with the
 device kind, jax version and host; prints the table. Compile time is excluded (one warm-up run
@@ -38,6 +40,7 @@ import tyro
 @dataclasses.dataclass(frozen=True)
 class Args:
     full_size: bool = False  # π0.5 pi05_libero policy_step instead of the small policy's rollouts
+    full_config: str = "pi05_libero"  # --full-size model config (a *_tiny one for a CPU smoke run)
     config: str = "pi05_small"  # small-policy model config (train.configs.get_config) when no --policy
     policy: Path | None = None  # a trained policy bundle (scripts/train.py run dir) instead of random weights
     task: str = "stove_toggle"  # suite task of the small-policy rollouts
@@ -144,7 +147,7 @@ def bench_full(args: Args, counts: list[int]) -> list[dict]:
     from tempofit_jax.models.pi0 import init_params
     from tempofit_jax.policy import make_policy
 
-    cfg = get_model_config("pi05_libero", dtype="bfloat16")
+    cfg = get_model_config(args.full_config, dtype="bfloat16")
     policy = make_policy(cfg, TempoFitConfig(capacity=args.capacity), num_steps=args.num_flow_steps)
     shapes = jax.eval_shape(lambda k: init_params(cfg, k), jax.random.key(0))
     rows = []
@@ -191,7 +194,9 @@ def main(args: Args) -> dict:
     for r in rows:
         r["efficiency"] = r["episodes_per_s"] / (r["devices"] * base)
     dev = jax.devices()[0]
-    meta = {"benchmark": "full-size pi05_libero policy_step" if args.full_size else f"small-policy rollouts ({args.task})",
+    name = (f"full-size {args.full_config} + TempoFit C={args.capacity} policy_step" if args.full_size
+            else f"small-policy rollouts ({args.task}, TempoFit C={args.capacity})")
+    meta = {"benchmark": name,
             "device_kind": dev.device_kind, "platform": dev.platform, "device_count": avail,
             "process_count": jax.process_count(), "distributed": plan.source, "jax": jax.__version__,
             "host": platform.node(), "args": {k: str(v) for k, v in dataclasses.asdict(args).items()}}
