@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.sharding import PartitionSpec as P
 
 from tempofit_jax import sharding as sh
 from tempofit_jax.config import TempoFitConfig, get_model_config
@@ -131,5 +130,6 @@ def test_batch_must_divide_the_mesh():
     m = sh.make_mesh(1)
     sh.check_divisible("x", 5, m)  # one device: any batch
     fake = type("M", (), {"size": 4, "shape": {"data": 4, "fsdp": 1}})()
-    with pytest.raises(ValueError, match=r"episode batch \(6\) must be a multiple of the number of devices in the mesh \(4"):
+    msg = r"episode batch \(6\) must be a multiple of the number of devices in the mesh \(4"
+    with pytest.raises(ValueError, match=msg):
         sh.check_divisible("make_sharded_rollout", 6, fake)
