@@ -10,11 +10,18 @@
 
 Writes ``table.md`` (printed too), ``results.json`` and ``success.png`` to ``--out-dir``
 (``search.json`` with ``--search``; ``episode.gif`` with ``--gif``).
+
+    # the same, episodes split over 8 GPUs (multi-host: the JAX_COORDINATOR_ADDRESS /
+    # JAX_NUM_PROCESSES / JAX_PROCESS_ID env vars, or SLURM / Open MPI, start jax.distributed)
+    python scripts/evaluate.py --variants memoryless tempofit --episodes 400 --batch 400 --devices 8
 """
 
 import tyro
 
 from tempofit_jax.eval.cli import EvaluateArgs, run
+from tempofit_jax.sharding import initialize_distributed
 
 if __name__ == "__main__":
-    run(tyro.cli(EvaluateArgs))
+    args = tyro.cli(EvaluateArgs)
+    initialize_distributed()  # before any JAX computation; a no-op on one host
+    run(args)

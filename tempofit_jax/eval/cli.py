@@ -35,6 +35,10 @@ class EvaluateArgs:
         choice on the test seeds as the variant ``searched``.
       search_widths: layer-window widths the search tries.
       search_betas / search_capacities: β and C values the search tries.
+      devices: split each batch's episodes over this many devices (None: one device); ``batch``
+        must be a multiple of it. Multi-host: ``jax.distributed`` is initialized from the standard
+        env vars (``tempofit_jax.sharding.initialize_distributed``).
+      fsdp: split the params over this many of those devices (1: replicated).
       gif: write ``episode.gif`` (memoryless vs tempofit, the first episode where they differ).
       progress: progress bar.
     """
@@ -53,6 +57,8 @@ class EvaluateArgs:
     search_betas: tuple[float, ...] = BETAS
     search_capacities: tuple[int, ...] = CAPACITIES
     gif: bool = False
+    devices: int | None = None
+    fsdp: int = 1
     progress: bool = True
 
 
@@ -79,7 +85,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     names = list(table4) if tuple(args.variants) == ("all",) else list(args.variants)
     variants = select(table4, names)
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
-                     max_steps=args.max_steps, num_flow_steps=args.num_flow_steps)
+                     max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, devices=args.devices,
+                     fsdp=args.fsdp)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs

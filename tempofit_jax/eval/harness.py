@@ -23,6 +23,7 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
+from tempofit_jax import sharding
 from tempofit_jax.config import TempoFitConfig
 from tempofit_jax.envs.config import TASK_NAMES
 from tempofit_jax.envs.rollout import make_rollout
@@ -45,6 +46,10 @@ class EvalConfig:
       replan_every: control steps executed per policy call (one "frame" of memory per call).
       max_steps: control-step budget per episode (None = the task's default).
       num_flow_steps: Euler steps of the flow sampler.
+      devices: None = one device (unsharded); n = split each batch's episodes over the first n
+        of ``jax.devices()`` (``tempofit_jax.sharding``; ``batch`` must be a multiple of n).
+        The same seeds give the same episodes on any n.
+      fsdp: params split over this many of those devices (1 = replicated).
     """
 
     tasks: tuple[str, ...] = TASK_NAMES
@@ -54,6 +59,8 @@ class EvalConfig:
     replan_every: int = 5
     max_steps: int | None = None
     num_flow_steps: int = 10
+    devices: int | None = None
+    fsdp: int = 1
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in TASK_NAMES]
@@ -109,12 +116,23 @@ class TaskRunner:
         self.n_batches = math.ceil(cfg.episodes / self.b)
         self.policy, self.policy_fn, self.reset_fn = policy_fns(bundle, tempofit, cfg.num_flow_steps)
         self._runs = {}
+        self.mesh = None if cfg.devices is None else sharding.make_mesh(cfg.devices, fsdp=cfg.fsdp)
+        if self.mesh is not None:
+            sharding.check_divisible("EvalConfig.batch", self.b, self.mesh)
 
     def _run_fn(self, record: bool):
         if record not in self._runs:
-            self._runs[record] = make_rollout(
-                self.env, self.policy_fn, self.b, replan_every=self.cfg.replan_every, reset_fn=self.reset_fn,
-                max_steps=self.cfg.max_steps, record=record)
+            kw = dict(replan_every=self.cfg.replan_every, reset_fn=self.reset_fn, max_steps=self.cfg.max_steps,
+                      record=record)
+            if self.mesh is None:
+                self._runs[record] = make_rollout(self.env, self.policy_fn, self.b, **kw)
+            else:
+                state = jax.eval_shape(lambda k: self.policy.init_state(self.b, k), jax.random.key(0))
+                shardings = (sharding.param_shardings(self.bundle.params, self.mesh),
+                             sharding.episode_shardings(state, self.mesh, self.b),
+                             sharding.episode_sharding(self.mesh, 1))
+                self._runs[record] = sharding.make_sharded_rollout(self.env, self.policy_fn, self.b, self.mesh,
+                                                                   shardings, **kw)
         return self._runs[record]
 
     def run(self, *, wipe: bool = False, record_episode: int | None = None, seed: int | None = None):
@@ -131,12 +149,12 @@ class TaskRunner:
             record = record_episode is not None and j == record_episode // b
             ps = (self.bundle.params, self.policy.init_state(b, k_pol), wipe_mask)
             r = self._run_fn(record)(ps, k_env)
-            succ.append(np.asarray(r.success))
-            length.append(np.asarray(r.length))
+            succ.append(sharding.to_host(r.success))
+            length.append(sharding.to_host(r.length))
             if record:
                 i = record_episode % b
                 n = max(1, int(length[-1][i]))
-                frames = {c: np.asarray(v[:n, i]) for c, v in r.frames.items()}
+                frames = {c: sharding.to_host(v)[:n, i] for c, v in r.frames.items()}
         s = np.concatenate(succ)[: cfg.episodes]
         l = np.concatenate(length)[: cfg.episodes]
         return TaskResult(self.env.config.task, tuple(bool(x) for x in s), tuple(int(x) for x in l)), frames
