@@ -73,26 +73,9 @@ def _observation(cfg, batch: int, seed: int):
 
 def _params(cfg, seed: int):
     """Random weights drawn with NumPy in the model's tree (no XLA compile of an init)."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
     from tempofit_jax.models import pi0
 
-    rng = np.random.default_rng(seed)
-
-    def leaf(path, sds):
-        last = str(getattr(path[-1], "key", path[-1]))
-        x = rng.normal(size=sds.shape)
-        if last == "scale":
-            x = 1.0 + 0.1 * x
-        elif last == "bias":
-            x = 0.1 * x
-        elif len(sds.shape) >= 2 and last != "input_embedding":
-            x = x / np.sqrt(sds.shape[-2])
-        return jnp.asarray(x, sds.dtype)
-
-    return jax.tree_util.tree_map_with_path(leaf, pi0.param_shapes(cfg))
+    return pi0.init_params_numpy(cfg, seed)
 
 
 def _tree_bytes(tree) -> int:

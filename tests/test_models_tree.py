@@ -105,3 +105,21 @@ def test_config_errors_name_the_field():
         get_model_config("pi0", dtype="float16")
     with pytest.raises(ValueError, match="image_size"):
         dataclasses.replace(SO400M_14, image_size=100)
+
+
+def test_init_params_numpy_has_the_tree_and_statistics():
+    """The NumPy init gives init_params' exact tree (paths, shapes, dtypes), deterministic per
+    seed, with norm scales around 1 and fan-in scaled kernels."""
+    cfg = MODEL_CONFIGS["pi05_tiny"]
+    a, b = pi0.init_params_numpy(cfg, 3), pi0.init_params_numpy(cfg, 3)
+    want = pi0.param_shapes(cfg)
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(want)
+    for x, s in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(want)):
+        assert x.shape == s.shape and x.dtype == s.dtype
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    scale = np.asarray(a["PaliGemma"]["llm"]["final_norm"]["scale"])
+    assert abs(scale.mean() - 1.0) < 0.1
+    w = np.asarray(a["PaliGemma"]["llm"]["layers"]["mlp"]["linear"])  # [L, mlp, width]
+    assert abs(w.std() * np.sqrt(w.shape[-2]) - 1.0) < 0.1
+    c = pi0.init_params_numpy(cfg, 4)
+    assert not np.array_equal(np.asarray(c["action_in_proj"]["kernel"]), np.asarray(a["action_in_proj"]["kernel"]))

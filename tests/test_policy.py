@@ -57,23 +57,8 @@ def expected_prefix_mask(obs):
 
 
 def numpy_params(cfg, seed):
-    """Random params in the model's tree (shapes from ``param_shapes``), drawn with NumPy: no
-    XLA compile (the threefry init compiles for a minute on a loaded 2-core CPU). Weights
-    N(0, 1/fan_in) with fan_in the second-to-last axis, biases 0.1·N, norm scales 1 + 0.1·N."""
-    rng = np.random.default_rng(seed)
-
-    def leaf(path, sds):
-        last = str(getattr(path[-1], "key", path[-1]))
-        x = rng.normal(size=sds.shape)
-        if last == "scale":
-            x = 1.0 + 0.1 * x
-        elif last == "bias":
-            x = 0.1 * x
-        elif len(sds.shape) >= 2 and last != "input_embedding":
-            x = x / np.sqrt(sds.shape[-2])
-        return jnp.asarray(x, sds.dtype)
-
-    return jax.tree_util.tree_map_with_path(leaf, pi0.param_shapes(cfg))
+    """Random params drawn with NumPy (no threefry init compile)."""
+    return pi0.init_params_numpy(cfg, seed)
 
 
 @pytest.fixture(scope="module")

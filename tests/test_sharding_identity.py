@@ -32,25 +32,9 @@ TIMEOUT_S = 420
 
 def _numpy_params(cfg, seed):
     """Random params in the model's tree drawn with NumPy (no threefry init compile)."""
-    import jax
-    import jax.numpy as jnp
-
     from tempofit_jax.models import pi0
 
-    rng = np.random.default_rng(seed)
-
-    def leaf(path, sds):
-        last = str(getattr(path[-1], "key", path[-1]))
-        x = rng.normal(size=sds.shape)
-        if last == "scale":
-            x = 1.0 + 0.1 * x
-        elif last == "bias":
-            x = 0.1 * x
-        elif len(sds.shape) >= 2 and last != "input_embedding":
-            x = x / np.sqrt(sds.shape[-2])
-        return jnp.asarray(x, sds.dtype)
-
-    return jax.tree_util.tree_map_with_path(leaf, pi0.param_shapes(cfg))
+    return pi0.init_params_numpy(cfg, seed)
 
 
 def _cheap_render(size):

@@ -477,6 +477,27 @@ def init_params(config: Pi0Config, rng) -> dict:
     return params
 
 
+def init_params_numpy(config: Pi0Config, seed: int = 0) -> dict:
+    """Random params in openpi's tree drawn with NumPy: no XLA compile of an init (the threefry
+    init of ``init_params`` compiles for about a minute on a small CPU). Weights are
+    N(0, 1/fan_in) with fan_in the second-to-last axis, biases 0.1·N(0,1), norm scales
+    1 + 0.1·N(0,1), the token embedding N(0,1). For tests, benchmarks and smoke runs."""
+    rng = np.random.default_rng(seed)
+
+    def leaf(path, sds):
+        last = str(getattr(path[-1], "key", path[-1]))
+        x = rng.normal(size=sds.shape)
+        if last == "scale":
+            x = 1.0 + 0.1 * x
+        elif last == "bias":
+            x = 0.1 * x
+        elif len(sds.shape) >= 2 and last != "input_embedding":
+            x = x / np.sqrt(sds.shape[-2])
+        return jnp.asarray(x, sds.dtype)
+
+    return jax.tree_util.tree_map_with_path(leaf, param_shapes(config))
+
+
 def param_shapes(config: Pi0Config) -> dict:
     """The param tree of ``config`` as ``jax.ShapeDtypeStruct`` leaves (no memory allocated)."""
     return jax.eval_shape(lambda: init_params(config, jax.random.key(0)))
