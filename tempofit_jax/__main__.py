@@ -40,7 +40,7 @@ def _parity(argv: list[str]) -> int:
         rows = parity.check_fixture(d, args.dtype)
         print(parity.format_table(rows), flush=True)
         bad = [r.name for r in rows if not r.ok]
-        print(f"{len(rows) - len(bad)}/{len(rows)} outputs within tolerance\n", flush=True)
+        print(flush=True)
         if bad:
             failed.append((d.name, bad))
     if failed:
