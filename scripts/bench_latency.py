@@ -322,10 +322,15 @@ def _table(results: list[dict], base: dict | None) -> str:
     return "\n".join(lines)
 
 
+def _write_text(path: Path, text: str) -> None:
+    from tempofit_jax.convert.atomic import atomic_path
+
+    with atomic_path(path, force=True) as tmp:
+        tmp.write_text(text)
+
+
 def _write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    tmp.replace(path)
+    _write_text(path, json.dumps(obj, indent=2))
 
 
 def main(args: Args) -> None:
@@ -363,9 +368,7 @@ def main(args: Args) -> None:
     if split:
         md += ["## split (B=1) and ceilings", "", "| quantity | value |", "|---|---|"]
         md += [f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in split.items()]
-    tmp = args.out_dir / "bench_latency.md.tmp"
-    tmp.write_text("\n".join(md) + "\n")
-    tmp.replace(args.out_dir / "bench_latency.md")
+    _write_text(args.out_dir / "bench_latency.md", "\n".join(md) + "\n")
     print("\n".join(md))
 
 

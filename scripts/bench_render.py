@@ -14,7 +14,6 @@ import dataclasses
 import json
 import os
 import platform
-import tempfile
 import time
 
 import jax
@@ -94,11 +93,10 @@ def main(args: Args) -> dict:
               f"{r['images_per_s']:>10.1f} {r['ms_per_image']:>9.2f} "
               f"{r['cpu_ms_per_image']:>13.2f}")
     if args.out:
-        out_dir = os.path.dirname(os.path.abspath(args.out))
-        fd, tmp = tempfile.mkstemp(prefix=".bench_render.", suffix=".json", dir=out_dir)
-        with os.fdopen(fd, "w") as f:
-            json.dump(result, f, indent=2)
-        os.replace(tmp, args.out)
+        from tempofit_jax.convert.atomic import atomic_path
+
+        with atomic_path(args.out, force=True) as tmp:
+            tmp.write_text(json.dumps(result, indent=2))
     return result
 
 

@@ -42,14 +42,15 @@ def atomic_path(dst: str | os.PathLike, *, force: bool = False) -> Iterator[Path
     dst = Path(dst).absolute()
     check_destination(dst, force)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.parent / f".{dst.name}.tmp-{uuid.uuid4().hex[:12]}"
+    # the temp name ends in dst's name, so writers that pick a format by extension still can
+    tmp = dst.parent / f".tmp-{uuid.uuid4().hex[:12]}-{dst.name}"
     try:
         yield tmp
         if not tmp.exists():
             raise FileNotFoundError(f"atomic write of {dst}: nothing was written to {tmp}")
         if dst.exists() or dst.is_symlink():
             check_destination(dst, force)  # someone created it meanwhile
-            old = dst.parent / f".{dst.name}.old-{uuid.uuid4().hex[:12]}"
+            old = dst.parent / f".old-{uuid.uuid4().hex[:12]}-{dst.name}"
             os.replace(dst, old)
             try:
                 os.replace(tmp, dst)

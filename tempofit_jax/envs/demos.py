@@ -12,12 +12,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from typing import Iterator
 
 import jax
 import numpy as np
 
+from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.envs.config import EnvConfig
 from tempofit_jax.envs.expert import expert_state, make_expert
 from tempofit_jax.envs.rollout import make_rollout
@@ -28,16 +28,8 @@ CHUNK_KEYS = ("images", "proprio", "actions", "valid", "length", "success", "tas
 
 
 def _atomic_write(path: str, write_fn) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_", suffix=os.path.splitext(path)[1])
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write_fn(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, force=True) as tmp, open(tmp, "wb") as f:
+        write_fn(f)
 
 
 def record_to_chunk(result, env, seed: int) -> dict:

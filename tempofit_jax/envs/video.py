@@ -2,18 +2,18 @@
 
 Frames are uint8 RGB: a clip is `[T, H, W, 3]`, one time step of several cameras is
 `[n_cams, H, W, 3]` (what `render.make_renderer` returns). Every file is written atomically
-(a temporary file in the target directory, then `os.replace`). Text labels use a built-in
+(`tempofit_jax.convert.atomic.atomic_path`: a temporary file beside the target, then a rename). Text labels use a built-in
 3x5 bitmap font (upper-case letters, digits, common punctuation), so no font dependency.
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
+
+from tempofit_jax.convert.atomic import atomic_path
 
 __all__ = ["save_gif", "save_mp4", "save_png", "contact_sheet", "tile_cameras", "draw_text",
            "text_size"]
@@ -39,18 +39,9 @@ def _check_fps(fps) -> float:
 
 def _atomic_write(path, write: Callable[[str], None]) -> Path:
     """Call write(tmp_path) on a temp file next to `path` (same suffix), then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    with atomic_path(path, force=True) as tmp:
+        write(str(tmp))
+    return Path(path)
 
 
 def save_gif(frames, path, fps: float = 10.0, *, loop: int = 0) -> Path:

@@ -198,12 +198,8 @@ def train_sentencepiece(texts: Iterable[str], vocab_size: int, out_path: str | o
     sp = spm.SentencePieceProcessor(model_proto=proto)
     if sp.vocab_size() > vocab_size:
         raise RuntimeError(f"trained vocabulary has {sp.vocab_size()} pieces > vocab_size={vocab_size}")
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    try:
+    from tempofit_jax.convert.atomic import atomic_path
+
+    with atomic_path(out_path, force=True) as tmp:
         tmp.write_bytes(proto)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     return int(sp.vocab_size())
