@@ -81,3 +81,18 @@ def test_resume_continues_from_checkpoint(first_run):
     after = load_params(out2 / "params")
     diff = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after)))
     assert diff > 0
+
+
+def test_time_budget_stops_saves_and_exports(first_run):
+    tmp, _ = first_run
+    args = _args(tmp, 40)
+    cfg = args.train.__class__(**{**args.train.__dict__, "out_dir": str(tmp / "budget"), "time_budget_s": 1e-9})
+    out = run(args.__class__(**{**args.__dict__, "train": cfg}), echo=lambda s: None)
+    info = json.loads((out / "run_info.json").read_text())
+    # the budget is checked before every step but the first: exactly one step ran
+    assert info["stopped_at_time_budget"] is True and info["steps"] == 1 and info["steps_planned"] == 40
+    rows = [json.loads(l) for l in (out / "loss_log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1]
+    assert load_params(out / "params") is not None and (out / "checkpoints").exists()
+    with pytest.raises(ValueError, match="time_budget_s"):
+        TrainConfig(time_budget_s=0.0)

@@ -115,6 +115,9 @@ class TrainConfig:
       log_every / save_every: logging and checkpoint periods (steps).
       seed: init and batch-sampling seed.
       param_dtype_export: dtype of the shipped params.
+      time_budget_s: wall-clock cap (seconds) on the optimizer loop of this session (compile
+        included); when it is reached the run saves a checkpoint and exports the EMA params of
+        the step it got to (``run_info.json`` says so), and re-running resumes. None = no cap.
     """
 
     model: str = "pi05_small"
@@ -126,6 +129,7 @@ class TrainConfig:
     save_every: int = 500
     seed: int = 0
     param_dtype_export: Literal["bfloat16", "float32"] = "bfloat16"
+    time_budget_s: float | None = None
     optim: OptimConfig = OptimConfig(peak_lr=3e-4, warmup_steps=200, end_lr=3e-5)
     data: DataConfig = DataConfig()
 
@@ -133,4 +137,6 @@ class TrainConfig:
         if self.steps < 1 or self.batch_size < 1 or self.log_every < 1 or self.save_every < 1:
             raise ValueError(f"TrainConfig: steps, batch_size, log_every, save_every must be >= 1, got "
                              f"{self.steps}, {self.batch_size}, {self.log_every}, {self.save_every}")
+        if self.time_budget_s is not None and not self.time_budget_s > 0:
+            raise ValueError(f"TrainConfig.time_budget_s must be > 0 or None, got {self.time_budget_s}")
         self.optim.total(self.steps)  # the schedule must fit the run

@@ -103,18 +103,35 @@ def concat_demos(parts: list[dict]) -> FrameData:
     )
 
 
+def compile_recorders(envs: dict, n_episodes: int, *, replan_every: int = 5, workers: int = 1) -> list:
+    """One compiled :func:`make_recorder` per env, ahead of time; ``workers > 1`` compiles them
+    in that many threads at once (XLA compiles outside the GIL: on a many-core host the
+    seven suite tasks then compile in about the time of the slowest one)."""
+    recs = [make_recorder(env, n_episodes, replan_every=replan_every) for env in envs.values()]
+    key = jax.random.key(0)
+    compile_one = lambda r: r.lower(key).compile()
+    if workers <= 1 or len(recs) == 1:
+        return [compile_one(r) for r in recs]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(compile_one, recs))
+
+
 def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed: int, *,
-                   replan_every: int = 5, progress=None, only_successful: bool = True
-                   ) -> tuple[FrameData, list[DemoStats]]:
+                   replan_every: int = 5, progress=None, only_successful: bool = True,
+                   compile_workers: int = 1) -> tuple[FrameData, list[DemoStats]]:
     """Expert demos of every env in ``envs`` (task name -> Env, in task-index order).
 
     Returns the frames and per-task statistics. ``progress``: optional ``callable(n)`` called
-    after each batch with the episodes simulated.
+    after each batch with the episodes simulated. ``compile_workers``: threads compiling the
+    per-task recorders up front (:func:`compile_recorders`).
     """
     parts, stats, offset = [], [], 0
+    b = min(envs_per_batch, episodes_per_task)
+    recorders = compile_recorders(envs, b, replan_every=replan_every, workers=compile_workers)
     for i, (name, env) in enumerate(envs.items()):
-        b = min(envs_per_batch, episodes_per_task)
-        record = make_recorder(env, b, replan_every=replan_every)
+        record = recorders[i]
         n_batches = math.ceil(episodes_per_task / b)
         keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), i), n_batches)
         kept = frames = solved = 0

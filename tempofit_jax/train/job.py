@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from pathlib import Path
 
@@ -31,6 +32,12 @@ class TrainArgs:
         (lets a resumed run skip the simulation).
       max_steps: cap on each demo episode's control steps (None = the task's default; tests).
       progress: show progress bars.
+      job_budget_s: wall-clock cap (seconds) on the whole job: the optimizer loop gets what is
+        left after the tokenizer and the demos, less ``export_reserve_s`` (it sets
+        ``TrainConfig.time_budget_s``, or lowers it). None = no cap.
+      export_reserve_s: seconds kept back for the checkpoint, the export and the plots.
+      compile_workers: threads compiling the per-task demo recorders at once (0 = one per
+        CPU core, at most one per task).
     """
 
     train: TrainConfig = TrainConfig()
@@ -39,6 +46,9 @@ class TrainArgs:
     demo_cache: Path | None = None
     max_steps: int | None = None
     progress: bool = True
+    compile_workers: int = 0
+    job_budget_s: float | None = None
+    export_reserve_s: float = 30.0
 
 
 _FIELDS = ("state", "actions", "tokens", "token_mask", "episode_end", "task")
@@ -78,6 +88,7 @@ def run(args: TrainArgs, echo=print) -> Path:
     """The whole job; returns the run directory."""
     from tqdm.auto import tqdm
 
+    t_job = time.time()
     cfg = args.train
     if args.make_tokenizer:
         n = train_suite_tokenizer(args.tokenizer)
@@ -94,18 +105,28 @@ def run(args: TrainArgs, echo=print) -> Path:
         echo(f"read {data.n_frames} demo frames from {args.demo_cache}")
     else:
         envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps)
+        workers = args.compile_workers or min(len(envs), os.cpu_count() or 1)
         bar = tqdm(total=len(envs) * cfg.data.episodes_per_task, desc="demos", disable=not args.progress)
         data, demo_stats = generate_demos(envs, cfg.data.episodes_per_task, cfg.data.envs_per_batch,
                                           cfg.data.seed, replan_every=cfg.data.replan_every, progress=bar.update,
-                                          only_successful=cfg.data.only_successful)
+                                          only_successful=cfg.data.only_successful, compile_workers=workers)
         bar.close()
         for s in demo_stats:
             echo(f"  {s.task}: expert solved {s.solved}/{s.simulated}, kept {s.kept} episodes, {s.frames} frames")
         if args.demo_cache is not None:
             save_frames(data, Path(args.demo_cache))
     demo_s = time.time() - t0
+    echo(f"demos: {data.n_frames} frames in {demo_s:.1f} s")
     info = {"data_config": dataclasses.asdict(cfg.data), "demo_seconds": demo_s, "demo_max_steps": args.max_steps,
             "demo_stats": [s.to_json() for s in demo_stats] if demo_stats else "from cache"}
+    if args.job_budget_s is not None:
+        left = args.job_budget_s - (time.time() - t_job) - args.export_reserve_s
+        if left <= 0:
+            raise TimeoutError(f"TrainArgs.job_budget_s={args.job_budget_s}: the demos took {demo_s:.0f} s, "
+                               f"nothing is left for training (export reserve {args.export_reserve_s} s)")
+        budget = left if cfg.time_budget_s is None else min(left, cfg.time_budget_s)
+        cfg = dataclasses.replace(cfg, time_budget_s=budget)
+        echo(f"training budget: {budget:.0f} s")
     out = train(cfg, data, tokenizer, data_info=info, progress=args.progress)
     echo(f"policy bundle -> {out}")
     return out

@@ -109,9 +109,15 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
     dev_data = jax.device_put(data)
     t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=start, desc="train", disable=not progress, smoothing=0.1)
-    acc, last = [], None
+    acc, last, stopped_at_budget, first_step_s = [], None, False, None
     for step in range(start, cfg.steps):
+        if cfg.time_budget_s is not None and step > start and time.time() - t0 >= cfg.time_budget_s:
+            stopped_at_budget = True
+            break
         state, met = step_fn(state, dev_data, k_train)
+        if step == start:
+            jax.block_until_ready(met)
+            first_step_s = time.time() - t0  # compile + one step
         acc.append(met)
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
             mean = {k: float(np.mean([float(m[k]) for m in acc])) for k in acc[0]}
@@ -124,6 +130,10 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
             ckpt.save_state(mngr, state)
         bar.update(1)
     bar.close()
+    if acc:  # steps since the last logged one (a run stopped at its time budget)
+        mean = {k: float(np.mean([float(m[k]) for m in acc])) for k in acc[0]}
+        append_log(log_path, int(state.step), mean)
+        last = mean
     if int(state.step) > start or mngr.latest_step() != int(state.step):
         ckpt.save_state(mngr, state)
     mngr.close()
@@ -138,7 +148,11 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
         "model": cfg.model, "param_count": param_count(state.params),
         "params_bytes": ckpt.dir_size_bytes(out / "params"), "export_dtype": cfg.param_dtype_export,
         "frames": data.n_frames, "episodes": int(len(np.unique(np.asarray(data.episode_end)))),
-        "steps": int(state.step), "resumed_from": start, "train_seconds_this_session": train_s,
+        "steps": int(state.step), "steps_planned": cfg.steps, "stopped_at_time_budget": stopped_at_budget,
+        "resumed_from": start, "train_seconds_this_session": train_s,
+        "first_step_seconds": first_step_s,
+        "steps_per_second": ((int(state.step) - start - 1) / (train_s - first_step_s)
+                             if first_step_s is not None and int(state.step) - start > 1 else None),
         "final_logged": last or (rows[-1] if rows else None),
         "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
         **git_commit(), **(data_info or {}),
