@@ -9,6 +9,8 @@ Two on-disk layouts are read, told apart from the checkpoint metadata:
 
 from __future__ import annotations
 
+import inspect
+
 import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -168,6 +170,12 @@ def _saver() -> ocp.Checkpointer:
     not deep-copied first (orbax's default) and arrays are stored uncompressed (tensorstore
     would hold a compressed copy of every array in flight; float weights barely compress).
     openpi's ``restore_params`` reads the result like any orbax checkpoint."""
+    handler_kwargs = {}
+    if "deepcopy_host_arrays" in inspect.signature(ocp.type_handlers.NumpyHandler).parameters:
+        handler_kwargs["deepcopy_host_arrays"] = False  # orbax >= 0.11.x; older ones never copy
     registry = ocp.type_handlers.create_type_handler_registry(
-        (np.ndarray, ocp.type_handlers.NumpyHandler(deepcopy_host_arrays=False)))
-    return ocp.Checkpointer(ocp.PyTreeCheckpointHandler(type_handler_registry=registry, use_compression=False))
+        (np.ndarray, ocp.type_handlers.NumpyHandler(**handler_kwargs)))
+    handler_kwargs = {"type_handler_registry": registry}
+    if "use_compression" in inspect.signature(ocp.PyTreeCheckpointHandler).parameters:
+        handler_kwargs["use_compression"] = False
+    return ocp.Checkpointer(ocp.PyTreeCheckpointHandler(**handler_kwargs))
