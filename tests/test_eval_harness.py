@@ -102,3 +102,17 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
     assert cli_res["memoryless"][TASK] == res["memoryless"][TASK] and cli_res["tempofit"][TASK] == res["tf"][TASK]
     assert "Markovian control" not in printed[0]  # the control task was not run
     assert len(cache) == n_compiled
+
+
+def test_precompiled_rollouts_give_the_same_results(bundle, env, cache):
+    """Compiling the (variant, task) rollouts up front, in threads, changes nothing but when
+    they compile: same successes and lengths as the lazily compiled ones, and the executables
+    are reused (no second compile through the cache)."""
+    variants = {"memoryless": MEMORYLESS, "tempofit": TF, "C4": TempoFitConfig(capacity=4)}
+    lazy = evaluate(bundle, variants, CFG, envs={TASK: env}, runners=RunnerCache())
+    pre_cache = RunnerCache()
+    pre = evaluate(bundle, variants, CFG, envs={TASK: env}, runners=pre_cache, compile_workers=2)
+    assert pre == lazy
+    assert len(pre_cache) == 2  # memoryless shares the tempofit rollout
+    for r in pre_cache._runners.values():
+        assert not hasattr(r._runs[False], "lower")  # an executable, not a jit wrapper

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 from tempofit_jax.envs.config import TASK_NAMES
@@ -41,6 +42,8 @@ class EvaluateArgs:
       fsdp: split the params over this many of those devices (1: replicated).
       gif: write ``episode.gif`` (memoryless vs tempofit, the first episode where they differ).
       progress: progress bar.
+      compile_workers: threads compiling the (variant, task) rollouts up front (0 = one per CPU
+        core; 1 = compile each on first use).
     """
 
     policy: Path = BUNDLED_POLICY
@@ -60,6 +63,7 @@ class EvaluateArgs:
     devices: int | None = None
     fsdp: int = 1
     progress: bool = True
+    compile_workers: int = 1
 
 
 def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: str = CONTROL_TASK) -> str | None:
@@ -103,7 +107,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         variants = {**variants, "searched": sr.chosen}
 
     bar = tqdm(total=len(variants) * len(cfg.tasks), desc="evaluate (test seeds)", disable=not args.progress)
-    results = evaluate(bundle, variants, cfg, envs=envs, runners=runners,
+    workers = args.compile_workers or (os.cpu_count() or 1)
+    results = evaluate(bundle, variants, cfg, envs=envs, runners=runners, compile_workers=workers,
                        progress=lambda s: (bar.update(1), bar.set_postfix_str(s)))
     bar.close()
 

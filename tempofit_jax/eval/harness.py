@@ -135,6 +135,16 @@ class TaskRunner:
                                                                    shardings, **kw)
         return self._runs[record]
 
+    def compile(self, record: bool = False) -> None:
+        """Compile the rollout ahead of time (``jit(...).lower(...).compile()``) so that several
+        runners can compile at once (:func:`precompile`); later runs reuse the executable."""
+        fn = self._run_fn(record)
+        if not hasattr(fn, "lower"):  # already an executable (or not a jit object)
+            return
+        b = self.b
+        ps = (self.bundle.params, self.policy.init_state(b, jax.random.key(0)), jax.numpy.zeros((b,), bool))
+        self._runs[record] = fn.lower(ps, jax.random.key(0)).compile()
+
     def run(self, *, wipe: bool = False, record_episode: int | None = None, seed: int | None = None):
         """Returns (TaskResult, frames): frames (with ``record_episode`` = e) is
         {cam: uint8 [T, H, W, 3]} of episode e up to its end, else None. ``seed`` overrides
@@ -187,16 +197,40 @@ def _host_for_memoryless(variants: dict[str, TempoFitConfig]) -> TempoFitConfig 
     return None
 
 
+def precompile(runners: list[TaskRunner], workers: int) -> None:
+    """Compile the rollouts of ``runners`` in ``workers`` threads at once (XLA compiles outside
+    the GIL, so on a many-core host N rollouts compile in about the time of the slowest).
+    Sharded runners are left to compile on first use."""
+    todo = [r for r in runners if r.mesh is None]
+    if workers <= 1 or len(todo) <= 1:
+        for r in todo:
+            r.compile()
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        list(pool.map(lambda r: r.compile(), todo))
+
+
 def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, envs: dict | None = None,
              progress: Callable[[str], None] | None = None, share_memoryless: bool = True,
-             runners: RunnerCache | None = None) -> Results:
+             runners: RunnerCache | None = None, compile_workers: int = 1) -> Results:
     """Every variant on every task of ``cfg``. ``envs``: task -> Env (made from the bundle if
     None). ``progress(label)`` is called after each (variant, task). ``share_memoryless``: run
     memoryless variants on an enabled variant's compiled rollout with wiped memory.
-    ``runners``: a cache of compiled rollouts to reuse (and fill)."""
+    ``runners``: a cache of compiled rollouts to reuse (and fill). ``compile_workers > 1``:
+    compile every (variant, task) rollout up front in that many threads (:func:`precompile`)."""
     envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
     host = _host_for_memoryless(variants) if share_memoryless else None
     runners = RunnerCache() if runners is None else runners
+    if compile_workers > 1:
+        need = []
+        for task in cfg.tasks:
+            for tf in variants.values():
+                r = runners.get(bundle, envs[task], host if (not tf.enabled and host is not None) else tf, cfg)
+                if r not in need:
+                    need.append(r)
+        precompile(need, compile_workers)
     out: Results = {name: {} for name in variants}
     for task in cfg.tasks:
 
