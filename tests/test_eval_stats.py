@@ -113,3 +113,19 @@ def test_paper_variants_rows():
             cfg.resolved_layers(depth)
     with pytest.raises(ValueError, match="unknown variant"):
         select(v, ["tempofit", "nope"])
+
+
+def test_wilson_contains_its_point_estimate_exactly():
+    # regression: wilson_interval(0, 7) gave lo = 2.8e-17 > p = 0 (a negative error bar in plots)
+    for n in range(1, 300):
+        for k in (0, 1, n // 2, n - 1, n):
+            lo, hi = wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
+        assert wilson_interval(0, n)[0] == 0.0 and wilson_interval(n, n)[1] == 1.0
+
+
+def test_plot_with_all_zero_and_all_one_cells(tmp_path):
+    res = {"a": {"stove_toggle": TaskResult("stove_toggle", (False,) * 7, (5,) * 7)},
+           "b": {"stove_toggle": TaskResult("stove_toggle", (True,) * 7, (5,) * 7)}}
+    bar_plot(res, tmp_path / "edge.png")
+    assert (tmp_path / "edge.png").exists()

@@ -67,7 +67,7 @@ def bar_plot(results: Results, path: str | os.PathLike, *, title: str = "success
         lo = np.array([r.ci[0] for r in rs])
         hi = np.array([r.ci[1] for r in rs])
         ax.bar(x + (i - (len(variants) - 1) / 2) * width, 100 * rate, width,
-               yerr=100 * np.stack([rate - lo, hi - rate]), capsize=2, label=v)
+               yerr=100 * np.clip(np.stack([rate - lo, hi - rate]), 0.0, None), capsize=2, label=v)
     ax.set_xticks(x, groups, rotation=20, ha="right")
     ax.set_ylabel("success % (95 % Wilson)")
     ax.set_ylim(0, 105)

@@ -21,7 +21,11 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     denom = 1.0 + z2 / n
     centre = (p + z2 / (2 * n)) / denom
     half = z / denom * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # The exact bounds at the ends are 0 (no success) and 1 (all successes); in floating point
+    # centre - half can land a few ulp beside them, which would put p outside its own interval.
+    lo = 0.0 if successes == 0 else max(0.0, min(p, centre - half))
+    hi = 1.0 if successes == n else min(1.0, max(p, centre + half))
+    return lo, hi
 
 
 def intervals_overlap(a: tuple[float, float], b: tuple[float, float]) -> bool:
