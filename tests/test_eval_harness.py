@@ -116,3 +116,25 @@ def test_precompiled_rollouts_give_the_same_results(bundle, env, cache):
     assert len(pre_cache) == 2  # memoryless shares the tempofit rollout
     for r in pre_cache._runners.values():
         assert not hasattr(r._runs[False], "lower")  # an executable, not a jit wrapper
+
+
+def test_frame_stacking_variant(bundle, env, cache):
+    """``FrameStacking(k)`` runs the frozen policy on its last k frames: at the first call the
+    past frames are masked, so it acts as the memoryless policy (to rounding: the masked camera
+    tokens only change reduction lengths); from the second call on it sees frame t-1 and acts
+    differently. It gets its own rollout, never the memoryless twin of a TempoFit one."""
+    from tempofit_jax.eval.variants import FrameStacking, describe
+
+    ml, _ = _recorded_actions(cache.get(bundle, env, MEMORYLESS, CFG), False)
+    fs_runner = cache.get(bundle, env, FrameStacking(2), CFG)
+    assert fs_runner.policy.frame_stack == 2 and not fs_runner.policy.tempofit.enabled
+    fs, _ = _recorded_actions(fs_runner, False)
+    k = CFG.replan_every
+    np.testing.assert_allclose(fs[:k], ml[:k], atol=1e-4)
+    assert np.abs(fs[k:] - ml[k:]).max() > 1e-3
+    res = evaluate(bundle, {"memoryless": MEMORYLESS, "tf": TF, "fs2": FrameStacking(2)}, CFG,
+                   envs={TASK: env}, runners=cache)
+    assert res["fs2"][TASK] == fs_runner.run(seed=CFG.seed)[0]
+    assert "frame stacking" in describe(FrameStacking(2), 4)
+    with pytest.raises(ValueError, match="k must be >= 2"):
+        FrameStacking(1)

@@ -107,6 +107,8 @@ def test_paper_variants_rows():
     assert v["layers_default"].layers == default_memory_layers(12)
     assert [v[f"C{c}"].capacity for c in (4, 8, 16, 32)] == [4, 8, 16, 32]
     assert v["beta_0.5"].beta == 0.5
+    from tempofit_jax.eval.variants import FrameStacking, all_variants
+    assert all_variants(depth)["framestack_4"] == FrameStacking(4) and set(v) < set(all_variants(depth))
     # every row resolves against the model depth
     for cfg in v.values():
         if cfg.enabled:

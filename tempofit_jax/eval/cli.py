@@ -12,7 +12,7 @@ from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 from tempofit_jax.eval.search import layer_windows, search
-from tempofit_jax.eval.variants import BETAS, CAPACITIES, describe, paper_variants, select
+from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, select
 from tempofit_jax.eval.wilson import intervals_overlap
 from tempofit_jax.train.runinfo import write_json as write_plain_json
 
@@ -24,8 +24,8 @@ class EvaluateArgs:
     Attributes:
       policy: policy bundle directory.
       out_dir: output directory.
-      variants: names from the paper's Table IV rows (see ``eval.variants.paper_variants``), or
-        ``all``.
+      variants: names from the paper's Table IV rows (see ``eval.variants.paper_variants``) and
+        the frame-stacking baselines ``framestack_2`` / ``framestack_4``, or ``all``.
       tasks: suite tasks.
       episodes: seeded episodes per task and variant (the same seeds for every variant).
       batch: episodes simulated in parallel.
@@ -85,7 +85,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
 
     bundle = bundle or load_bundle(args.policy)
     depth = bundle.model.depth
-    table4 = paper_variants(depth)
+    table4 = all_variants(depth)
     names = list(table4) if tuple(args.variants) == ("all",) else list(args.variants)
     variants = select(table4, names)
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
@@ -124,7 +124,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     echo(text)
     (out / "table.md").write_text(text)
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
-            "variants": {n: dataclasses.asdict(c) for n, c in variants.items()},
+            "variants": {n: {"type": type(c).__name__, **dataclasses.asdict(c)} for n, c in variants.items()},
             "eval_config": dataclasses.asdict(cfg)}
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png")

@@ -11,12 +11,13 @@ larger run.
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 from pathlib import Path
 
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.envs.config import TASK_NAMES
-from tempofit_jax.eval.harness import EvalConfig, TEST_SEED, RunnerCache
+from tempofit_jax.eval.harness import EvalConfig, TEST_SEED, RunnerCache, precompile
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 
@@ -37,6 +38,7 @@ class DemoArgs:
       seed: episode seed base.
       gif: write the comparison GIF.
       progress: show a progress bar.
+      compile_workers: threads compiling the per-task rollouts up front (0 = one per CPU core).
     """
 
     policy: Path = BUNDLED_POLICY
@@ -47,6 +49,7 @@ class DemoArgs:
     seed: int = TEST_SEED
     gif: bool = True
     progress: bool = True
+    compile_workers: int = 0
 
 
 def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, envs=None, echo=print,
@@ -54,7 +57,9 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     """Evaluate memoryless vs TempoFit; write the outputs; return the Results.
 
     ``eval_config`` overrides the one built from ``args`` (tests use short episodes);
-    ``runners`` reuses compiled rollouts."""
+    ``runners`` reuses compiled rollouts. The per-task rollouts are compiled up front in
+    ``args.compile_workers`` threads (0 = one per CPU core)."""
+    compile_workers = args.compile_workers or (os.cpu_count() or 1)
     from tqdm.auto import tqdm
 
     tempofit = TempoFitConfig() if tempofit is None else tempofit
@@ -68,11 +73,15 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     results = {"memoryless": {}, "tempofit": {}}
     runners = RunnerCache() if runners is None else runners
     by_task = {}
+    for task in cfg.tasks:
+        envs[task] = envs.get(task) or bundle.make_env(task)
+        by_task[task] = runners.get(bundle, envs[task], tempofit, cfg)  # one compile: both variants
+    if compile_workers > 1:
+        echo(f"compiling {len(by_task)} rollouts in {compile_workers} threads ...")
+        precompile(list(by_task.values()), compile_workers)
     bar = tqdm(total=2 * len(cfg.tasks), desc="evaluate", disable=not args.progress)
     for task in cfg.tasks:
-        env = envs.get(task) or bundle.make_env(task)
-        envs[task] = env
-        by_task[task] = r = runners.get(bundle, env, tempofit, cfg)  # one compile: both variants
+        r = by_task[task]
         results["tempofit"][task], _ = r.run(seed=cfg.seed)
         bar.update(1)
         results["memoryless"][task], _ = r.run(wipe=True, seed=cfg.seed)

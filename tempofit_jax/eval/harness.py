@@ -24,10 +24,11 @@ import jax
 import numpy as np
 
 from tempofit_jax import sharding
-from tempofit_jax.config import TempoFitConfig
+from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.envs.config import TASK_NAMES
 from tempofit_jax.envs.rollout import make_rollout
 from tempofit_jax.eval.results import Results, TaskResult
+from tempofit_jax.eval.variants import FrameStacking, is_memoryless
 from tempofit_jax.policy import make_policy
 
 TEST_SEED = 10_000
@@ -72,13 +73,17 @@ class EvalConfig:
 
 
 def policy_fns(bundle, tempofit: TempoFitConfig, num_steps: int):
-    """(policy, policy_fn, reset_fn) for ``envs.rollout``.
+    """(policy, policy_fn, reset_fn) for ``envs.rollout``. ``tempofit`` may also be a
+    :class:`~tempofit_jax.eval.variants.FrameStacking` (the frame-stacking baseline).
 
     The rollout's policy state is ``(params, PolicyState, wipe bool [B])``: params stay a
     traced argument (not a jit constant); episodes with ``wipe`` set have their memory cleared
     after every chunk, i.e. they run memoryless.
     """
-    policy = make_policy(bundle.model, tempofit, num_steps=num_steps)
+    if isinstance(tempofit, FrameStacking):
+        policy = make_policy(bundle.model, MEMORYLESS, num_steps=num_steps, frame_stack=tempofit.k)
+    else:
+        policy = make_policy(bundle.model, tempofit, num_steps=num_steps)
     adapter = bundle.adapter
 
     def policy_fn(ps, obs_batch):
@@ -192,7 +197,7 @@ class RunnerCache:
 def _host_for_memoryless(variants: dict[str, TempoFitConfig]) -> TempoFitConfig | None:
     """An enabled residual-injection variant whose compiled rollout can run memoryless too."""
     for c in variants.values():
-        if c.enabled and c.injection in ("residual_norm", "residual"):
+        if isinstance(c, TempoFitConfig) and c.enabled and c.injection in ("residual_norm", "residual"):
             return c
     return None
 
@@ -227,7 +232,7 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
         need = []
         for task in cfg.tasks:
             for tf in variants.values():
-                r = runners.get(bundle, envs[task], host if (not tf.enabled and host is not None) else tf, cfg)
+                r = runners.get(bundle, envs[task], host if (is_memoryless(tf) and host is not None) else tf, cfg)
                 if r not in need:
                     need.append(r)
         precompile(need, compile_workers)
@@ -238,7 +243,7 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
             return runners.get(bundle, envs[task], c, cfg)
 
         for name, tf in variants.items():
-            if not tf.enabled and host is not None:
+            if is_memoryless(tf) and host is not None:
                 out[name][task], _ = runner(host).run(wipe=True, seed=cfg.seed)
             else:
                 out[name][task], _ = runner(tf).run(seed=cfg.seed)

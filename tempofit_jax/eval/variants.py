@@ -7,6 +7,27 @@ import dataclasses
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig, default_memory_layers
 
 BETAS = (0.0, 0.05, 0.1, 0.25, 0.5, 1.0)
+FRAME_STACKS = (2, 4)
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameStacking:
+    """The frame-stacking baseline as an evaluation variant: the frozen policy sees its last
+    ``k`` frames (``make_policy(frame_stack=k)``, TempoFit off). ``enabled`` is False (it keeps
+    no TempoFit memory), but it is not the memoryless policy: the harness gives it its own
+    compiled rollout."""
+
+    k: int
+    enabled: bool = dataclasses.field(default=False, init=False)
+
+    def __post_init__(self):
+        if self.k < 2:
+            raise ValueError(f"FrameStacking.k must be >= 2 (k = 1 is the memoryless policy), got {self.k}")
+
+
+def is_memoryless(cfg) -> bool:
+    """The plain memoryless policy (not frame stacking)."""
+    return isinstance(cfg, TempoFitConfig) and not cfg.enabled
 CAPACITIES = (4, 8, 16, 32)
 
 
@@ -42,6 +63,11 @@ def paper_variants(depth: int, base: TempoFitConfig | None = None, *, betas=BETA
     return out
 
 
+def all_variants(depth: int, base: TempoFitConfig | None = None, *, frame_stacks=FRAME_STACKS) -> dict:
+    """:func:`paper_variants` plus the frame-stacking baselines ``framestack_<k>``."""
+    return {**paper_variants(depth, base), **{f"framestack_{k}": FrameStacking(k) for k in frame_stacks}}
+
+
 def select(variants: dict[str, TempoFitConfig], names) -> dict[str, TempoFitConfig]:
     """The named subset, in the given order; an unknown name is an error listing the known ones."""
     names = list(names)
@@ -51,8 +77,10 @@ def select(variants: dict[str, TempoFitConfig], names) -> dict[str, TempoFitConf
     return {n: variants[n] for n in names}
 
 
-def describe(cfg: TempoFitConfig, depth: int) -> str:
-    """One line for tables: 'memoryless' or the switches that define the variant."""
+def describe(cfg, depth: int) -> str:
+    """One line for tables: 'memoryless', 'frame stacking', or the switches of the variant."""
+    if isinstance(cfg, FrameStacking):
+        return f"frame stacking, last {cfg.k} frames (no TempoFit)"
     if not cfg.enabled:
         return "memoryless"
     layers = cfg.resolved_layers(depth)
