@@ -30,6 +30,7 @@ from tempofit_jax.config import Pi0Config, TempoFitConfig
 from tempofit_jax.memory import state as mstate
 from tempofit_jax.memory.checks import check_array, check_positive_int
 from tempofit_jax.memory.hook import TempoFitHook
+from tempofit_jax.memory.knobs import MemoryKnobs
 from tempofit_jax.models import pi0
 
 Array = jax.Array
@@ -50,11 +51,18 @@ class FrameStack:
 
 @flax.struct.dataclass
 class PolicyState:
-    """memory: KVMemory or None (TempoFit off); frames: FrameStack or None; rng: typed PRNG key."""
+    """memory: KVMemory or None (TempoFit off); frames: FrameStack or None; rng: typed PRNG key;
+    knobs: None, or per-episode TempoFit settings (:class:`~tempofit_jax.memory.knobs.MemoryKnobs`:
+    the policy's config is then a superset and each row acts as its own variant);
+    episode_id: None (the flow noise of the batch is one draw from ``rng``), or int32 [B]: row
+    ``b`` draws its noise from ``fold_in(step key, episode_id[b])``, so a row's actions do not
+    depend on which rows share its batch (packed sweeps give every variant the same noise)."""
 
     memory: mstate.KVMemory | None
     frames: FrameStack | None
     rng: Array
+    knobs: MemoryKnobs | None = None
+    episode_id: Array | None = None
 
 
 def stacked_camera_name(camera: str, lag: int) -> str:
@@ -117,9 +125,21 @@ class Policy:
         self.reset = jax.jit(self.reset_fn)
 
     # ------------------------------------------------------------------ state
-    def init_state(self, batch_size: int, rng) -> PolicyState:
-        """A fresh state for ``batch_size`` episodes: empty memory / no past frames."""
+    def init_state(self, batch_size: int, rng, *, knobs: MemoryKnobs | None = None,
+                   episode_id=None) -> PolicyState:
+        """A fresh state for ``batch_size`` episodes: empty memory / no past frames.
+
+        ``knobs``: per-episode TempoFit settings (needs TempoFit on; ``memory.knobs.knobs_for``
+        makes them); ``episode_id`` int [B]: per-row flow noise (see :class:`PolicyState`)."""
         b = check_positive_int("init_state: batch_size", batch_size)
+        if knobs is not None:
+            if not self.tempofit.enabled:
+                raise ValueError("init_state: knobs need an enabled TempoFitConfig (the compiled superset)")
+            knobs.check(b, len(self.layers))
+        if episode_id is not None:
+            episode_id = jnp.asarray(episode_id)
+            check_array("init_state: episode_id", episode_id, (b,), kind="int")
+            episode_id = episode_id.astype(jnp.int32)
         memory = None
         if self.tempofit.enabled:
             g = self.model_config.paligemma
@@ -133,7 +153,7 @@ class Policy:
                 images={c: jnp.zeros((b, n, size, size, 3), jnp.float32) for c in cams},
                 masks={c: jnp.zeros((b, n), jnp.bool_) for c in cams},
             )
-        return PolicyState(memory=memory, frames=frames, rng=_as_key(rng))
+        return PolicyState(memory=memory, frames=frames, rng=_as_key(rng), knobs=knobs, episode_id=episode_id)
 
     def reset_fn(self, state: PolicyState, done_mask: Array) -> PolicyState:
         """Clears the episodes in ``done_mask`` [B] bool (memory and past frames); others untouched."""
@@ -169,16 +189,24 @@ class Policy:
             obs, frames = self._stack_frames(obs, frames)
         hook = None
         if state.memory is not None:
-            hook = TempoFitHook.create(self.tempofit, state.memory, self.model_config.depth)
+            hook = TempoFitHook.create(self.tempofit, state.memory, self.model_config.depth, knobs=state.knobs)
+        elif state.knobs is not None:
+            raise ValueError("policy_step: PolicyState.knobs is set but the policy keeps no TempoFit memory")
         cache, _, hook_aux = pi0.prefix_pass(params, self.prefix_config, obs, kv_hook=hook)
         cfg = self.model_config
-        noise = jax.random.normal(noise_rng, (b, cfg.action_horizon, cfg.action_dim), jnp.float32)
+        shape = (cfg.action_horizon, cfg.action_dim)
+        if state.episode_id is None:
+            noise = jax.random.normal(noise_rng, (b,) + shape, jnp.float32)
+        else:
+            check_array("policy_step: PolicyState.episode_id", state.episode_id, (b,), jnp.int32)
+            noise = jax.vmap(lambda e: jax.random.normal(jax.random.fold_in(noise_rng, e), shape, jnp.float32))(
+                state.episode_id)
         actions = pi0.sample_from_cache(params, self.prefix_config, cache, noise, num_steps=self.num_steps)
         memory = state.memory
         if hook is not None:
             k_new, v_new = hook.collect_writes(hook_aux)
             memory = mstate.write(memory, k_new, v_new, cache.mask)
-        return actions, PolicyState(memory=memory, frames=frames, rng=rng)
+        return actions, state.replace(memory=memory, frames=frames, rng=rng)
 
     def _traced_step(self, params, state, obs):
         self.trace_count += 1  # runs at trace time only

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from tempofit_jax.config import TempoFitConfig
 from tempofit_jax.memory import injection, retrieval
 from tempofit_jax.memory.checks import check_array
+from tempofit_jax.memory.knobs import MemoryKnobs
 from tempofit_jax.memory.state import KVMemory
 from tempofit_jax.models.gemma import HookResult
 
@@ -50,17 +51,24 @@ class TempoFitHook:
     config: TempoFitConfig
     memory: KVMemory
     layers: tuple[int, ...]
+    knobs: MemoryKnobs | None = None
 
     @classmethod
-    def create(cls, config: TempoFitConfig, memory: KVMemory, depth: int) -> "TempoFitHook":
-        """The hook for a decoder of ``depth`` layers; checks the memory has one row per layer."""
+    def create(cls, config: TempoFitConfig, memory: KVMemory, depth: int,
+               knobs: MemoryKnobs | None = None) -> "TempoFitHook":
+        """The hook for a decoder of ``depth`` layers; checks the memory has one row per layer.
+
+        ``knobs``: per-episode settings (:mod:`tempofit_jax.memory.knobs`); ``config`` is then
+        the compiled superset and each episode acts as the variant its knobs describe."""
         layers = config.resolved_layers(depth)
         if memory.n_layers != len(layers):
             raise ValueError(
                 f"TempoFitHook: memory has {memory.n_layers} layer rows (memory.k.shape[0]) but "
                 f"TempoFitConfig.layers resolves to {len(layers)} layers {layers}"
             )
-        return cls(config=config, memory=memory, layers=layers)
+        if knobs is not None:
+            knobs.check(memory.batch_size, len(layers))
+        return cls(config=config, memory=memory, layers=layers, knobs=knobs)
 
     def __call__(self, layer: int, q: Array, k: Array, v: Array, mask: Array, positions: Array) -> HookResult:
         if not isinstance(layer, int) or layer not in self.layers:
@@ -74,21 +82,28 @@ class TempoFitHook:
         check_array(f"TempoFitHook(layer {layer}): positions", positions, (b, s), kind="int")
         i = self.layers.index(layer)
 
+        kn = self.knobs
         bias = None
         if cfg.fgtb:
             slopes = retrieval.alibi_slopes(kh)
-            bias = retrieval.fgtb_bias(mem.t, mem.tau, slopes, cfg.beta, cfg.resolved_alpha_s(s))
+            beta = cfg.beta if kn is None else kn.beta
+            bias = retrieval.fgtb_bias(mem.t, mem.tau, slopes, beta, cfg.resolved_alpha_s(s))
+        hist_mask = mem.token_mask()
+        if kn is not None:  # each episode retrieves only its newest `capacity` frames
+            hist_mask = hist_mask & ((mem.t[:, None] - mem.tau) <= kn.capacity[:, None])[:, :, None]
         retrieve = retrieval.kk_retrieve if cfg.retrieval == "kk" else retrieval.qk_retrieve
         probes = k if cfg.retrieval == "kk" else q
-        k_ctx, v_ctx, has_history = retrieve(probes, mem.k[i], mem.v[i], mem.token_mask(), bias)
+        k_ctx, v_ctx, has_history = retrieve(probes, mem.k[i], mem.v[i], hist_mask, bias)
         k_ctx, v_ctx = k_ctx.astype(k.dtype), v_ctx.astype(v.dtype)
         apply = injection.injection_mask(mask, has_history)
+        if kn is not None:
+            apply = apply & kn.layer_on[:, i][:, None]
 
         if cfg.injection == "concat":
             ek, ev, ep, em = injection.concat_context(k_ctx, v_ctx, positions, apply)
             return HookResult(k=k, v=v, extra_k=ek, extra_v=ev, extra_positions=ep, extra_mask=em,
                               aux=MemoryWrite(k, v))
-        norm = cfg.injection == "residual_norm"
+        norm = (cfg.injection == "residual_norm") if kn is None else kn.preserve_norm
         k_new = injection.residual_load(k, k_ctx, apply, preserve_norm=norm, epsilon=cfg.epsilon)
         v_new = injection.residual_load(v, v_ctx, apply, preserve_norm=norm, epsilon=cfg.epsilon)
         stored = MemoryWrite(k, v) if cfg.store == "raw" else MemoryWrite(k_new, v_new)

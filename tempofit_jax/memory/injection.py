@@ -36,7 +36,8 @@ def residual_load(
       x: [B, S, K, H] current pre-RoPE keys or values.
       ctx: [B, S, K, H] retrieved context (``k_ctx`` or ``v_ctx``).
       apply: [B, S] bool, where to inject; elsewhere ``x`` is returned untouched.
-      preserve_norm: rescale to ``‖x‖`` (the paper's norm-preserving residual loading).
+      preserve_norm: rescale to ``‖x‖`` (the paper's norm-preserving residual loading): a
+        bool, or a bool [B] array choosing per episode (the ``MemoryKnobs`` sweep).
       epsilon: ε of ``max(‖x~‖, ε)``.
 
     Returns:
@@ -47,10 +48,16 @@ def residual_load(
     check_array("residual_load: apply", apply, x.shape[:2], jnp.bool_)
     xf = x.astype(jnp.float32)
     fused = xf + ctx.astype(jnp.float32)
-    if preserve_norm:
+    per_episode = getattr(preserve_norm, "ndim", 0) >= 1
+    if not per_episode:
+        preserve_norm = bool(preserve_norm)
+    else:
+        check_array("residual_load: preserve_norm", preserve_norm, x.shape[:1], jnp.bool_)
+    if per_episode or preserve_norm:
         n_x = jnp.linalg.norm(xf, axis=-1, keepdims=True)
         n_f = jnp.linalg.norm(fused, axis=-1, keepdims=True)
-        fused = fused * (n_x / jnp.maximum(n_f, jnp.float32(epsilon)))
+        normed = fused * (n_x / jnp.maximum(n_f, jnp.float32(epsilon)))
+        fused = jnp.where(preserve_norm[:, None, None, None], normed, fused) if per_episode else normed
     return jnp.where(apply[:, :, None, None], fused.astype(x.dtype), x)
 
 

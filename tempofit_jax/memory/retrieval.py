@@ -38,14 +38,15 @@ def alibi_slopes(n_heads: int) -> np.ndarray:
     return np.exp2(-8.0 * np.arange(1, n + 1, dtype=np.float64) / n).astype(np.float32)
 
 
-def fgtb_bias(t: Array, tau: Array, slopes: Array, beta: float, alpha_s: float) -> Array:
+def fgtb_bias(t: Array, tau: Array, slopes: Array, beta, alpha_s: float) -> Array:
     """Frame-Gap Temporal Bias ``-β · m_h · |t − τ| · α_S``.
 
     Args:
       t: [B] int, current frame index of each episode.
       tau: [B, C] int, frame index of each memory slot.
       slopes: [K] float, ALiBi slope per KV head (``alibi_slopes(K)``).
-      beta: decay strength β >= 0.
+      beta: decay strength β >= 0: a float, or a float [B] array (one β per episode, the
+        ``MemoryKnobs`` sweep; β = 0 gives a bias of exactly zero, i.e. no FGTB).
       alpha_s: α_S, maps frame gaps to token scale.
 
     Returns:
@@ -57,7 +58,12 @@ def fgtb_bias(t: Array, tau: Array, slopes: Array, beta: float, alpha_s: float) 
     check_array("fgtb_bias: slopes", slopes, (None,))
     gap = jnp.abs(t[:, None] - tau).astype(jnp.float32)  # [B, C]
     m = jnp.asarray(slopes, jnp.float32)
-    return -jnp.float32(beta) * jnp.float32(alpha_s) * m[None, :, None] * gap[:, None, :]
+    if getattr(beta, "ndim", 0) == 0:
+        beta_b = jnp.full((gap.shape[0], 1, 1), jnp.float32(beta), jnp.float32)
+    else:
+        check_array("fgtb_bias: beta", beta, (gap.shape[0],), kind="float")
+        beta_b = beta.astype(jnp.float32)[:, None, None]
+    return -beta_b * jnp.float32(alpha_s) * m[None, :, None] * gap[:, None, :]
 
 
 def retrieval_weights(probes: Array, k_hist: Array, hist_mask: Array, bias: Array | None = None) -> Array:

@@ -1,0 +1,118 @@
+"""``MemoryKnobs``: per-episode TempoFit settings, so one compiled policy runs many variants.
+
+A sweep over TempoFit settings (the paper's Table IV, a β sweep, a layer search) would compile
+one policy -- and one rollout per task -- for every setting. Most settings change no shape: the
+memory layers that inject, β, the number of past frames retrieved and norm preservation can be
+*data*. ``MemoryKnobs`` holds them per episode (batch row); the compiled policy is a
+**superset** ``TempoFitConfig`` (every layer any variant uses, the largest capacity), and each
+row behaves exactly like its own variant:
+
+  =================  =======================  ==============================================
+  field              shape / dtype            row ``b`` behaves like ...
+  =================  =======================  ==============================================
+  ``layer_on``       bool [B, M]              ``layers`` = the superset layers ``i`` with
+                                              ``layer_on[b, i]`` (others pass K/V through)
+  ``beta``           float32 [B]              ``beta`` (0 = no FGTB: the bias is exactly 0)
+  ``capacity``       int32 [B]                ``capacity``: only frames ``t - τ <= capacity``
+                                              are retrieved (a FIFO of that size holds
+                                              exactly those frames)
+  ``preserve_norm``  bool [B]                 ``injection`` = residual_norm (True) / residual
+  =================  =======================  ==============================================
+
+A row with no layer on is the memoryless policy (the prefix pass is bit-identical to it: the
+hook returns K/V unchanged). What must stay static -- and so is shared by every row of one
+compiled policy -- is the retrieval (KK / QK), the injection family (residual / concat),
+``store``, ``alpha_s`` and ``epsilon``; :func:`superset_config` groups accordingly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tempofit_jax.config import TempoFitConfig
+from tempofit_jax.memory.checks import check_array
+
+Array = jax.Array
+
+
+@flax.struct.dataclass
+class MemoryKnobs:
+    """Per-episode TempoFit settings; see the module docstring."""
+
+    layer_on: Array  # [B, M] bool
+    beta: Array  # [B] float32
+    capacity: Array  # [B] int32
+    preserve_norm: Array  # [B] bool
+
+    @property
+    def batch_size(self) -> int:
+        return self.beta.shape[0]
+
+    def check(self, batch_size: int, n_layers: int) -> None:
+        """Shapes and dtypes (trace-time; values are checked where the knobs are made)."""
+        check_array("MemoryKnobs.layer_on", self.layer_on, (batch_size, n_layers), jnp.bool_)
+        check_array("MemoryKnobs.beta", self.beta, (batch_size,), jnp.float32)
+        check_array("MemoryKnobs.capacity", self.capacity, (batch_size,), jnp.int32)
+        check_array("MemoryKnobs.preserve_norm", self.preserve_norm, (batch_size,), jnp.bool_)
+
+
+def _static_key(cfg: TempoFitConfig) -> tuple:
+    """What one compiled superset shares: everything the knobs cannot vary."""
+    family = "concat" if cfg.injection == "concat" else "residual"
+    return (cfg.retrieval, family, cfg.store, cfg.alpha_s, cfg.epsilon)
+
+
+def can_share(a: TempoFitConfig, b: TempoFitConfig) -> bool:
+    """Whether two enabled configs can be rows of one compiled superset."""
+    return _static_key(a) == _static_key(b)
+
+
+def superset_config(configs, depth: int) -> TempoFitConfig:
+    """The compiled config whose rows can act as each of ``configs`` (enabled ones; memoryless
+    entries are skipped: any superset runs them). Raises if two cannot share one compile."""
+    on = [c for c in configs if c.enabled]
+    if not on:
+        raise ValueError("superset_config: no enabled TempoFitConfig among the configs")
+    for c in on[1:]:
+        if not can_share(on[0], c):
+            raise ValueError(
+                f"superset_config: {c} cannot share a compiled policy with {on[0]} (retrieval, "
+                f"injection family, store, alpha_s and epsilon must match)"
+            )
+    layers = sorted({l for c in on for l in c.resolved_layers(depth)})
+    injection = "concat" if on[0].injection == "concat" else "residual_norm"
+    return dataclasses.replace(on[0], layers=tuple(layers), capacity=max(c.capacity for c in on),
+                               fgtb=True, injection=injection, beta=0.0)
+
+
+def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
+    """The knobs that make row ``b`` of a policy compiled with ``superset`` act as ``rows[b]``
+    (a ``TempoFitConfig``; a disabled one = memoryless). Raises for a row the superset cannot
+    represent (a layer it lacks, a larger capacity, another retrieval / injection family)."""
+    sup_layers = superset.resolved_layers(depth)
+    m, n = len(sup_layers), len(rows)
+    layer_on = np.zeros((n, m), bool)
+    beta = np.zeros((n,), np.float32)
+    capacity = np.full((n,), superset.capacity, np.int32)
+    preserve = np.ones((n,), bool)
+    for b, c in enumerate(rows):
+        if not c.enabled:
+            continue
+        if not can_share(superset, c):
+            raise ValueError(f"knobs_for: row {b} ({c}) cannot run on the superset {superset}")
+        layers = c.resolved_layers(depth)
+        missing = [l for l in layers if l not in sup_layers]
+        if missing or c.capacity > superset.capacity:
+            raise ValueError(f"knobs_for: row {b} needs layers {missing} / capacity {c.capacity} beyond the "
+                             f"superset's layers {sup_layers} / capacity {superset.capacity}")
+        layer_on[b] = [l in layers for l in sup_layers]
+        beta[b] = c.beta if c.fgtb else 0.0
+        capacity[b] = c.capacity
+        preserve[b] = c.injection == "residual_norm"
+    return MemoryKnobs(layer_on=jnp.asarray(layer_on), beta=jnp.asarray(beta),
+                       capacity=jnp.asarray(capacity), preserve_norm=jnp.asarray(preserve))

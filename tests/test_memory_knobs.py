@@ -1,0 +1,138 @@
+"""MemoryKnobs: one compiled superset policy, each row acting as its own TempoFit variant.
+
+Reference: the same variant compiled on its own (static ``TempoFitConfig``), run on the same
+observations with the same per-row noise. Rows must agree to float32 rounding over enough steps
+that the capacity window matters (the static FIFO evicts; the knob masks frames by age).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tempofit_jax.config import MEMORYLESS, TempoFitConfig
+from tempofit_jax.memory.knobs import MemoryKnobs, can_share, knobs_for, superset_config
+from tempofit_jax.models import pi0
+from tempofit_jax.policy import make_policy
+from tempofit_jax.train.configs import PI05_SMALL_TEST as CFG
+
+DEPTH = CFG.depth  # 4
+STEPS = 5
+BASE = TempoFitConfig(layers=(1, 2), capacity=3, beta=0.3)
+VARIANTS = {
+    "base": BASE,
+    "memoryless": MEMORYLESS,
+    "layer1": dataclasses.replace(BASE, layers=(1,)),
+    "all_layers": dataclasses.replace(BASE, layers=(0, 1, 2, 3)),
+    "C2": dataclasses.replace(BASE, capacity=2),
+    "no_fgtb": dataclasses.replace(BASE, fgtb=False),
+    "beta1": dataclasses.replace(BASE, beta=1.0),
+    "no_norm": dataclasses.replace(BASE, injection="residual"),
+}
+B = len(VARIANTS)
+
+
+def obs_sequence():
+    """STEPS observations; every row sees the same content, so rows differ only by variant."""
+    r = np.random.default_rng(0)
+    n = CFG.siglip.image_size
+    out = []
+    tokens = np.tile(r.integers(3, CFG.vocab_size, (1, CFG.max_token_len)), (B, 1)).astype(np.int32)
+    tmask = np.tile(np.arange(CFG.max_token_len)[None] < 20, (B, 1))
+    for _ in range(STEPS):
+        images = {c: np.tile(r.uniform(-1, 1, (1, n, n, 3)), (B, 1, 1, 1)).astype(np.float32)
+                  for c in CFG.camera_names}
+        out.append(pi0.Observation(
+            images={c: jnp.asarray(v) for c, v in images.items()},
+            image_masks={c: jnp.ones((B,), bool) for c in CFG.camera_names},
+            state=jnp.asarray(np.tile(r.uniform(-1, 1, (1, CFG.action_dim)), (B, 1)).astype(np.float32)),
+            tokenized_prompt=jnp.asarray(tokens), tokenized_prompt_mask=jnp.asarray(tmask)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def params():
+    return jax.tree.map(jnp.asarray, pi0.init_params_numpy(CFG, 0))
+
+
+@pytest.fixture(scope="module")
+def observations():
+    return obs_sequence()
+
+
+def run(policy, params, observations, **state_kw):
+    state = policy.init_state(B, jax.random.key(7), episode_id=np.zeros(B, np.int32), **state_kw)
+    acts = []
+    for obs in observations:
+        a, state = policy.step(params, state, obs)
+        acts.append(np.asarray(a))
+    return np.stack(acts, 1)  # [B, STEPS, AH, AD]
+
+
+@pytest.fixture(scope="module")
+def packed(params, observations):
+    sup = superset_config(VARIANTS.values(), DEPTH)
+    assert sup.resolved_layers(DEPTH) == (0, 1, 2, 3) and sup.capacity == 3 and sup.fgtb
+    policy = make_policy(CFG, sup, num_steps=2)
+    acts = run(policy, params, observations, knobs=knobs_for(sup, list(VARIANTS.values()), DEPTH))
+    assert policy.trace_count == 1
+    return acts
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_each_row_acts_as_its_own_variant(name, packed, params, observations):
+    static = run(make_policy(CFG, VARIANTS[name], num_steps=2), params, observations)
+    b = list(VARIANTS).index(name)
+    np.testing.assert_allclose(packed[b], static[b], rtol=1e-5, atol=1e-5)
+
+
+def test_rows_differ_where_the_variants_do(packed):
+    ref = packed[list(VARIANTS).index("memoryless")]
+    # step 0: empty memory, every variant is the memoryless policy
+    for b in range(B):
+        np.testing.assert_allclose(packed[b, 0], ref[0], rtol=1e-5, atol=1e-6)
+    # later steps: every TempoFit row moves away from memoryless, and the capacity window matters
+    for name in VARIANTS:
+        if name != "memoryless":
+            assert np.abs(packed[list(VARIANTS).index(name), 1:] - ref[1:]).max() > 1e-4, name
+    c2, base = packed[list(VARIANTS).index("C2")], packed[list(VARIANTS).index("base")]
+    np.testing.assert_allclose(c2[:3], base[:3], rtol=1e-5, atol=1e-6)  # <= 2 frames held: same
+    assert np.abs(c2[3:] - base[3:]).max() > 1e-4  # frame 3 sees 3 past frames vs 2
+
+
+def test_noise_per_episode_id_ignores_batch_neighbours(params, observations):
+    """Row noise follows episode_id, not the row index: swapping rows swaps the actions."""
+    policy = make_policy(CFG, MEMORYLESS, num_steps=2)
+    obs = observations[0]
+    s1 = policy.init_state(B, jax.random.key(3), episode_id=np.arange(B))
+    s2 = policy.init_state(B, jax.random.key(3), episode_id=np.arange(B)[::-1].copy())
+    a1, _ = policy.step(params, s1, obs)
+    a2, _ = policy.step(params, s2, obs)
+    np.testing.assert_allclose(np.asarray(a1), np.asarray(a2)[::-1], rtol=1e-6, atol=1e-6)
+    assert np.abs(np.asarray(a1)[0] - np.asarray(a1)[1]).max() > 1e-3  # other ids, other noise
+
+
+def test_knobs_refuse_what_the_superset_cannot_represent():
+    sup = superset_config([BASE], DEPTH)
+    with pytest.raises(ValueError, match="beyond the superset"):
+        knobs_for(sup, [dataclasses.replace(BASE, layers=(3,))], DEPTH)
+    with pytest.raises(ValueError, match="beyond the superset"):
+        knobs_for(sup, [dataclasses.replace(BASE, capacity=8)], DEPTH)
+    qk = dataclasses.replace(BASE, retrieval="qk")
+    assert not can_share(BASE, qk) and can_share(BASE, dataclasses.replace(BASE, injection="residual"))
+    with pytest.raises(ValueError, match="cannot run on the superset"):
+        knobs_for(sup, [qk], DEPTH)
+    with pytest.raises(ValueError, match="cannot share a compiled policy"):
+        superset_config([BASE, qk], DEPTH)
+    with pytest.raises(ValueError, match="no enabled"):
+        superset_config([MEMORYLESS], DEPTH)
+    k = knobs_for(sup, [BASE, MEMORYLESS], DEPTH)
+    with pytest.raises(ValueError, match=r"MemoryKnobs.layer_on"):
+        make_policy(CFG, sup).init_state(3, jax.random.key(0), knobs=k)
+    with pytest.raises(ValueError, match="enabled TempoFitConfig"):
+        make_policy(CFG, MEMORYLESS).init_state(2, jax.random.key(0), knobs=k)
+    assert isinstance(k, MemoryKnobs) and k.batch_size == 2 and not bool(k.layer_on[1].any())
