@@ -95,7 +95,7 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
     assert json.loads((tmp_path / "demo" / "results.json").read_text())["meta"]["episodes_per_task"] == 2
     printed = []
     cli_args = EvaluateArgs(out_dir=tmp_path / "cli", variants=("memoryless", "tempofit"), tasks=(TASK,),
-                            episodes=2, batch=2, max_steps=10, num_flow_steps=2, progress=False)
+                            episodes=2, batch=2, max_steps=10, num_flow_steps=2, progress=False, pack=False)
     # the CLI's rows are the same configs: no new compile, the same outcomes
     cli_res, _ = cli_run(cli_args, bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
     assert "| stove_toggle |" in printed[0] and (tmp_path / "cli" / "success.png").exists()
@@ -138,3 +138,37 @@ def test_frame_stacking_variant(bundle, env, cache):
     assert "frame stacking" in describe(FrameStacking(2), 4)
     with pytest.raises(ValueError, match="k must be >= 2"):
         FrameStacking(1)
+
+
+def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
+    """A packed batch (variants as rows of one superset rollout) reproduces each variant's own
+    rollout with per-episode seeds: same env trajectory for the same episode, whatever the
+    neighbours or the row order; ``evaluate(pack=True)`` runs on that one rollout."""
+    import dataclasses as dc
+
+    from tempofit_jax.eval.harness import packed_episode_keys, split_packable
+
+    variants = {"memoryless": MEMORYLESS, "tempofit": TF, "C4": TempoFitConfig(capacity=4),
+                "beta0": TempoFitConfig(beta=0.0)}
+    sup, packed, rest = split_packable({**variants, "qk": TempoFitConfig(retrieval="qk")}, bundle.model.depth)
+    assert packed == list(variants) and rest == ["qk"] and sup.capacity == 8
+    cfg = dc.replace(CFG, per_episode_seeds=True, batch=4)
+    pr = cache.get_packed(bundle, env, sup, cfg)
+    qpos = np.asarray(pr.rollout([(MEMORYLESS, 0), (TF, 1), (variants["C4"], 0), (MEMORYLESS, 1)]).final_state.data.qpos)
+    swapped = np.asarray(pr.rollout([(TF, 1), (MEMORYLESS, 0)]).final_state.data.qpos)  # padded, reordered
+    np.testing.assert_allclose(swapped[0], qpos[1], atol=1e-6)
+    np.testing.assert_allclose(swapped[1], qpos[0], atol=1e-6)
+    alone = {}
+    for name in ("memoryless", "tempofit"):
+        tr = cache.get(bundle, env, variants[name], dc.replace(CFG, per_episode_seeds=True))
+        keys, k_pol = packed_episode_keys(CFG.seed, TASK, 2)
+        ps = (bundle.params, tr.policy.init_state(2, k_pol, episode_id=np.arange(2)), jax.numpy.zeros((2,), bool))
+        alone[name] = np.asarray(tr._run_fn(False)(ps, keys).final_state.data.qpos)
+    np.testing.assert_allclose(qpos[0], alone["memoryless"][0], atol=1e-5)
+    np.testing.assert_allclose(qpos[3], alone["memoryless"][1], atol=1e-5)
+    np.testing.assert_allclose(qpos[1], alone["tempofit"][1], atol=1e-5)
+    assert np.abs(alone["tempofit"][1] - alone["memoryless"][1]).max() > 1e-4  # the variants differ
+    n_compiled = len(cache)
+    res = evaluate(bundle, variants, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, runners=cache)
+    direct = pr.run(variants)
+    assert len(cache) == n_compiled and {n: r[TASK] for n, r in res.items()} == direct

@@ -69,3 +69,22 @@ def test_ties_keep_the_default():
     base = TempoFitConfig()
     res = search(bundle, EvalConfig(tasks=("stove_toggle",), episodes=2), envs={}, evaluate_fn=flat)
     assert res.chosen == dataclasses.replace(base, layers=default_memory_layers(DEPTH))
+
+
+def test_packed_search_evaluates_each_stage_once_on_one_superset():
+    calls = []
+
+    def evaluate_fn(bundle, variants, cfg, *, envs=None, runners=None, pack=False, superset=None):
+        calls.append((len(variants), pack, superset))
+        return _fake_evaluate([])(bundle, variants, cfg, envs=envs, runners=runners)
+
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    res = search(bundle, EvalConfig(tasks=("stove_toggle",), episodes=2), envs={}, evaluate_fn=evaluate_fn,
+                 betas=(0.1, 0.25, 0.5, 1.0), capacities=(4, 8, 16, 32), pack=True)
+    assert (res.chosen.layers, res.chosen.beta, res.chosen.capacity) == BEST
+    assert len(calls) == 3 and all(p for _, p, _ in calls)  # layers, beta, capacity
+    sups = {s for _, _, s in calls}
+    assert len(sups) == 1
+    sup = sups.pop()
+    assert sup.layers == tuple(range(DEPTH)) and sup.capacity == 32
+    assert sum(n for n, _, _ in calls) == len(res.trials)  # every candidate once

@@ -43,6 +43,8 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
                  privileged: bool = False, record: bool = False, jit: bool = True):
     """Build ``run(policy_state, rng) -> RolloutResult`` (jitted once; call it many times).
 
+    ``rng``: one key (split into the B episodes' reset keys) or a [B] array of reset keys.
+
     Args:
       env: an ``Env``. n_episodes: B.
       replan_every: control steps executed per policy call (k).
@@ -94,7 +96,13 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         return (states, ps), out
 
     def run(policy_state, rng):
-        states = reset_b(jax.random.split(rng, n_episodes))
+        # one key (split into the episodes' reset keys) or the B reset keys themselves
+        typed = jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key)
+        per_row = rng.ndim == (1 if typed else 2)  # legacy uint32 keys carry a trailing (2,)
+        if per_row and rng.shape[0] != n_episodes:
+            raise ValueError(f"rollout: got {rng.shape[0]} reset keys for {n_episodes} episodes")
+        keys = rng if per_row else jax.random.split(rng, n_episodes)
+        states = reset_b(keys)
         (states, ps), out = jax.lax.scan(call, (states, policy_state), None, length=n_calls)
         frames = actions = dones = proprio = info = None
         if record:

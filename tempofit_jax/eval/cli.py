@@ -6,12 +6,13 @@ import dataclasses
 import os
 from pathlib import Path
 
+from tempofit_jax.config import TempoFitConfig
 from tempofit_jax.envs.config import TASK_NAMES
 from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
-from tempofit_jax.eval.search import layer_windows, search
+from tempofit_jax.eval.search import layer_windows, search, search_superset
 from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, select
 from tempofit_jax.eval.wilson import intervals_overlap
 from tempofit_jax.train.runinfo import write_json as write_plain_json
@@ -44,6 +45,10 @@ class EvaluateArgs:
       progress: progress bar.
       compile_workers: threads compiling the (variant, task) rollouts up front (0 = one per CPU
         core; 1 = compile each on first use).
+      pack: run memoryless and every TempoFit variant of the KK / residual family (Table IV's
+        layers, β, C, norm and FGTB rows, and every search candidate) as rows of one compiled
+        superset rollout per task (``MemoryKnobs``); episodes are then seeded per episode.
+        ``--no-pack``: one compiled rollout per (variant, task), per-batch seeds.
     """
 
     policy: Path = BUNDLED_POLICY
@@ -64,6 +69,7 @@ class EvaluateArgs:
     fsdp: int = 1
     progress: bool = True
     compile_workers: int = 1
+    pack: bool = True
 
 
 def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: str = CONTROL_TASK) -> str | None:
@@ -96,12 +102,18 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
     runners = RunnerCache() if runners is None else runners
 
+    pack = args.pack and args.devices is None
+    sup = None
+    if pack and args.search:  # one superset for the search and the test-seed rows
+        caps = tuple(args.search_capacities) + tuple(c.capacity for c in variants.values()
+                                                     if isinstance(c, TempoFitConfig) and c.enabled)
+        sup = search_superset(TempoFitConfig(), depth, caps)
     sr = None
     if args.search:
         sbar = tqdm(desc="search (validation seeds)", disable=not args.progress)
         sr = search(bundle, cfg, layer_candidates=layer_windows(depth, args.search_widths),
                     betas=args.search_betas, capacities=args.search_capacities, envs=envs, runners=runners,
-                    progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)))
+                    progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup)
         sbar.close()
         write_plain_json(sr.to_json(), out / "search.json")
         variants = {**variants, "searched": sr.chosen}
@@ -109,7 +121,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     bar = tqdm(total=len(variants) * len(cfg.tasks), desc="evaluate (test seeds)", disable=not args.progress)
     workers = args.compile_workers or (os.cpu_count() or 1)
     results = evaluate(bundle, variants, cfg, envs=envs, runners=runners, compile_workers=workers,
-                       progress=lambda s: (bar.update(1), bar.set_postfix_str(s)))
+                       progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup)
     bar.close()
 
     lines = [markdown_table(results), "", "Variants:", ""]
@@ -125,7 +137,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     (out / "table.md").write_text(text)
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
             "variants": {n: {"type": type(c).__name__, **dataclasses.asdict(c)} for n, c in variants.items()},
-            "eval_config": dataclasses.asdict(cfg)}
+            "eval_config": dataclasses.asdict(dataclasses.replace(cfg, per_episode_seeds=pack)), "packed": pack}
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png")
 
@@ -134,10 +146,11 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
             e = first_disagreement(results["memoryless"][task].success, results["tempofit"][task].success)
             if e is None:
                 continue
-            r = runners.get(bundle, envs[task], variants["tempofit"], cfg)
-            _, ml = r.run(wipe=True, record_episode=e, seed=cfg.seed)
-            _, tf = r.run(record_episode=e, seed=cfg.seed)
-            write_comparison_gif({"memoryless FAIL": ml, "tempofit OK": tf}, out / "episode.gif")
+            r = runners.get(bundle, envs[task], variants["tempofit"], dataclasses.replace(cfg, per_episode_seeds=pack))
+            res_ml, ml = r.run(wipe=True, record_episode=e, seed=cfg.seed)
+            res_tf, tf = r.run(record_episode=e, seed=cfg.seed)
+            lab = lambda name, res: f"{name} {'OK' if res.success[e] else 'FAIL'}"  # as replayed
+            write_comparison_gif({lab("memoryless", res_ml): ml, lab("tempofit", res_tf): tf}, out / "episode.gif")
             echo(f"GIF: {out / 'episode.gif'} ({task}, episode {e})")
             break
     return results, sr

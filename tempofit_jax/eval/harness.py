@@ -29,6 +29,7 @@ from tempofit_jax.envs.config import TASK_NAMES
 from tempofit_jax.envs.rollout import make_rollout
 from tempofit_jax.eval.results import Results, TaskResult
 from tempofit_jax.eval.variants import FrameStacking, is_memoryless
+from tempofit_jax.memory.knobs import can_share, knobs_for, superset_config
 from tempofit_jax.policy import make_policy
 
 TEST_SEED = 10_000
@@ -51,6 +52,10 @@ class EvalConfig:
         of ``jax.devices()`` (``tempofit_jax.sharding``; ``batch`` must be a multiple of n).
         The same seeds give the same episodes on any n.
       fsdp: params split over this many of those devices (1 = replicated).
+      per_episode_seeds: seed every episode on its own (:func:`packed_episode_keys`: reset key
+        and flow-noise stream per episode id) instead of per batch; outcomes then do not depend
+        on the batch size or on which episodes share a batch. Packed evaluation needs it (and
+        sets it), so that packed and unpacked variants meet the same episodes.
     """
 
     tasks: tuple[str, ...] = TASK_NAMES
@@ -62,6 +67,7 @@ class EvalConfig:
     num_flow_steps: int = 10
     devices: int | None = None
     fsdp: int = 1
+    per_episode_seeds: bool = False
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in TASK_NAMES]
@@ -124,6 +130,9 @@ class TaskRunner:
         self.mesh = None if cfg.devices is None else sharding.make_mesh(cfg.devices, fsdp=cfg.fsdp)
         if self.mesh is not None:
             sharding.check_divisible("EvalConfig.batch", self.b, self.mesh)
+            if cfg.per_episode_seeds:
+                raise ValueError("EvalConfig: per_episode_seeds (packed evaluation) is not supported with "
+                                 "devices yet; use devices=None or per-batch seeds")
 
     def _run_fn(self, record: bool):
         if record not in self._runs:
@@ -147,6 +156,12 @@ class TaskRunner:
         if not hasattr(fn, "lower"):  # already an executable (or not a jit object)
             return
         b = self.b
+        if self.cfg.per_episode_seeds:
+            env_keys, k_pol = packed_episode_keys(0, self.env.config.task, b)
+            ps = (self.bundle.params, self.policy.init_state(b, k_pol, episode_id=np.arange(b)),
+                  jax.numpy.zeros((b,), bool))
+            self._runs[record] = fn.lower(ps, env_keys).compile()
+            return
         ps = (self.bundle.params, self.policy.init_state(b, jax.random.key(0)), jax.numpy.zeros((b,), bool))
         self._runs[record] = fn.lower(ps, jax.random.key(0)).compile()
 
@@ -160,9 +175,19 @@ class TaskRunner:
             raise ValueError(f"record_episode must be in [0, {cfg.episodes}), got {record_episode}")
         succ, length, frames = [], [], None
         wipe_mask = jax.numpy.full((b,), bool(wipe))
-        for j, (k_env, k_pol) in enumerate(episode_keys(seed, self.env.config.task, self.n_batches)):
+        if cfg.per_episode_seeds:
+            all_env, k_pol = packed_episode_keys(seed, self.env.config.task, self.n_batches * b)
+            batches = []
+            for j in range(self.n_batches):
+                eps = np.arange(j * b, (j + 1) * b)
+                eps = np.where(eps < cfg.episodes, eps, 0)  # padding rows repeat episode 0
+                batches.append((all_env[eps], k_pol, eps.astype(np.int32)))
+        else:
+            batches = [(k_env, k_pol, None) for k_env, k_pol in episode_keys(seed, self.env.config.task,
+                                                                             self.n_batches)]
+        for j, (k_env, k_pol, eps) in enumerate(batches):
             record = record_episode is not None and j == record_episode // b
-            ps = (self.bundle.params, self.policy.init_state(b, k_pol), wipe_mask)
+            ps = (self.bundle.params, self.policy.init_state(b, k_pol, episode_id=eps), wipe_mask)
             r = self._run_fn(record)(ps, k_env)
             succ.append(sharding.to_host(r.success))
             length.append(sharding.to_host(r.length))
@@ -173,6 +198,98 @@ class TaskRunner:
         s = np.concatenate(succ)[: cfg.episodes]
         l = np.concatenate(length)[: cfg.episodes]
         return TaskResult(self.env.config.task, tuple(bool(x) for x in s), tuple(int(x) for x in l)), frames
+
+
+def packed_episode_keys(seed: int, task: str, episodes: int):
+    """(env reset keys [episodes], policy key) of a packed evaluation: episode ``e`` of a task is
+    reset from ``fold_in(task key, e)`` whatever batch row it lands in, and every row's flow
+    noise comes from the one policy key folded with its episode id (``PolicyState.episode_id``),
+    so every variant meets the same scenes and the same noise."""
+    base = jax.random.fold_in(jax.random.key(seed), TASK_NAMES.index(task))
+    env_keys = jax.vmap(lambda e: jax.random.fold_in(base, e))(jax.numpy.arange(episodes))
+    return env_keys, jax.random.fold_in(base, 2**31 - 1)
+
+
+class PackedTaskRunner:
+    """One compiled rollout of a **superset** TempoFit policy on one env, running many variants
+    at once: the (variant, episode) rows are packed into batches of ``cfg.batch`` and each row
+    acts as its variant through ``MemoryKnobs`` (:mod:`tempofit_jax.memory.knobs`). A row's
+    outcome depends only on (seed, task, episode, variant), not on the packing (tested)."""
+
+    def __init__(self, bundle, env, superset: TempoFitConfig, cfg: EvalConfig):
+        if cfg.devices is not None:
+            raise ValueError("PackedTaskRunner: packed evaluation runs on one device (use pack=False with devices)")
+        if not cfg.per_episode_seeds:
+            raise ValueError("PackedTaskRunner: needs EvalConfig.per_episode_seeds=True")
+        self.bundle, self.env, self.superset, self.cfg = bundle, env, superset, cfg
+        self.b = cfg.batch
+        self.policy, self.policy_fn, self.reset_fn = policy_fns(bundle, superset, cfg.num_flow_steps)
+        self.depth = bundle.model.depth
+        self._run = make_rollout(env, self.policy_fn, self.b, replan_every=cfg.replan_every,
+                                 reset_fn=self.reset_fn, max_steps=cfg.max_steps)
+
+    def _args(self, rows, env_keys, k_pol):
+        """Rollout arguments of one batch of (config, episode) rows (padded to ``b``)."""
+        pad = rows + [rows[0]] * (self.b - len(rows))
+        knobs = knobs_for(self.superset, [c for c, _ in pad], self.depth)
+        eps = np.array([e for _, e in pad], np.int32)
+        state = self.policy.init_state(self.b, k_pol, knobs=knobs, episode_id=eps)
+        return (self.bundle.params, state, jax.numpy.zeros((self.b,), bool)), env_keys[eps]
+
+    def compile(self) -> None:
+        if not hasattr(self._run, "lower"):
+            return
+        keys, k_pol = packed_episode_keys(0, self.env.config.task, 1)
+        ps, k = self._args([(MEMORYLESS, 0)], keys, k_pol)
+        self._run = self._run.lower(ps, k).compile()
+
+    def rollout(self, rows, *, seed: int | None = None):
+        """The raw ``RolloutResult`` of one batch of at most ``b`` (config, episode) rows
+        (padding rows repeat the first; their outputs come after ``len(rows)``)."""
+        if not 1 <= len(rows) <= self.b:
+            raise ValueError(f"PackedTaskRunner.rollout: 1..{self.b} rows, got {len(rows)}")
+        seed = self.cfg.seed if seed is None else seed
+        n_eps = max(e for _, e in rows) + 1
+        env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, n_eps)
+        return self._run(*self._args(list(rows), env_keys, k_pol))
+
+    def run(self, variants: dict, *, seed: int | None = None, progress=None) -> dict:
+        """name -> TaskResult for ``variants`` (TempoFitConfigs the superset can represent;
+        memoryless included), ``cfg.episodes`` seeded episodes each."""
+        cfg = self.cfg
+        seed = cfg.seed if seed is None else seed
+        names = list(variants)
+        rows = [(n, e) for n in names for e in range(cfg.episodes)]
+        env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, cfg.episodes)
+        succ, length = {}, {}
+        for i in range(0, len(rows), self.b):
+            chunk = rows[i:i + self.b]
+            r = self.rollout([(variants[n], e) for n, e in chunk], seed=seed)
+            s_, l_ = np.asarray(r.success), np.asarray(r.length)
+            for j, (n, e) in enumerate(chunk):
+                succ[(n, e)], length[(n, e)] = bool(s_[j]), int(l_[j])
+            if progress is not None:
+                progress(min(i + self.b, len(rows)), len(rows))
+        task = self.env.config.task
+        return {n: TaskResult(task, tuple(succ[(n, e)] for e in range(cfg.episodes)),
+                              tuple(length[(n, e)] for e in range(cfg.episodes))) for n in names}
+
+
+def split_packable(variants: dict, depth: int, superset: TempoFitConfig | None = None):
+    """(superset or None, names that run packed on it, names that need their own rollout).
+
+    Packed: memoryless and every enabled TempoFitConfig that shares the compile of the first
+    enabled one (or of ``superset``); frame stacking and other retrieval / injection families
+    keep their own rollouts."""
+    enabled = [c for c in variants.values() if isinstance(c, TempoFitConfig) and c.enabled]
+    ref = superset if superset is not None else (enabled[0] if enabled else None)
+    if ref is None:
+        return None, [], list(variants)
+    packed = [n for n, c in variants.items()
+              if isinstance(c, TempoFitConfig) and (not c.enabled or can_share(ref, c))]
+    rest = [n for n in variants if n not in packed]
+    sup = superset if superset is not None else superset_config([variants[n] for n in packed], depth)
+    return sup, packed, rest
 
 
 class RunnerCache:
@@ -188,6 +305,12 @@ class RunnerCache:
         key = (id(bundle), id(env), tempofit, dataclasses.replace(cfg, seed=0))
         if key not in self._runners:
             self._runners[key] = TaskRunner(bundle, env, tempofit, cfg)
+        return self._runners[key]
+
+    def get_packed(self, bundle, env, superset: TempoFitConfig, cfg: EvalConfig) -> PackedTaskRunner:
+        key = ("packed", id(bundle), id(env), superset, dataclasses.replace(cfg, seed=0))
+        if key not in self._runners:
+            self._runners[key] = PackedTaskRunner(bundle, env, superset, cfg)
         return self._runners[key]
 
     def __len__(self) -> int:
@@ -206,7 +329,7 @@ def precompile(runners: list[TaskRunner], workers: int) -> None:
     """Compile the rollouts of ``runners`` in ``workers`` threads at once (XLA compiles outside
     the GIL, so on a many-core host N rollouts compile in about the time of the slowest).
     Sharded runners are left to compile on first use."""
-    todo = [r for r in runners if r.mesh is None]
+    todo = [r for r in runners if getattr(r, "mesh", None) is None]
     if workers <= 1 or len(todo) <= 1:
         for r in todo:
             r.compile()
@@ -219,19 +342,36 @@ def precompile(runners: list[TaskRunner], workers: int) -> None:
 
 def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, envs: dict | None = None,
              progress: Callable[[str], None] | None = None, share_memoryless: bool = True,
-             runners: RunnerCache | None = None, compile_workers: int = 1) -> Results:
+             runners: RunnerCache | None = None, compile_workers: int = 1, pack: bool = False,
+             superset: TempoFitConfig | None = None) -> Results:
     """Every variant on every task of ``cfg``. ``envs``: task -> Env (made from the bundle if
     None). ``progress(label)`` is called after each (variant, task). ``share_memoryless``: run
     memoryless variants on an enabled variant's compiled rollout with wiped memory.
     ``runners``: a cache of compiled rollouts to reuse (and fill). ``compile_workers > 1``:
-    compile every (variant, task) rollout up front in that many threads (:func:`precompile`)."""
+    compile every (variant, task) rollout up front in that many threads (:func:`precompile`).
+
+    ``pack``: run memoryless and every TempoFit variant that shares one compile (same retrieval,
+    injection family, store) as rows of **one** superset rollout per task (``MemoryKnobs``;
+    ``superset`` overrides the one derived from the variants, e.g. to share it with a search).
+    Packed episodes are seeded per episode (:func:`packed_episode_keys`), so their outcomes
+    differ from the unpacked harness's (per-batch seeds) but are the same for every variant,
+    batch size and packing. The other variants run unpacked."""
     envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
-    host = _host_for_memoryless(variants) if share_memoryless else None
     runners = RunnerCache() if runners is None else runners
+    if pack:
+        cfg = dataclasses.replace(cfg, per_episode_seeds=True)
+    sup, packed_names, rest = (split_packable(variants, bundle.model.depth, superset) if pack
+                               else (None, [], list(variants)))
+    if sup is not None and not packed_names:
+        sup = None
+    static = {n: variants[n] for n in rest}
+    host = _host_for_memoryless(static) if share_memoryless else None
     if compile_workers > 1:
         need = []
         for task in cfg.tasks:
-            for tf in variants.values():
+            if sup is not None:
+                need.append(runners.get_packed(bundle, envs[task], sup, cfg))
+            for tf in static.values():
                 r = runners.get(bundle, envs[task], host if (is_memoryless(tf) and host is not None) else tf, cfg)
                 if r not in need:
                     need.append(r)
@@ -242,7 +382,14 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
         def runner(c):
             return runners.get(bundle, envs[task], c, cfg)
 
-        for name, tf in variants.items():
+        if sup is not None:
+            res = runners.get_packed(bundle, envs[task], sup, cfg).run({n: variants[n] for n in packed_names},
+                                                                       seed=cfg.seed)
+            for name in packed_names:
+                out[name][task] = res[name]
+                if progress is not None:
+                    progress(f"{name}/{task}")
+        for name, tf in static.items():
             if is_memoryless(tf) and host is not None:
                 out[name][task], _ = runner(host).run(wipe=True, seed=cfg.seed)
             else:

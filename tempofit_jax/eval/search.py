@@ -58,14 +58,25 @@ def _best(trials: list[Trial]) -> Trial:
     return sorted(trials, key=lambda t: (-t.rate, t.mean_length))[0]
 
 
+def search_superset(base: TempoFitConfig, depth: int, capacities=CAPACITIES) -> TempoFitConfig:
+    """One compiled superset for every candidate of :func:`search` (all layers, the largest C):
+    with ``pack=True`` the whole search costs one compile per task."""
+    return dataclasses.replace(base, layers=tuple(range(depth)), capacity=max((base.capacity, *capacities)),
+                               fgtb=True, beta=0.0, injection="residual_norm" if base.injection != "concat"
+                               else "concat")
+
+
 def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer_candidates=None,
            betas=BETAS, capacities=CAPACITIES, envs: dict | None = None, progress=None,
-           evaluate_fn=evaluate, runners=None) -> SearchResult:
+           evaluate_fn=evaluate, runners=None, pack: bool = False,
+           superset: TempoFitConfig | None = None) -> SearchResult:
     """Coordinate search on validation episodes; see the module docstring.
 
     ``cfg.seed`` is replaced by ``VAL_SEED`` (validation episodes), so the test set is never
     searched whatever ``cfg`` says. ``evaluate_fn`` is the harness's :func:`evaluate` (injectable
     for the search's own tests); ``runners`` (a ``RunnerCache``) is passed on to it.
+    ``pack``: evaluate each stage's candidates together as rows of one superset rollout per task
+    (``superset``, default :func:`search_superset`): no compile per candidate.
     """
     if cfg.seed != VAL_SEED:
         cfg = dataclasses.replace(cfg, seed=VAL_SEED)
@@ -76,18 +87,26 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     trials: list[Trial] = []
     cache: dict[TempoFitConfig, Trial] = {}
 
+    sup = (superset or search_superset(base, depth, capacities)) if pack else None
+
+    def record(stage, c, res):
+        p = pooled(res)
+        cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n)
+        trials.append(cache[c])
+        if progress is not None:
+            progress(f"{stage}: {c.layers} β={c.beta:g} C={c.capacity} -> {100 * p.rate:.1f}%")
+
     def run_stage(stage, configs):
-        stage_trials = []
-        for c in configs:
-            if c not in cache:
-                res = evaluate_fn(bundle, {"cand": c}, cfg, envs=envs, runners=runners)["cand"]
-                p = pooled(res)
-                cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n)
-                trials.append(cache[c])
-                if progress is not None:
-                    progress(f"{stage}: {c.layers} β={c.beta:g} C={c.capacity} -> {100 * p.rate:.1f}%")
-            stage_trials.append(cache[c])
-        return _best(stage_trials).config
+        new = list(dict.fromkeys(c for c in configs if c not in cache))
+        if pack and new:
+            res = evaluate_fn(bundle, {f"cand{i}": c for i, c in enumerate(new)}, cfg, envs=envs,
+                              runners=runners, pack=True, superset=sup)
+            for i, c in enumerate(new):
+                record(stage, c, res[f"cand{i}"])
+        else:
+            for c in new:
+                record(stage, c, evaluate_fn(bundle, {"cand": c}, cfg, envs=envs, runners=runners)["cand"])
+        return _best([cache[c] for c in configs]).config
 
     cur = dataclasses.replace(base, layers=base.resolved_layers(depth))
     cur = run_stage("layers", [dataclasses.replace(cur, layers=l) for l in layer_candidates])
