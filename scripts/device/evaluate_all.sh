@@ -1,0 +1,21 @@
+#!/bin/bash
+# GPU env benchmark, then every variant + frame stacking + the search on the bundled policy (see README.md).
+set -o pipefail
+T0=$(date +%s)
+POLICY=${POLICY:-.devrun/pi05_small}
+EPISODES=${EPISODES:-50}
+TOTAL=${TOTAL:-570}
+PY=${PY:-python3}
+if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
+(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu.txt) 2>/dev/null
+mkdir -p /tmp/eval
+[ "${BENCH_ENVS:-1}" = 1 ] && timeout 100 $PY scripts/bench_envs.py --out /tmp/eval/bench_envs_gpu.json \
+  2>&1 | grep -v "^W0000\|warp" | tee /tmp/eval/bench_envs.log
+LEFT=$(( TOTAL - 15 - ($(date +%s) - T0) ))
+echo "evaluation budget $LEFT s"
+timeout $LEFT $PY scripts/evaluate.py --policy $POLICY --out-dir /tmp/eval/all --variants all --search \
+  --episodes $EPISODES --batch 128 --compile-workers 16 --gif --no-progress 2>&1 | grep -v "^W0000\|warp" \
+  | tee /tmp/eval/evaluate.log
+( cd /tmp && tar -cf $OUT/eval.tar eval )
+echo "done after $(( $(date +%s) - T0 )) s"
