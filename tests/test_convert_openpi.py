@@ -134,3 +134,28 @@ def test_relative_paths_read_and_write(pi0_flat, tmp_path, monkeypatch):
     save_openpi_params(unflatten(flat), "rel_out")
     back = flatten(load_openpi_params("rel_out"))
     assert all(np.array_equal(back[k], pi0_flat[k]) for k in flat)
+
+
+def test_writer_works_with_older_orbax_handler_signatures(pi0_flat, tmp_path, monkeypatch):
+    """Regression (the GPU machine's orbax): a NumpyHandler without ``deepcopy_host_arrays`` and a
+    PyTreeCheckpointHandler without ``use_compression`` must still write a readable checkpoint."""
+    import tempofit_jax.convert.openpi as op
+
+    real_numpy, real_tree, seen = ocp.type_handlers.NumpyHandler, ocp.PyTreeCheckpointHandler, []
+
+    def old_numpy_handler(metadata_key=None):  # the constructor as older orbax has it
+        seen.append("numpy")
+        return real_numpy(metadata_key=metadata_key)
+
+    def old_tree_handler(type_handler_registry=None):
+        seen.append("tree")
+        return real_tree(type_handler_registry=type_handler_registry)
+
+    monkeypatch.setattr(op.ocp.type_handlers, "NumpyHandler", old_numpy_handler)
+    monkeypatch.setattr(op.ocp, "PyTreeCheckpointHandler", old_tree_handler)
+    small = dict(list(pi0_flat.items())[:3])
+    dst = save_openpi_params(unflatten(small), tmp_path / "old_orbax")
+    back = flatten(load_openpi_params(dst))
+    assert set(back) == set(small) and seen == ["numpy", "tree"]
+    for k in small:
+        np.testing.assert_array_equal(np.asarray(back[k]), np.asarray(small[k]))
