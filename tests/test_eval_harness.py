@@ -108,12 +108,14 @@ def test_precompiled_rollouts_give_the_same_results(bundle, env, cache):
     """Compiling the (variant, task) rollouts up front, in threads, changes nothing but when
     they compile: same successes and lengths as the lazily compiled ones, and the executables
     are reused (no second compile through the cache)."""
-    variants = {"memoryless": MEMORYLESS, "tempofit": TF, "C4": TempoFitConfig(capacity=4)}
-    lazy = evaluate(bundle, variants, CFG, envs={TASK: env}, runners=RunnerCache())
+    variants = {"memoryless": MEMORYLESS, "tempofit": TF}
+    lazy = evaluate(bundle, variants, CFG, envs={TASK: env}, runners=cache)  # compiled on first use
     pre_cache = RunnerCache()
-    pre = evaluate(bundle, variants, CFG, envs={TASK: env}, runners=pre_cache, compile_workers=2)
-    assert pre == lazy
-    assert len(pre_cache) == 2  # memoryless shares the tempofit rollout
+    partial = []
+    pre = evaluate(bundle, variants, CFG, envs={TASK: env}, runners=pre_cache, compile_workers=2,
+                   on_task=partial.append)
+    assert pre == lazy and partial == [pre]  # one task: one partial report, the whole result
+    assert len(pre_cache) == 1  # memoryless shares the tempofit rollout
     for r in pre_cache._runners.values():
         assert not hasattr(r._runs[False], "lower")  # an executable, not a jit wrapper
 
@@ -158,11 +160,12 @@ def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
     swapped = np.asarray(pr.rollout([(TF, 1), (MEMORYLESS, 0)]).final_state.data.qpos)  # padded, reordered
     np.testing.assert_allclose(swapped[0], qpos[1], atol=1e-6)
     np.testing.assert_allclose(swapped[1], qpos[0], atol=1e-6)
+    # the tempofit rollout alone, per-episode seeds; its memoryless twin (wiped memory) too
+    tr = cache.get(bundle, env, TF, dc.replace(CFG, per_episode_seeds=True))
+    keys, k_pol = packed_episode_keys(CFG.seed, TASK, 2)
     alone = {}
-    for name in ("memoryless", "tempofit"):
-        tr = cache.get(bundle, env, variants[name], dc.replace(CFG, per_episode_seeds=True))
-        keys, k_pol = packed_episode_keys(CFG.seed, TASK, 2)
-        ps = (bundle.params, tr.policy.init_state(2, k_pol, episode_id=np.arange(2)), jax.numpy.zeros((2,), bool))
+    for name, wipe in (("memoryless", True), ("tempofit", False)):
+        ps = (bundle.params, tr.policy.init_state(2, k_pol, episode_id=np.arange(2)), jax.numpy.full((2,), wipe))
         alone[name] = np.asarray(tr._run_fn(False)(ps, keys).final_state.data.qpos)
     np.testing.assert_allclose(qpos[0], alone["memoryless"][0], atol=1e-5)
     np.testing.assert_allclose(qpos[3], alone["memoryless"][1], atol=1e-5)

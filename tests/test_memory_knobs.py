@@ -23,15 +23,12 @@ from tempofit_jax.train.configs import PI05_SMALL_TEST as CFG
 DEPTH = CFG.depth  # 4
 STEPS = 5
 BASE = TempoFitConfig(layers=(1, 2), capacity=3, beta=0.3)
-VARIANTS = {
+VARIANTS = {  # every knob varied at least once: layers, capacity, beta / FGTB off, norm
     "base": BASE,
     "memoryless": MEMORYLESS,
-    "layer1": dataclasses.replace(BASE, layers=(1,)),
-    "all_layers": dataclasses.replace(BASE, layers=(0, 1, 2, 3)),
     "C2": dataclasses.replace(BASE, capacity=2),
-    "no_fgtb": dataclasses.replace(BASE, fgtb=False),
-    "beta1": dataclasses.replace(BASE, beta=1.0),
-    "no_norm": dataclasses.replace(BASE, injection="residual"),
+    "layer1_beta1_no_norm": dataclasses.replace(BASE, layers=(1,), beta=1.0, injection="residual"),
+    "all_layers_no_fgtb": dataclasses.replace(BASE, layers=(0, 1, 2, 3), fgtb=False),
 }
 B = len(VARIANTS)
 

@@ -120,8 +120,11 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
 
     bar = tqdm(total=len(variants) * len(cfg.tasks), desc="evaluate (test seeds)", disable=not args.progress)
     workers = args.compile_workers or (os.cpu_count() or 1)
+    partial_meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
+                    "partial": True, "packed": pack}
     results = evaluate(bundle, variants, cfg, envs=envs, runners=runners, compile_workers=workers,
-                       progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup)
+                       progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup,
+                       on_task=lambda part: write_json(part, out / "results_partial.json", meta=partial_meta))
     bar.close()
 
     lines = [markdown_table(results), "", "Variants:", ""]

@@ -343,7 +343,8 @@ def precompile(runners: list[TaskRunner], workers: int) -> None:
 def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, envs: dict | None = None,
              progress: Callable[[str], None] | None = None, share_memoryless: bool = True,
              runners: RunnerCache | None = None, compile_workers: int = 1, pack: bool = False,
-             superset: TempoFitConfig | None = None) -> Results:
+             superset: TempoFitConfig | None = None,
+             on_task: Callable[[Results], None] | None = None) -> Results:
     """Every variant on every task of ``cfg``. ``envs``: task -> Env (made from the bundle if
     None). ``progress(label)`` is called after each (variant, task). ``share_memoryless``: run
     memoryless variants on an enabled variant's compiled rollout with wiped memory.
@@ -355,7 +356,10 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
     ``superset`` overrides the one derived from the variants, e.g. to share it with a search).
     Packed episodes are seeded per episode (:func:`packed_episode_keys`), so their outcomes
     differ from the unpacked harness's (per-batch seeds) but are the same for every variant,
-    batch size and packing. The other variants run unpacked."""
+    batch size and packing. The other variants run unpacked.
+
+    ``on_task(partial)``: called after each task with the results of the tasks done so far
+    (e.g. to write them, so that a run cut short keeps what it measured)."""
     envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
     runners = RunnerCache() if runners is None else runners
     if pack:
@@ -396,6 +400,8 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
                 out[name][task], _ = runner(tf).run(seed=cfg.seed)
             if progress is not None:
                 progress(f"{name}/{task}")
+        if on_task is not None:
+            on_task({name: dict(out[name]) for name in variants})
     return {name: {t: out[name][t] for t in cfg.tasks} for name in variants}
 
 
