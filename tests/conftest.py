@@ -18,3 +18,14 @@ _CACHE.mkdir(parents=True, exist_ok=True)
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+# The compile-heavy modules first: pytest-xdist (``--dist loadfile``) hands out whole modules in
+# collection order, so a long module collected last would run alone at the end.
+_HEAVY_FIRST = ("test_eval_harness.py", "test_eval_packed.py", "test_envs_experts.py",
+                "test_sharding_identity.py", "test_train_loop.py", "test_models_inputs.py", "test_rollout.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(_HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(Path(str(item.fspath)).name, len(rank)))  # stable
