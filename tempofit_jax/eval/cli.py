@@ -48,7 +48,8 @@ class EvaluateArgs:
       pack: run memoryless and every TempoFit variant of the KK / residual family (Table IV's
         layers, β, C, norm and FGTB rows, and every search candidate) as rows of one compiled
         superset rollout per task (``MemoryKnobs``); episodes are then seeded per episode.
-        ``--no-pack``: one compiled rollout per (variant, task), per-batch seeds.
+        ``--no-pack``: one compiled rollout per (variant, task), per-batch seeds. Packing is
+        single-device: with ``devices`` it is off.
     """
 
     policy: Path = BUNDLED_POLICY
@@ -94,15 +95,15 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     table4 = all_variants(depth)
     names = list(table4) if tuple(args.variants) == ("all",) else list(args.variants)
     variants = select(table4, names)
+    pack = args.pack and args.devices is None  # packed evaluation is single-device
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, devices=args.devices,
-                     fsdp=args.fsdp)
+                     fsdp=args.fsdp, per_episode_seeds=pack)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
     runners = RunnerCache() if runners is None else runners
 
-    pack = args.pack and args.devices is None
     sup = None
     if pack and args.search:  # one superset for the search and the test-seed rows
         caps = tuple(args.search_capacities) + tuple(c.capacity for c in variants.values()
@@ -140,7 +141,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     (out / "table.md").write_text(text)
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
             "variants": {n: {"type": type(c).__name__, **dataclasses.asdict(c)} for n, c in variants.items()},
-            "eval_config": dataclasses.asdict(dataclasses.replace(cfg, per_episode_seeds=pack)), "packed": pack}
+            "eval_config": dataclasses.asdict(cfg), "packed": pack}
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png")
 
@@ -149,7 +150,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
             e = first_disagreement(results["memoryless"][task].success, results["tempofit"][task].success)
             if e is None:
                 continue
-            r = runners.get(bundle, envs[task], variants["tempofit"], dataclasses.replace(cfg, per_episode_seeds=pack))
+            r = runners.get(bundle, envs[task], variants["tempofit"], cfg)
             res_ml, ml = r.run(wipe=True, record_episode=e, seed=cfg.seed)
             res_tf, tf = r.run(record_episode=e, seed=cfg.seed)
             lab = lambda name, res: f"{name} {'OK' if res.success[e] else 'FAIL'}"  # as replayed

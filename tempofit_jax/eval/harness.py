@@ -155,15 +155,24 @@ class TaskRunner:
         fn = self._run_fn(record)
         if not hasattr(fn, "lower"):  # already an executable (or not a jit object)
             return
-        b = self.b
-        if self.cfg.per_episode_seeds:
-            env_keys, k_pol = packed_episode_keys(0, self.env.config.task, b)
-            ps = (self.bundle.params, self.policy.init_state(b, k_pol, episode_id=np.arange(b)),
-                  jax.numpy.zeros((b,), bool))
-            self._runs[record] = fn.lower(ps, env_keys).compile()
-            return
-        ps = (self.bundle.params, self.policy.init_state(b, jax.random.key(0)), jax.numpy.zeros((b,), bool))
-        self._runs[record] = fn.lower(ps, jax.random.key(0)).compile()
+        k_env, k_pol, eps = self._batches(0)[0]
+        ps = (self.bundle.params, self.policy.init_state(self.b, k_pol, episode_id=eps), jax.numpy.zeros((self.b,), bool))
+        self._runs[record] = fn.lower(ps, k_env).compile()
+
+    def _batches(self, seed: int) -> list:
+        """Per batch: (env key(s), policy key, episode ids or None) -- per-batch keys, or with
+        ``per_episode_seeds`` the [b] reset keys and ids of its episodes (padding rows repeat
+        episode 0)."""
+        cfg, b = self.cfg, self.b
+        if not cfg.per_episode_seeds:
+            return [(k_env, k_pol, None) for k_env, k_pol in episode_keys(seed, self.env.config.task, self.n_batches)]
+        all_env, k_pol = packed_episode_keys(seed, self.env.config.task, cfg.episodes)
+        out = []
+        for j in range(self.n_batches):
+            eps = np.arange(j * b, (j + 1) * b)
+            eps = np.where(eps < cfg.episodes, eps, 0).astype(np.int32)
+            out.append((all_env[eps], k_pol, eps))
+        return out
 
     def run(self, *, wipe: bool = False, record_episode: int | None = None, seed: int | None = None):
         """Returns (TaskResult, frames): frames (with ``record_episode`` = e) is
@@ -175,17 +184,7 @@ class TaskRunner:
             raise ValueError(f"record_episode must be in [0, {cfg.episodes}), got {record_episode}")
         succ, length, frames = [], [], None
         wipe_mask = jax.numpy.full((b,), bool(wipe))
-        if cfg.per_episode_seeds:
-            all_env, k_pol = packed_episode_keys(seed, self.env.config.task, self.n_batches * b)
-            batches = []
-            for j in range(self.n_batches):
-                eps = np.arange(j * b, (j + 1) * b)
-                eps = np.where(eps < cfg.episodes, eps, 0)  # padding rows repeat episode 0
-                batches.append((all_env[eps], k_pol, eps.astype(np.int32)))
-        else:
-            batches = [(k_env, k_pol, None) for k_env, k_pol in episode_keys(seed, self.env.config.task,
-                                                                             self.n_batches)]
-        for j, (k_env, k_pol, eps) in enumerate(batches):
+        for j, (k_env, k_pol, eps) in enumerate(self._batches(seed)):
             record = record_episode is not None and j == record_episode // b
             ps = (self.bundle.params, self.policy.init_state(b, k_pol, episode_id=eps), wipe_mask)
             r = self._run_fn(record)(ps, k_env)
@@ -249,8 +248,7 @@ class PackedTaskRunner:
         if not 1 <= len(rows) <= self.b:
             raise ValueError(f"PackedTaskRunner.rollout: 1..{self.b} rows, got {len(rows)}")
         seed = self.cfg.seed if seed is None else seed
-        n_eps = max(e for _, e in rows) + 1
-        env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, n_eps)
+        env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, max(e for _, e in rows) + 1)
         return self._run(*self._args(list(rows), env_keys, k_pol))
 
     def run(self, variants: dict, *, seed: int | None = None, progress=None) -> dict:
@@ -264,7 +262,7 @@ class PackedTaskRunner:
         succ, length = {}, {}
         for i in range(0, len(rows), self.b):
             chunk = rows[i:i + self.b]
-            r = self.rollout([(variants[n], e) for n, e in chunk], seed=seed)
+            r = self._run(*self._args([(variants[n], e) for n, e in chunk], env_keys, k_pol))
             s_, l_ = np.asarray(r.success), np.asarray(r.length)
             for j, (n, e) in enumerate(chunk):
                 succ[(n, e)], length[(n, e)] = bool(s_[j]), int(l_[j])
@@ -288,6 +286,8 @@ def split_packable(variants: dict, depth: int, superset: TempoFitConfig | None =
     packed = [n for n, c in variants.items()
               if isinstance(c, TempoFitConfig) and (not c.enabled or can_share(ref, c))]
     rest = [n for n in variants if n not in packed]
+    if not packed:
+        return None, [], rest
     sup = superset if superset is not None else superset_config([variants[n] for n in packed], depth)
     return sup, packed, rest
 
@@ -366,8 +366,6 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
         cfg = dataclasses.replace(cfg, per_episode_seeds=True)
     sup, packed_names, rest = (split_packable(variants, bundle.model.depth, superset) if pack
                                else (None, [], list(variants)))
-    if sup is not None and not packed_names:
-        sup = None
     static = {n: variants[n] for n in rest}
     host = _host_for_memoryless(static) if share_memoryless else None
     if compile_workers > 1:

@@ -16,6 +16,7 @@ from tempofit_jax.config import TempoFitConfig, default_memory_layers
 from tempofit_jax.eval.harness import EvalConfig, VAL_SEED, evaluate
 from tempofit_jax.eval.results import pooled
 from tempofit_jax.eval.variants import BETAS, CAPACITIES
+from tempofit_jax.memory.knobs import superset_config
 
 
 def layer_windows(depth: int, widths=(2, 3, 4), stride: int = 2) -> list[tuple[int, ...]]:
@@ -61,9 +62,8 @@ def _best(trials: list[Trial]) -> Trial:
 def search_superset(base: TempoFitConfig, depth: int, capacities=CAPACITIES) -> TempoFitConfig:
     """One compiled superset for every candidate of :func:`search` (all layers, the largest C):
     with ``pack=True`` the whole search costs one compile per task."""
-    return dataclasses.replace(base, layers=tuple(range(depth)), capacity=max((base.capacity, *capacities)),
-                               fgtb=True, beta=0.0, injection="residual_norm" if base.injection != "concat"
-                               else "concat")
+    return superset_config([dataclasses.replace(base, layers=tuple(range(depth)),
+                                                capacity=max((base.capacity, *capacities)))], depth)
 
 
 def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer_candidates=None,
