@@ -136,3 +136,28 @@ def test_export_bfloat16_round_trip(tmp_path):
     np.testing.assert_array_equal(np.asarray(back["w"]), np.asarray(jnp.asarray(big["w"], jnp.bfloat16)))
     # 2 bytes a value (+ small metadata): the size budget of the shipped checkpoint holds per value
     assert dir_size_bytes(path) < 2 * big["w"].size + 64_000
+
+
+def test_ema_warmup_matches_reference():
+    """EMA with the num-updates warm-up: decay_t = min(decay, (1 + t) / (10 + t)); a float64
+    re-run of the same parameter trajectory gives the same average."""
+    from tempofit_jax.train.step import ema_decay_at
+
+    tx = make_optimizer(OPT)
+    step = make_train_step(_loss, tx, 0.999, lr_schedule(OPT), ema_warmup=True)
+    x, y, params = _problem()
+    key = jax.random.key(7)
+    state = init_train_state(params, tx)
+    batch = {"x": jnp.asarray(x), "y": jnp.asarray(y)}
+    ema = {k: v.astype(np.float64) for k, v in params.items()}
+    for t in range(5):
+        state, _ = step(state, batch, key)
+        d = min(0.999, (1 + t) / (10 + t))
+        assert float(ema_decay_at(t, 0.999, True)) == pytest.approx(d)
+        ema = {k: d * ema[k] + (1 - d) * np.asarray(state.params[k], np.float64) for k in ema}
+    for k in params:
+        np.testing.assert_allclose(np.asarray(state.ema_params[k]), ema[k], rtol=2e-5, atol=2e-6)
+    # early on the warm-up EMA follows the params far more closely than a plain 0.999 one
+    assert float(ema_decay_at(0, 0.999, True)) == pytest.approx(0.1)
+    assert float(ema_decay_at(10**6, 0.999, True)) == pytest.approx(0.999)
+    assert float(ema_decay_at(0, 0.999, False)) == pytest.approx(0.999)

@@ -96,3 +96,35 @@ def test_time_budget_stops_saves_and_exports(first_run):
     assert load_params(out / "params") is not None and (out / "checkpoints").exists()
     with pytest.raises(ValueError, match="time_budget_s"):
         TrainConfig(time_budget_s=0.0)
+
+
+def test_init_from_starts_at_the_bundle(first_run):
+    """A fine-tune with a vanishing learning rate exports (to bf16) the params it started from,
+    keeps the bundle's norm stats, and records where it came from."""
+    tmp, out = first_run
+    args = _args(tmp, 5)
+    cfg = args.train.__class__(**{**args.train.__dict__, "out_dir": str(tmp / "ft"), "init_from": str(out),
+                                  "optim": OptimConfig(peak_lr=1e-12, warmup_steps=1, end_lr=1e-12)})
+    out_ft = run(args.__class__(**{**args.__dict__, "train": cfg}), echo=lambda s: None)
+    a, b = load_params(out / "params", dtype=None), load_params(out_ft / "params", dtype=None)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x, np.float32), np.asarray(y, np.float32), rtol=8e-3, atol=1e-6)
+    assert (out_ft / "norm_stats.json").read_text() == (out / "norm_stats.json").read_text()
+    assert json.loads((out_ft / "train_config.json").read_text())["init_from"] == str(out)
+
+
+def test_init_from_refuses_other_params(first_run, tmp_path):
+    from tempofit_jax.convert.tree import as_flat, unflatten
+    from tempofit_jax.train.checkpoint import export_params
+    from tempofit_jax.train.loop import load_init_params, resolve_init_from
+    from tempofit_jax.models import pi0
+
+    _, out = first_run
+    flat = as_flat(load_params(out / "params"))
+    dropped = sorted(flat)[0]
+    export_params(unflatten({k: v for k, v in flat.items() if k != dropped}), tmp_path / "params")
+    like = pi0.init_params(load_bundle(out).model, jax.random.key(0))
+    with pytest.raises(ValueError, match=r"init_from.*missing.*" + dropped.split("/")[-1]):
+        load_init_params(resolve_init_from(tmp_path), like)
+    with pytest.raises(FileNotFoundError, match="init_from"):
+        resolve_init_from(tmp_path / "nowhere")

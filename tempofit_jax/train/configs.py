@@ -112,6 +112,13 @@ class TrainConfig:
       steps: total optimizer steps (the schedule's length).
       batch_size: frames per step.
       ema_decay: EMA of params; the exported params are the EMA.
+      ema_warmup: use ``min(ema_decay, (1 + t) / (10 + t))`` at step t (the usual num-updates
+        warm-up), so that the EMA of a short run is not diluted by the initial params (with a
+        plain 0.999 a 2.6k-step run keeps 0.999^2600 = 7 % of its random init).
+      init_from: start from the params of a policy bundle (or its ``params/`` directory)
+        instead of a random init, with a fresh optimizer and the bundle's norm stats: fine-tuning,
+        or continuing a run in a later session from its exported bf16 params. Ignored when the
+        run directory already holds a checkpoint (that is resumed).
       log_every / save_every: logging and checkpoint periods (steps).
       seed: init and batch-sampling seed.
       param_dtype_export: dtype of the shipped params.
@@ -125,6 +132,8 @@ class TrainConfig:
     steps: int = 4000
     batch_size: int = 96
     ema_decay: float = 0.999
+    ema_warmup: bool = True
+    init_from: str | None = None
     log_every: int = 25
     save_every: int = 500
     seed: int = 0

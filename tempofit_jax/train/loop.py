@@ -57,6 +57,31 @@ def param_count(params) -> int:
     return int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
 
 
+def resolve_init_from(path) -> Path:
+    """``TrainConfig.init_from`` -> the ``params/`` directory (a bundle or its params dir)."""
+    p = Path(path)
+    d = p / "params" if (p / "params").is_dir() else p
+    if not d.is_dir():
+        raise FileNotFoundError(f"TrainConfig.init_from={str(path)!r}: no params directory at {p} or {p / 'params'}")
+    return d
+
+
+def load_init_params(params_dir: Path, like: dict) -> dict:
+    """Params read from ``params_dir`` (float32), checked leaf by leaf against ``like`` (the
+    model's init): every path present, none extra, same shapes."""
+    from tempofit_jax.convert.tree import as_flat, unflatten
+
+    got = as_flat(ckpt.load_params(params_dir, dtype="float32"))
+    want = as_flat(like)
+    missing, extra = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+    bad = [(k, tuple(got[k].shape), tuple(want[k].shape)) for k in sorted(set(want) & set(got))
+           if tuple(got[k].shape) != tuple(want[k].shape)]
+    if missing or extra or bad:
+        raise ValueError(f"TrainConfig.init_from={str(params_dir)!r} does not fit the model: missing "
+                         f"{missing[:5]}, unexpected {extra[:5]}, (path, shape, expected) {bad[:5]}")
+    return unflatten({k: jnp.asarray(v, jnp.float32) for k, v in got.items()})
+
+
 def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | None = None,
           progress: bool = True) -> Path:
     """Train on ``data`` (demo frames) and write the run directory; returns its path.
@@ -78,8 +103,13 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
 
     # norm stats: computed once per run directory, re-read on resume
     stats_path = out / "norm_stats.json"
+    init_dir = resolve_init_from(cfg.init_from) if cfg.init_from is not None else None
     if stats_path.exists():
         norm = load_norm_stats(stats_path)
+    elif init_dir is not None and (init_dir.parent / "norm_stats.json").exists():
+        # fine-tuning keeps the stats the params were trained with
+        norm = load_norm_stats(init_dir.parent / "norm_stats.json")
+        save_norm_stats(norm, stats_path)
     else:
         norm = compute_norm_stats(np.asarray(data.state), np.asarray(data.actions), cfg.data.norm_mode)
         save_norm_stats(norm, stats_path)
@@ -95,8 +125,11 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
     sched = lr_schedule(cfg.optim, cfg.steps)
     rng = jax.random.key(cfg.seed)
     k_init, k_train = jax.random.split(rng)
-    state = init_train_state(pi0.init_params(model_cfg, k_init), tx)
+    params0 = pi0.init_params(model_cfg, k_init)
     mngr = ckpt.checkpoint_manager(out)
+    if init_dir is not None and mngr.latest_step() is None:
+        params0 = load_init_params(init_dir, params0)
+    state = init_train_state(params0, tx)
     restored = ckpt.restore_latest(mngr, state)
     if restored is not None:
         state = restored
@@ -105,7 +138,8 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
     if log_path.exists():
         truncate_log(log_path, start)
 
-    step_fn = make_train_step(make_loss_fn(model_cfg, adapter, cfg.batch_size), tx, cfg.ema_decay, sched)
+    step_fn = make_train_step(make_loss_fn(model_cfg, adapter, cfg.batch_size), tx, cfg.ema_decay, sched,
+                              ema_warmup=cfg.ema_warmup)
     dev_data = jax.device_put(data)
     t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=start, desc="train", disable=not progress, smoothing=0.1)

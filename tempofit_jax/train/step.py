@@ -30,7 +30,16 @@ def pi0_loss_fn(model_config) -> LossFn:
     return loss_fn
 
 
-def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, ema_decay: float, lr_schedule=None):
+def ema_decay_at(step, ema_decay: float, warmup: bool):
+    """The EMA decay used at ``step`` (0-based): ``min(decay, (1 + t) / (10 + t))`` with warm-up."""
+    if not warmup:
+        return jnp.asarray(ema_decay, jnp.float32)
+    t = jnp.asarray(step, jnp.float32)
+    return jnp.minimum(jnp.float32(ema_decay), (1.0 + t) / (10.0 + t))
+
+
+def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, ema_decay: float, lr_schedule=None, *,
+                    ema_warmup: bool = False):
     """Return ``step(state, batch, rng) -> (state', metrics)``, jitted, donating ``state``.
 
     The step's RNG is ``fold_in(rng, state.step)``, so a resumed run draws the same noise as an
@@ -46,7 +55,7 @@ def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation, ema_decay
         params = optax.apply_updates(state.params, updates)
         new = state.replace(
             step=state.step + 1, params=params, opt_state=opt_state,
-            ema_params=ema_update(state.ema_params, params, ema_decay),
+            ema_params=ema_update(state.ema_params, params, ema_decay_at(state.step, ema_decay, ema_warmup)),
         )
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "param_norm": optax.tree.norm(params)}
         if lr_schedule is not None:
