@@ -128,3 +128,24 @@ def test_init_from_refuses_other_params(first_run, tmp_path):
         load_init_params(resolve_init_from(tmp_path), like)
     with pytest.raises(FileNotFoundError, match="init_from"):
         resolve_init_from(tmp_path / "nowhere")
+
+
+def test_open_loop_report(first_run):
+    """The open-loop check on the run's own demos: per-task figures of the right shapes, and the
+    trained params fit the expert better than their random init on the same frames and noise."""
+    from tempofit_jax.eval.open_loop import markdown, open_loop_report
+    from tempofit_jax.models import pi0
+
+    tmp, out = first_run
+    b = load_bundle(out)
+    data = load_frames(tmp / "demos.npz")
+    rep = open_loop_report(b, data, (TASK,), frames_per_task=12, noise_draws=2)
+    rnd = open_loop_report(b, data, (TASK,), params=pi0.init_params(b.model, jax.random.key(0)),
+                           frames_per_task=12, noise_draws=2)
+    r = rep[TASK]
+    assert r["frames"] == 12 and len(r["action_mae"]) == len(r["mean_action_mae"]) == 4
+    assert np.isfinite(r["flow_loss"]) and all(np.isfinite(r["action_mae"]))
+    assert r["flow_loss"] < rnd[TASK]["flow_loss"]
+    assert TASK in markdown(rep)
+    with pytest.raises(ValueError, match="replan_every"):
+        open_loop_report(b, data, (TASK,), replan_every=0)
