@@ -22,6 +22,10 @@ def stored():
     return as_flat(load_params(BUNDLED_POLICY / "params", dtype=None))
 
 
+def _log(run_dir):
+    return [json.loads(line) for line in (run_dir / "loss_log.jsonl").read_text().splitlines()]
+
+
 def test_files_and_size():
     for f in BUNDLE_FILES + ("run_info.json", "train_config.json", "loss_log.jsonl", "loss_curve.png"):
         assert (BUNDLED_POLICY / f).exists(), f
@@ -44,10 +48,18 @@ def test_records_agree(stored):
     n = sum(int(np.prod(v.shape)) for v in stored.values())
     assert info["param_count"] == n <= 8_000_000
     assert info["export_dtype"] == "bfloat16" and info["model"] == "pi05_small"
-    log = [json.loads(line) for line in (BUNDLED_POLICY / "loss_log.jsonl").read_text().splitlines()]
+    log = _log(BUNDLED_POLICY)
     assert log[-1]["step"] == info["steps"]
-    # training did something: the last logged loss is far below the first
-    assert log[-1]["loss"] < 0.2 * log[0]["loss"]
+    cfg = json.loads((BUNDLED_POLICY / "train_config.json").read_text())
+    if cfg.get("init_from"):
+        # a fine-tune of an earlier stage (kept under stage1_gpu/): it improved on its start,
+        # and the first stage learned from scratch (last loss far below its first)
+        assert log[-1]["loss"] < log[0]["loss"]
+        first = _log(BUNDLED_POLICY / "stage1_gpu")
+        assert first[-1]["loss"] < 0.2 * first[0]["loss"]
+        assert json.loads((BUNDLED_POLICY / "stage1_gpu" / "run_info.json").read_text())["param_count"] == n
+    else:
+        assert log[-1]["loss"] < 0.2 * log[0]["loss"]
     norm = json.loads((BUNDLED_POLICY / "norm_stats.json").read_text())["norm_stats"]
     for key in ("state", "actions"):
         lo, hi = np.asarray(norm[key]["q01"]), np.asarray(norm[key]["q99"])
