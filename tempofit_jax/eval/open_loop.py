@@ -43,6 +43,7 @@ def open_loop_report(bundle, data: FrameData, task_names, *, params=None, frames
 
     dev = jax.tree.map(jnp.asarray, data)
     task_of = np.asarray(data.task)
+    all_actions = np.asarray(data.actions, np.float64)
     out = {}
     for ti, name in enumerate(task_names):
         rows = np.flatnonzero(task_of == ti)
@@ -55,7 +56,7 @@ def open_loop_report(bundle, data: FrameData, task_names, *, params=None, frames
         losses = [float(loss_fn(params, jax.random.fold_in(key, i), batch)) for i in range(noise_draws)]
         act = np.asarray(sample(params, jax.random.fold_in(key, 10_000), batch["obs"]), np.float64)
         exp = np.asarray(fr["actions"], np.float64)
-        mean_act = np.asarray(data.actions, np.float64)[rows].mean(0)
+        mean_act = all_actions[rows].mean(0)
         k = slice(0, replan_every)
         out[name] = {
             "frames": int(idx.size),
