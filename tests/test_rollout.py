@@ -10,7 +10,7 @@ import pytest
 
 from tempofit_jax.envs import EnvConfig, make_env
 from tempofit_jax.envs import scene as S
-from tempofit_jax.envs.rollout import make_rollout
+from tempofit_jax.envs.rollout import ActionPerturbation, make_rollout
 
 B, K, AH, MAX = 4, 3, 5, 14
 
@@ -106,3 +106,72 @@ def test_bad_chunk_shapes_raise(env):
         make_rollout(env, wide, B)({}, jax.random.key(0))
     with pytest.raises(ValueError, match="replan_every must be >= 1"):
         make_rollout(env, wide, B, replan_every=0)
+
+
+# ---------------------------------------------------------------- DART-style perturbation
+PERT = ActionPerturbation(prob=0.3, max_len=3, scale=0.8)
+
+
+@pytest.fixture(scope="module")
+def perturbed(env, result):
+    """The policy of ``result`` with bursts, from the same reset keys (given per row, so a
+    2-episode batch of the same keys can be compared)."""
+    ps = {"calls": jnp.zeros(B, jnp.int32), "resets": jnp.zeros(B, jnp.int32)}
+    keys = jax.random.split(jax.random.key(0), B)  # what result's run(ps, key(0)) splits
+    run_p = make_rollout(env, _policy, B, replan_every=K, reset_fn=_reset, record=True, perturb=PERT)
+    return keys, jax.device_get(run_p(ps, keys)), result
+
+
+def test_perturbation_keeps_labels_and_grip(perturbed):
+    """Recorded actions are the policy's; executed ones differ only in translation, in bursts of
+    1 ... max_len steps of one constant direction within [-scale, scale]."""
+    _, rp, r0 = perturbed
+    np.testing.assert_array_equal(rp.actions, r0.actions)  # labels do not see the bursts
+    np.testing.assert_array_equal(r0.executed, r0.actions)  # no perturbation: nothing changes
+    np.testing.assert_array_equal(rp.executed[..., 3], rp.actions[..., 3])
+    live = ~rp.done
+    diff = np.any(rp.executed[..., :3] != rp.actions[..., :3], -1) & live
+    assert 0.1 < diff[live].mean() < 0.9  # bursts happen, not always
+    assert np.all(np.abs(rp.executed[..., :3][diff]) <= PERT.scale)
+    assert np.all(rp.executed[rp.done] == 0)  # finished episodes stay still
+    for b in range(B):
+        t = 0
+        while t < diff.shape[0]:
+            if not diff[t, b]:
+                t += 1
+                continue
+            run = 1
+            while t + run < diff.shape[0] and diff[t + run, b] and np.array_equal(
+                    rp.executed[t + run, b, :3], rp.executed[t, b, :3]):
+                run += 1
+            assert run <= PERT.max_len
+            t += run
+
+
+def test_perturbed_hand_follows_executed_actions(perturbed):
+    """The commanded target integrates the executed (not the recorded) actions: float64 NumPy."""
+    _, rp, _ = perturbed
+    tgt = np.asarray(S.HAND_HOME, np.float64)[None].repeat(B, 0)
+    for t in range(MAX):
+        step = np.where(rp.done[t][:, None], 0.0, rp.executed[t, :, :3].astype(np.float64))
+        tgt = np.clip(tgt + 0.02 * step, S.HAND_LOW, S.HAND_HIGH)
+    np.testing.assert_allclose(rp.final_state.info["target"], tgt, atol=1e-5)
+
+
+def test_perturbation_is_per_episode(env, perturbed):
+    """An episode's bursts depend on its reset key only, not on the batch it runs in."""
+    keys, rp, _ = perturbed
+    ps = {"calls": jnp.zeros(2, jnp.int32), "resets": jnp.zeros(2, jnp.int32)}
+    run2 = make_rollout(env, _policy, 2, replan_every=K, reset_fn=_reset, record=True, perturb=PERT)
+    r2 = jax.device_get(run2(ps, keys[2:4]))
+    # the policy's pattern depends on the row index, so compare the burst masks and directions
+    d_full = rp.executed[..., :3] - rp.actions[..., :3]
+    d_two = r2.executed[..., :3] - r2.actions[..., :3]
+    np.testing.assert_array_equal(d_full[:, 2:4] != 0, d_two != 0)
+
+
+def test_bad_perturbation_raises(env):
+    for bad, what in ((ActionPerturbation(prob=1.5), "prob"), (ActionPerturbation(max_len=0), "max_len"),
+                      (ActionPerturbation(scale=0.0), "scale")):
+        with pytest.raises(ValueError, match=f"ActionPerturbation.{what}"):
+            make_rollout(env, _policy, B, replan_every=K, perturb=bad)

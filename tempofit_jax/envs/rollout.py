@@ -7,6 +7,11 @@ policy_state)``: the scripted expert, a memoryless policy, TempoFit or frame sta
 its chunk are executed (openpi's LIBERO client uses 5). Finished episodes stop acting (zero
 action, frozen env state) and, after each chunk, ``reset_fn(policy_state, done_mask [B])`` is
 called with the mask of all finished episodes.
+
+``perturb`` (an :class:`ActionPerturbation`) makes DART-style demonstrations: at random steps a
+short burst replaces the executed translation with a random one, while the recorded ``actions``
+stay what the policy (the expert) asked for. A policy trained on such data has seen its own kind
+of drift and the expert's correction of it (Laskey et al., DART, 2017).
 """
 
 from __future__ import annotations
@@ -18,6 +23,48 @@ import jax
 import jax.numpy as jnp
 
 
+class ActionPerturbation(NamedTuple):
+    """Bursts of random translation injected into the executed actions.
+
+    At each control step an episode not already in a burst starts one with probability ``prob``;
+    a burst lasts a uniform 1 ... ``max_len`` steps, during which the executed ``(dx, dy, dz)`` is
+    a fixed direction drawn uniformly from [-scale, scale]^3 (the gripper command is kept).
+    Between bursts the policy's own actions are executed unchanged, so an expert that reaches
+    waypoints exactly still does.
+    """
+
+    prob: float = 0.05
+    max_len: int = 4
+    scale: float = 1.0
+
+    def check(self) -> None:
+        if not 0.0 <= self.prob <= 1.0:
+            raise ValueError(f"ActionPerturbation.prob must be in [0, 1], got {self.prob}")
+        if self.max_len < 1:
+            raise ValueError(f"ActionPerturbation.max_len must be >= 1, got {self.max_len}")
+        if not 0.0 < self.scale <= 1.0:
+            raise ValueError(f"ActionPerturbation.scale must be in (0, 1], got {self.scale}")
+
+
+_PERTURB_SALT = 0x7E57
+
+
+def _perturb_step(p: ActionPerturbation, keys, t, a, left, direction):
+    """One step of the burst process for B episodes: keys [B] (per episode), t the step,
+    a [B, A] the policy's actions, left int32 [B] burst steps left, direction [B, 3].
+    Returns (executed actions, left', direction')."""
+    kt = jax.vmap(lambda k: jax.random.fold_in(k, t))(keys)
+    draw = jax.vmap(lambda k: jax.random.split(k, 3))(kt)
+    start = (left == 0) & jax.vmap(lambda k: jax.random.bernoulli(k, p.prob))(draw[:, 0])
+    length = jax.vmap(lambda k: jax.random.randint(k, (), 1, p.max_len + 1))(draw[:, 1])
+    new_dir = jax.vmap(lambda k: jax.random.uniform(k, (3,), minval=-p.scale, maxval=p.scale))(draw[:, 2])
+    left = jnp.where(start, length, left)
+    direction = jnp.where(start[:, None], new_dir, direction)
+    active = left > 0
+    executed = a.at[:, :3].set(jnp.where(active[:, None], direction, a[:, :3]))
+    return executed, jnp.maximum(left - 1, 0), direction
+
+
 class RolloutResult(NamedTuple):
     """success: bool [B]; length: int32 [B] control steps until done (or max_steps);
     final_state: batched EnvState; policy_state: the policy's final state;
@@ -25,7 +72,9 @@ class RolloutResult(NamedTuple):
     observation before each executed action); actions: None or float32 [T, B, action_dim];
     done: None or bool [T, B] (done *before* each step); proprio: None or float32 [T, B, P]
     (the proprio observed before each step); info: None or the privileged info before each
-    step, leaves [T, B, ...] (recorded when both ``record`` and ``privileged``)."""
+    step, leaves [T, B, ...] (recorded when both ``record`` and ``privileged``); executed: None
+    or float32 [T, B, action_dim] the actions applied (differs from ``actions`` only under
+    ``perturb``)."""
 
     success: jax.Array
     length: jax.Array
@@ -36,11 +85,13 @@ class RolloutResult(NamedTuple):
     done: Any = None
     proprio: Any = None
     info: Any = None
+    executed: Any = None
 
 
 def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int = 5,
                  reset_fn: Callable | None = None, max_steps: int | None = None,
-                 privileged: bool = False, record: bool = False, jit: bool = True):
+                 privileged: bool = False, record: bool = False, jit: bool = True,
+                 perturb: ActionPerturbation | None = None):
     """Build ``run(policy_state, rng) -> RolloutResult`` (jitted once; call it many times).
 
     ``rng``: one key (split into the B episodes' reset keys) or a [B] array of reset keys.
@@ -52,11 +103,16 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
       max_steps: control-step budget (default ``env.max_steps``), rounded up to a multiple of k.
       privileged: add ``obs_batch["info"]`` (privileged task state) for the scripted expert.
       record: also return per-step frames, actions and done masks (for datasets / videos).
+      perturb: optional :class:`ActionPerturbation` of the executed actions (the episodes'
+        perturbation keys are derived from their reset keys, so they are reproducible and
+        independent of the batch they run in).
     """
     if replan_every < 1:
         raise ValueError(f"rollout: replan_every must be >= 1, got {replan_every}")
     if n_episodes < 1:
         raise ValueError(f"rollout: n_episodes must be >= 1, got {n_episodes}")
+    if perturb is not None:
+        perturb.check()
     max_steps = env.max_steps if max_steps is None else int(max_steps)
     n_calls = math.ceil(max_steps / replan_every)
     adim = env.action_dim
@@ -70,7 +126,7 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         return obs
 
     def call(carry, _):
-        states, ps = carry
+        states, ps, pz = carry
         chunk, ps = policy_fn(ps, observe(states))
         if chunk.ndim != 3 or chunk.shape[0] != n_episodes or chunk.shape[2] != adim:
             raise ValueError(
@@ -82,18 +138,25 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
                 f"rollout: action chunk horizon {chunk.shape[1]} < replan_every={replan_every}"
             )
 
-        def tick(states, a):
+        def tick(carry, a):
+            states, pz = carry
             a = jnp.where(states.done[:, None], 0.0, a.astype(jnp.float32))
+            ex = a
+            if perturb is not None:
+                keys, t, left, direction = pz
+                ex, left, direction = _perturb_step(perturb, keys, t, a, left, direction)
+                ex = jnp.where(states.done[:, None], 0.0, ex)
+                pz = (keys, t + 1, left, direction)
             out = None
             if record:
                 out = (states.obs["images"], states.obs["proprio"], a, states.done,
-                       states.info if privileged else None)
-            return step_b(states, a), out
+                       states.info if privileged else None, ex)
+            return (step_b(states, ex), pz), out
 
-        states, out = jax.lax.scan(tick, states, jnp.swapaxes(chunk[:, :replan_every], 0, 1))
+        (states, pz), out = jax.lax.scan(tick, (states, pz), jnp.swapaxes(chunk[:, :replan_every], 0, 1))
         if reset_fn is not None:
             ps = reset_fn(ps, states.done)
-        return (states, ps), out
+        return (states, ps, pz), out
 
     def run(policy_state, rng):
         # one key (split into the episodes' reset keys) or the B reset keys themselves
@@ -103,24 +166,30 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
             raise ValueError(f"rollout: got {rng.shape[0]} reset keys for {n_episodes} episodes")
         keys = rng if per_row else jax.random.split(rng, n_episodes)
         states = reset_b(keys)
-        (states, ps), out = jax.lax.scan(call, (states, policy_state), None, length=n_calls)
-        frames = actions = dones = proprio = info = None
+        pz = None
+        if perturb is not None:
+            pkeys = jax.vmap(lambda k: jax.random.fold_in(k, _PERTURB_SALT))(keys)
+            pz = (pkeys, jnp.zeros((), jnp.int32), jnp.zeros((n_episodes,), jnp.int32),
+                  jnp.zeros((n_episodes, 3), jnp.float32))
+        (states, ps, _), out = jax.lax.scan(call, (states, policy_state, pz), None, length=n_calls)
+        frames = actions = dones = proprio = info = executed = None
         if record:
-            imgs, prop, acts, dn, inf = out
+            imgs, prop, acts, dn, inf, ex = out
             flat = lambda x: x.reshape((n_calls * replan_every,) + x.shape[2:])
             frames, info = jax.tree.map(flat, imgs), jax.tree.map(flat, inf)
-            actions, dones, proprio = flat(acts), flat(dn), flat(prop)
+            actions, dones, proprio, executed = flat(acts), flat(dn), flat(prop), flat(ex)
         length = jnp.where(states.done, states.metrics["length"], states.info["step"])
         return RolloutResult(states.metrics["success"], length, states, ps, frames, actions, dones,
-                             proprio, info)
+                             proprio, info, executed)
 
     return jax.jit(run) if jit else run
 
 
 def rollout(policy_fn, policy_state, env, rng, n_episodes, *, replan_every: int = 5,
-            reset_fn=None, max_steps=None, privileged=False, record=False) -> RolloutResult:
+            reset_fn=None, max_steps=None, privileged=False, record=False,
+            perturb=None) -> RolloutResult:
     """One-shot ``make_rollout(...)(policy_state, rng)`` (compiles each call: prefer
     ``make_rollout`` in loops)."""
     run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
-                       max_steps=max_steps, privileged=privileged, record=record)
+                       max_steps=max_steps, privileged=privileged, record=record, perturb=perturb)
     return run(policy_state, rng)

@@ -81,6 +81,11 @@ class DataConfig:
       norm_mode: action/state normalization ("quantile" as openpi's π0.5).
       only_successful: drop episodes the expert failed (False only for smoke tests with
         truncated episodes).
+      perturb_prob / perturb_max_len / perturb_scale: DART-style demos
+        (``envs.rollout.ActionPerturbation``): each step starts, with probability
+        ``perturb_prob``, a burst of 1 ... ``perturb_max_len`` steps of random translation in
+        [-scale, scale]^3 while the recorded labels stay the expert's; 0 = clean demos. Needs
+        ``replan_every = 1``.
     """
 
     tasks: tuple[str, ...] = TASK_NAMES
@@ -91,6 +96,9 @@ class DataConfig:
     image_size: int = 64
     norm_mode: Literal["quantile", "zscore"] = "quantile"
     only_successful: bool = True
+    perturb_prob: float = 0.0
+    perturb_max_len: int = 4
+    perturb_scale: float = 1.0
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in TASK_NAMES]
@@ -99,6 +107,23 @@ class DataConfig:
         if self.episodes_per_task < 1 or self.envs_per_batch < 1:
             raise ValueError(f"DataConfig: episodes_per_task and envs_per_batch must be >= 1, got "
                              f"{self.episodes_per_task}, {self.envs_per_batch}")
+        if self.replan_every < 1:
+            raise ValueError(f"DataConfig.replan_every must be >= 1, got {self.replan_every}")
+        if self.perturb_prob > 0:
+            self.perturbation().check()
+            if self.replan_every != 1:
+                raise ValueError(f"DataConfig: perturb_prob={self.perturb_prob} needs replan_every=1 "
+                                 f"(got {self.replan_every}): the labels must answer the perturbed states")
+        elif self.perturb_prob < 0:
+            raise ValueError(f"DataConfig.perturb_prob must be >= 0, got {self.perturb_prob}")
+
+    def perturbation(self):
+        """The demos' ``ActionPerturbation`` (None for clean demos)."""
+        if self.perturb_prob <= 0:
+            return None
+        from tempofit_jax.envs.rollout import ActionPerturbation
+
+        return ActionPerturbation(self.perturb_prob, self.perturb_max_len, self.perturb_scale)
 
 
 @dataclasses.dataclass(frozen=True)

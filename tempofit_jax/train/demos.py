@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from tempofit_jax.envs.expert import expert_state, make_expert
-from tempofit_jax.envs.rollout import make_rollout
+from tempofit_jax.envs.rollout import ActionPerturbation, make_rollout
 from tempofit_jax.train.data import FrameData, make_frame_data
 
 
@@ -37,7 +37,8 @@ class DemoStats:
         return dataclasses.asdict(self)
 
 
-def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int | None = None):
+def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int | None = None,
+                  perturb: ActionPerturbation | None = None):
     """``record(rng) -> dict`` of one jitted batch of expert episodes (``envs.rollout`` with
     ``record=True``), device arrays:
 
@@ -45,12 +46,20 @@ def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int
     "valid": bool [T,B] (the step was taken before the episode ended), "tokens": [B,Tk],
     "token_mask": [B,Tk] (the episode's task segment), "success": bool [B]},
     T = ceil(max_steps / replan_every) * replan_every.
+
+    ``perturb``: DART-style bursts in the executed actions (``envs.rollout.ActionPerturbation``);
+    the recorded actions stay the expert's, which needs ``replan_every == 1`` so that every label
+    is the expert's answer to the state actually reached (a plan made k steps earlier does not
+    know about the burst).
     """
+    if perturb is not None and replan_every != 1:
+        raise ValueError(f"make_recorder: perturbed demos need replan_every=1 (got {replan_every}): "
+                         "a k-step plan's later actions do not answer the perturbed states")
     if env.token_table is None:
         raise ValueError("make_recorder: the env has no tokenizer; build it with tokenizer=task_tokenizer(...)")
     policy_fn, reset_fn = make_expert(env, horizon=replan_every, advance=replan_every)
     run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
-                       max_steps=max_steps, privileged=True, record=True, jit=False)
+                       max_steps=max_steps, privileged=True, record=True, jit=False, perturb=perturb)
     table, mtable = env.token_table, env.mask_table
 
     def record(rng):
@@ -103,11 +112,12 @@ def concat_demos(parts: list[dict]) -> FrameData:
     )
 
 
-def compile_recorders(envs: dict, n_episodes: int, *, replan_every: int = 5, workers: int = 1) -> list:
+def compile_recorders(envs: dict, n_episodes: int, *, replan_every: int = 5, workers: int = 1,
+                      perturb: ActionPerturbation | None = None) -> list:
     """One compiled :func:`make_recorder` per env, ahead of time; ``workers > 1`` compiles them
     in that many threads at once (XLA compiles outside the GIL: on a many-core host the
     seven suite tasks then compile in about the time of the slowest one)."""
-    recs = [make_recorder(env, n_episodes, replan_every=replan_every) for env in envs.values()]
+    recs = [make_recorder(env, n_episodes, replan_every=replan_every, perturb=perturb) for env in envs.values()]
     key = jax.random.key(0)
     compile_one = lambda r: r.lower(key).compile()
     if workers <= 1 or len(recs) == 1:
@@ -120,16 +130,18 @@ def compile_recorders(envs: dict, n_episodes: int, *, replan_every: int = 5, wor
 
 def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed: int, *,
                    replan_every: int = 5, progress=None, only_successful: bool = True,
-                   compile_workers: int = 1) -> tuple[FrameData, list[DemoStats]]:
+                   compile_workers: int = 1, perturb: ActionPerturbation | None = None,
+                   ) -> tuple[FrameData, list[DemoStats]]:
     """Expert demos of every env in ``envs`` (task name -> Env, in task-index order).
 
     Returns the frames and per-task statistics. ``progress``: optional ``callable(n)`` called
     after each batch with the episodes simulated. ``compile_workers``: threads compiling the
-    per-task recorders up front (:func:`compile_recorders`).
+    per-task recorders up front (:func:`compile_recorders`). ``perturb``: DART-style
+    demonstrations (:func:`make_recorder`).
     """
     parts, stats, offset = [], [], 0
     b = min(envs_per_batch, episodes_per_task)
-    recorders = compile_recorders(envs, b, replan_every=replan_every, workers=compile_workers)
+    recorders = compile_recorders(envs, b, replan_every=replan_every, workers=compile_workers, perturb=perturb)
     for i, (name, env) in enumerate(envs.items()):
         record = recorders[i]
         n_batches = math.ceil(episodes_per_task / b)

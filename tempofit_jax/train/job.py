@@ -109,7 +109,8 @@ def run(args: TrainArgs, echo=print) -> Path:
         bar = tqdm(total=len(envs) * cfg.data.episodes_per_task, desc="demos", disable=not args.progress)
         data, demo_stats = generate_demos(envs, cfg.data.episodes_per_task, cfg.data.envs_per_batch,
                                           cfg.data.seed, replan_every=cfg.data.replan_every, progress=bar.update,
-                                          only_successful=cfg.data.only_successful, compile_workers=workers)
+                                          only_successful=cfg.data.only_successful, compile_workers=workers,
+                                          perturb=cfg.data.perturbation())
         bar.close()
         for s in demo_stats:
             echo(f"  {s.task}: expert solved {s.solved}/{s.simulated}, kept {s.kept} episodes, {s.frames} frames")
