@@ -175,3 +175,15 @@ def test_bad_perturbation_raises(env):
                       (ActionPerturbation(scale=0.0), "scale")):
         with pytest.raises(ValueError, match=f"ActionPerturbation.{what}"):
             make_rollout(env, _policy, B, replan_every=K, perturb=bad)
+
+
+def test_perturbed_demos_need_per_step_labels():
+    """DART demos must re-plan every step (a k-step plan's labels would not answer the bursts)."""
+    from tempofit_jax.train.configs import DataConfig
+
+    with pytest.raises(ValueError, match="needs replan_every=1"):
+        DataConfig(perturb_prob=0.05)
+    with pytest.raises(ValueError, match="perturb_prob must be >= 0"):
+        DataConfig(perturb_prob=-0.1, replan_every=1)
+    assert DataConfig().perturbation() is None
+    assert DataConfig(perturb_prob=0.05, replan_every=1).perturbation() == ActionPerturbation(0.05, 4, 1.0)
