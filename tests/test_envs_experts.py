@@ -186,3 +186,24 @@ def test_open_bin_control_shows_the_count():
     empty = np.asarray(render(st.data, env.view.set_objects(q, jnp.asarray(np.stack([s0, s1, parked, parked])))))
     inside = np.asarray(render(st.data, env.view.set_objects(q, jnp.asarray(np.stack([s0, s1, inb, parked])))))
     assert np.abs(empty[0].astype(np.float32) - inside[0]).max() > 30
+
+
+@pytest.mark.parametrize("task", ["two_in_bin", "two_in_bin_open"])
+def test_bin_cubes_take_slots_in_order(task):
+    """The expert's picks (cube 0, then cube 1) must be visible: over 256 resets the used cubes
+    sit in strictly increasing slot order, every occupied subset of slots occurs (the layout
+    stays uniformly random), and unused cubes are parked."""
+    env = make_env(EnvConfig(task=task, image_size=8, position_jitter=0.0))
+    st = jax.device_get(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), 256)))
+    objs, n = np.asarray(st.info["objects"])[..., :2], np.asarray(st.info["n_cubes"])
+    subsets = set()
+    for b in range(256):
+        d = np.linalg.norm(objs[b, :, None] - binmod.SLOTS[None], axis=-1)  # [cubes, slots]
+        used = d[: n[b]].argmin(-1)
+        assert np.all(d[: n[b]].min(-1) < 1e-5), "a used cube is off its slot"
+        assert np.all(np.diff(used) > 0), (b, used)
+        assert np.all(objs[b, n[b]:, 1] < -2.0)  # parked
+        subsets.add(tuple(used))
+    counts = binmod.PutTwoInBin(opaque=task == "two_in_bin").counts
+    from math import comb
+    assert len(subsets) == sum(comb(len(binmod.SLOTS), c) for c in counts)

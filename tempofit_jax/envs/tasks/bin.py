@@ -3,7 +3,8 @@ identical cubes on the table and an opaque bin with a small hole in its lid; exa
 then press "done". ``two_in_bin_open`` is the Markovian control: a fixed count and an open,
 low bin, so the scene always shows how many are in.
 
-Objects: ``cube0..cube{MAX-1}``; unused cubes are parked off-table behind the base camera.
+Objects: ``cube0..cube{MAX-1}``; unused cubes are parked off-table behind the base camera. The
+used cubes occupy their (random) slots in slot order, and the expert takes them in that order.
 Success: "done" pressed with exactly two cubes in the bin. Failure: "done" pressed with any
 other count, or a third cube in the bin.
 """
@@ -68,8 +69,14 @@ class PutTwoInBin(B.Task):
     def sample(self, rng, view, cfg, qpos0):
         k1, k2, k3 = jax.random.split(rng, 3)
         n = jnp.asarray(self.counts, jnp.int32)[jax.random.randint(k1, (), 0, len(self.counts))]
-        slots = jnp.asarray(SLOTS)[B.choose(k2, len(SLOTS), MAX_CUBES)] + B.jitter(k3, (MAX_CUBES, 2), cfg)
         used = jnp.arange(MAX_CUBES) < n
+        # the used cubes take their slots in slot order, so "cube 0, then cube 1" (the expert's
+        # picks) is a rule the camera shows: the first occupied slot in SLOTS order (front row,
+        # left to right, then the back row). In a random order the choice among identical cubes
+        # would be invisible, and a single-frame policy could only average the expert's targets.
+        idx = B.choose(k2, len(SLOTS), MAX_CUBES)
+        idx = jnp.sort(jnp.where(used, idx, len(SLOTS) + idx)) % len(SLOTS)
+        slots = jnp.asarray(SLOTS)[idx] + B.jitter(k3, (MAX_CUBES, 2), cfg)
         xy = jnp.where(used[:, None], slots, jnp.asarray(PARKED) + 0.1 * jnp.arange(MAX_CUBES)[:, None])
         pos = jnp.concatenate([xy, jnp.full((MAX_CUBES, 1), S.CUBE_HALF)], axis=1)
         info = {"instruction": jnp.int32(0), "n_cubes": n}
