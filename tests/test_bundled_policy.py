@@ -52,7 +52,7 @@ def test_records_agree(stored):
     assert log[-1]["step"] == info["steps"]
     cfg = json.loads((BUNDLED_POLICY / "train_config.json").read_text())
     if cfg.get("init_from"):
-        # a fine-tune of an earlier stage (kept under stage1_gpu/): it improved on its start,
+        # a fine-tune of earlier stages (stage1_gpu/, stage2_cpu/): it improved on its start,
         # and the first stage learned from scratch (last loss far below its first)
         assert log[-1]["loss"] < log[0]["loss"]
         first = _log(BUNDLED_POLICY / "stage1_gpu")
