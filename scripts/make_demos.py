@@ -23,6 +23,9 @@ class Args:
     seed: int = 0
     replan_every: int = 5
     keep_failures: bool = False
+    perturb_prob: float = 0.0  # DART-style bursts (envs.rollout.ActionPerturbation); needs --replan-every 1
+    perturb_max_len: int = 4
+    perturb_scale: float = 1.0
     media_dir: str = ""  # also write one expert GIF + contact sheet per task here (docs/media)
 
 
@@ -39,9 +42,14 @@ def main(args: Args) -> None:
     if args.episodes_per_task == 0:
         return
     configs = [EnvConfig(task=t, image_size=args.image_size) for t in args.tasks]
+    perturb = None
+    if args.perturb_prob > 0:
+        from tempofit_jax.envs.rollout import ActionPerturbation
+
+        perturb = ActionPerturbation(args.perturb_prob, args.perturb_max_len, args.perturb_scale)
     meta = write_demos(args.out_dir, configs, args.episodes_per_task, batch_size=args.batch_size,
                        seed=args.seed, replan_every=args.replan_every,
-                       keep_failures=args.keep_failures)
+                       keep_failures=args.keep_failures, perturb=perturb)
     for name, t in meta["tasks"].items():
         print(f"{name:18s} kept {t['kept']}/{t['simulated']} episodes")
     print(f"{sum(c['frames'] for c in meta['chunks'])} frames in {len(meta['chunks'])} chunks "

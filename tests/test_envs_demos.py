@@ -73,3 +73,23 @@ def test_load_chunk_rejects_bad_files(tmp_path, dataset):
     save_chunk(str(tmp_path / "y.npz"), bad)
     with pytest.raises(ValueError, match="proprio has shape"):
         load_chunk(str(tmp_path / "y.npz"))
+
+
+def test_perturbed_dataset(tmp_path):
+    """DART-style demos on disk: meta records the perturbation, ``executed`` differs from the
+    expert's ``actions`` only in bursts (translation only), and a k-step plan is refused."""
+    from tempofit_jax.envs.rollout import ActionPerturbation
+
+    pert = ActionPerturbation(prob=0.2, max_len=3, scale=1.0)
+    with pytest.raises(ValueError, match="replan_every=1"):
+        write_demos(str(tmp_path / "bad"), [EnvConfig(task="button_sequence", image_size=RES)], 2,
+                    tokenizer=_tok, progress=False, perturb=pert)
+    meta = write_demos(str(tmp_path / "p"), [EnvConfig(task="button_sequence", image_size=RES, max_steps=40)],
+                       3, batch_size=3, seed=1, replan_every=1, tokenizer=_tok, progress=False,
+                       keep_failures=True, perturb=pert)
+    assert meta["perturb"] == {"prob": 0.2, "max_len": 3, "scale": 1.0}
+    (c,) = list(iter_chunks(str(tmp_path / "p")))
+    v = c["valid"]
+    diff = np.any(c["executed"] != c["actions"], -1)
+    assert diff[v].any() and not diff[v].all() and not diff[~v].any()
+    np.testing.assert_array_equal(c["executed"][..., 3], c["actions"][..., 3])

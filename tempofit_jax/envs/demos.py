@@ -32,13 +32,14 @@ def _atomic_write(path: str, write_fn) -> None:
         write_fn(f)
 
 
-def record_to_chunk(result, env, seed: int) -> dict:
+def record_to_chunk(result, env, seed: int, *, executed: bool = False) -> dict:
     """A recorded ``RolloutResult`` (``record=True``) -> the chunk arrays (episode-major).
 
     images: uint8 [N, T, n_cams, H, W, 3] (camera order ``CAMERAS``); proprio float32 [N,T,P];
     actions float32 [N,T,A] (zero after done); valid bool [N,T] (the step was taken before the
     episode ended); length int32 [N]; success bool [N]; task_id, instruction int32 [N];
-    tokens int32 [N,T_tok] / token_mask bool [N,T_tok] when the env has a tokenizer.
+    tokens int32 [N,T_tok] / token_mask bool [N,T_tok] when the env has a tokenizer;
+    executed float32 [N,T,A] (the actions applied) with ``executed=True`` (perturbed rollouts).
     """
     r = jax.device_get(result)
     from tempofit_jax.envs.core import CAMERAS
@@ -59,6 +60,9 @@ def record_to_chunk(result, env, seed: int) -> dict:
         "instruction": instr,
         "seed": np.full(instr.shape, seed, np.int64),
     }
+    if executed:
+        ex = np.where(valid[..., None], np.asarray(r.executed), 0.0).astype(np.float32)
+        chunk["executed"] = np.swapaxes(ex, 0, 1)
     if env.token_table is not None:
         chunk["tokens"] = np.asarray(env.token_table)[instr]
         chunk["token_mask"] = np.asarray(env.mask_table)[instr]
@@ -82,8 +86,8 @@ def load_chunk(path: str) -> dict:
         raise ValueError(f"load_chunk({path}): missing arrays {missing}")
     n, t = chunk["valid"].shape
     for k, lead in (("images", (n, t)), ("proprio", (n, t)), ("actions", (n, t)),
-                    ("length", (n,)), ("success", (n,)), ("instruction", (n,))):
-        if chunk[k].shape[:len(lead)] != lead:
+                    ("length", (n,)), ("success", (n,)), ("instruction", (n,)), ("executed", (n, t))):
+        if k in chunk and chunk[k].shape[:len(lead)] != lead:
             raise ValueError(f"load_chunk({path}): {k} has shape {chunk[k].shape}, expected "
                              f"leading dims {lead}")
     if chunk["images"].dtype != np.uint8:
@@ -108,8 +112,12 @@ def iter_chunks(out_dir: str) -> Iterator[dict]:
 
 def write_demos(out_dir: str, configs: list[EnvConfig], episodes_per_task: int, *,
                 batch_size: int = 32, seed: int = 0, replan_every: int = 5, tokenizer=None,
-                keep_failures: bool = False, renderer_factory=None, progress: bool = True) -> dict:
+                keep_failures: bool = False, renderer_factory=None, progress: bool = True,
+                perturb=None) -> dict:
     """Simulate and write expert demos of every task in ``configs``; returns the meta dict.
+
+    ``perturb``: an ``envs.rollout.ActionPerturbation`` for DART-style demos (needs
+    ``replan_every=1``; ``actions`` stay the expert's labels, ``executed`` holds what was applied).
 
     Batch ``j`` of task ``i`` is rolled out from ``fold_in(fold_in(key(seed), i), j)``.
     Episodes the expert failed are dropped unless ``keep_failures`` (``success`` says which).
@@ -121,9 +129,15 @@ def write_demos(out_dir: str, configs: list[EnvConfig], episodes_per_task: int, 
     if episodes_per_task < 1 or batch_size < 1:
         raise ValueError(f"write_demos: episodes_per_task and batch_size must be >= 1, got "
                          f"{episodes_per_task}, {batch_size}")
+    if perturb is not None:
+        perturb.check()
+        if replan_every != 1:
+            raise ValueError(f"write_demos: perturbed demos need replan_every=1 (got {replan_every}): "
+                             "a k-step plan's later actions do not answer the perturbed states")
     os.makedirs(out_dir, exist_ok=True)
     meta = {"format_version": FORMAT_VERSION, "cameras": list(CAMERAS), "seed": seed,
-            "replan_every": replan_every, "tasks": {}, "chunks": []}
+            "replan_every": replan_every, "tasks": {}, "chunks": [],
+            "perturb": None if perturb is None else perturb._asdict()}
     bar = tqdm(total=episodes_per_task * len(configs), desc="demos", unit="ep",
                disable=not progress)
     for i, cfg in enumerate(configs):
@@ -131,14 +145,14 @@ def write_demos(out_dir: str, configs: list[EnvConfig], episodes_per_task: int, 
         b = min(batch_size, episodes_per_task)
         policy_fn, reset_fn = make_expert(env, replan_every)
         run = make_rollout(env, policy_fn, b, replan_every=replan_every, reset_fn=reset_fn,
-                           privileged=True, record=True)
+                           privileged=True, record=True, perturb=perturb)
         meta["tasks"][cfg.task] = {"task_id": env.task_id, "instructions": list(env.instructions),
                                    "max_steps": env.max_steps, "config": dataclasses.asdict(cfg)}
         done = kept = 0
         j = 0
         while done < episodes_per_task:
             rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), i), j)
-            chunk = record_to_chunk(run(expert_state(b), rng), env, seed)
+            chunk = record_to_chunk(run(expert_state(b), rng), env, seed, executed=perturb is not None)
             take = min(b, episodes_per_task - done)
             sel = np.arange(b) < take
             if not keep_failures:
