@@ -64,6 +64,19 @@ def test_expert_succeeds(run):
     assert np.all(res.length[res.success] <= env.max_steps)
 
 
+def test_subgoals_are_ordered_progress(run):
+    """``info["subgoals"]`` starts at 0, never decreases, equals the task's ``n_subgoals``
+    exactly in the episodes that succeed, and the expert passes through every count on the way."""
+    env, res = run
+    g = np.asarray(res.info["subgoals"])  # [T, B], before each step
+    final = np.asarray(res.final_state.metrics["subgoals"])
+    assert env.n_subgoals >= 2 and np.all(g[0] == 0)
+    assert np.all(np.diff(g, axis=0) >= 0) and np.all(final >= g[-1])
+    np.testing.assert_array_equal(final == env.n_subgoals, res.success)
+    for k in range(env.n_subgoals):
+        assert np.all([(g[:, b] == k).any() for b in np.flatnonzero(res.success)]), k
+
+
 def test_observation_contract(run):
     env, res = run
     T = res.actions.shape[0]

@@ -83,6 +83,24 @@ def test_pooled_and_json_round_trip(tmp_path):
         TaskResult("x", (True,), (1, 2))
 
 
+def test_subgoals_summary_and_json(tmp_path):
+    """Graded progress: the mean fraction is re-derived by hand, survives JSON, shows up as a
+    third table, and malformed counts are refused."""
+    a = TaskResult("stove_toggle", (False, True, False, False), (9, 5, 9, 9), (1, 3, 0, 2), 3)
+    b = TaskResult("stove_toggle", (False,) * 4, (9,) * 4, (0, 0, 1, 0), 3)
+    assert a.subgoal_frac == pytest.approx((1 + 3 + 0 + 2) / (4 * 3))
+    assert TaskResult("x", (True,), (1,)).subgoal_frac is None
+    res = {"memoryless": {"stove_toggle": b}, "tempofit": {"stove_toggle": a}}
+    write_json(res, tmp_path / "g.json")
+    assert results_from_json(json.loads((tmp_path / "g.json").read_text())["results"]) == res
+    md = markdown_table(res)
+    assert "Subgoals met" in md and "| stove_toggle [3] | 0.083 | 0.500 |" in md
+    with pytest.raises(ValueError, match="subgoals must be"):
+        TaskResult("x", (True, False), (1, 2), (1, 4), 3)
+    with pytest.raises(ValueError, match="subgoals must be"):
+        TaskResult("x", (True, False), (1, 2), (1,), 3)
+
+
 def test_markdown_and_plot(tmp_path):
     res = _results()
     md = markdown_table(res)

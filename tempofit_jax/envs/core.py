@@ -41,7 +41,7 @@ class EnvState:
     """One episode's state (add a leading batch axis under vmap).
 
     data: ``mjx.Data``; obs: see module docstring; reward: float32 [] (1 on the success step);
-    done: bool []; metrics: {"success": bool [], "length": int32 []};
+    done: bool []; metrics: {"success": bool [], "length": int32 [], "subgoals": int32 []};
     info: privileged task state ({"step", "target", "grip", "objects", ...}).
     """
 
@@ -147,7 +147,8 @@ class Env:
         info["failure"] = jnp.bool_(False)
         info.update(self.view.read(data.qpos))
         info = self.task.update(info, self.config)
-        metrics = {"success": jnp.bool_(False), "length": jnp.int32(0)}
+        info["subgoals"] = self._advance_subgoals(jnp.int32(0), info)
+        metrics = {"success": jnp.bool_(False), "length": jnp.int32(0), "subgoals": info["subgoals"]}
         return EnvState(data=data, obs=self._observe(data, info), reward=jnp.float32(0.0),
                         done=jnp.bool_(False), metrics=metrics, info=info)
 
@@ -179,12 +180,27 @@ class Env:
         info["grip"] = a[3]
         info.update(self.view.read(data.qpos))
         info = self.task.update(info, self.config)
+        info["subgoals"] = self._advance_subgoals(state.info["subgoals"], info)
         success = info["success"]
         done = success | info["failure"] | (info["step"] >= self.max_steps)
-        metrics = {"success": success, "length": info["step"]}
+        metrics = {"success": success, "length": info["step"], "subgoals": info["subgoals"]}
         new = EnvState(data=data, obs=self._observe(data, info),
                        reward=success.astype(jnp.float32), done=done, metrics=metrics, info=info)
         return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
+
+    @property
+    def n_subgoals(self) -> int:
+        return int(self.task.n_subgoals)
+
+    def _advance_subgoals(self, done, info) -> jax.Array:
+        """int32 []: how many of the task's ordered subgoals have been met, in order, so far
+        (a subgoal counts at the first step its condition holds after the previous one's)."""
+        cond = self.task.subgoals(info)
+        if cond.shape != (self.n_subgoals,):
+            raise ValueError(f"{self.task.name}.subgoals: expected bool [{self.n_subgoals}], got {cond.shape}")
+        for k in range(self.n_subgoals):
+            done = jnp.where((done == k) & cond[k], k + 1, done)
+        return done.astype(jnp.int32)
 
     def render(self, data) -> jax.Array:
         """mjx data with current poses -> uint8 [n_cams, H, W, 3] (cameras ``CAMERAS``)."""

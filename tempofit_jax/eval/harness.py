@@ -182,7 +182,7 @@ class TaskRunner:
         seed = cfg.seed if seed is None else seed
         if record_episode is not None and not 0 <= record_episode < cfg.episodes:
             raise ValueError(f"record_episode must be in [0, {cfg.episodes}), got {record_episode}")
-        succ, length, frames = [], [], None
+        succ, length, goals, frames = [], [], [], None
         wipe_mask = jax.numpy.full((b,), bool(wipe))
         for j, (k_env, k_pol, eps) in enumerate(self._batches(seed)):
             record = record_episode is not None and j == record_episode // b
@@ -190,13 +190,16 @@ class TaskRunner:
             r = self._run_fn(record)(ps, k_env)
             succ.append(sharding.to_host(r.success))
             length.append(sharding.to_host(r.length))
+            goals.append(sharding.to_host(r.final_state.metrics["subgoals"]))
             if record:
                 i = record_episode % b
                 n = max(1, int(length[-1][i]))
                 frames = {c: sharding.to_host(v)[:n, i] for c, v in r.frames.items()}
         s = np.concatenate(succ)[: cfg.episodes]
         l = np.concatenate(length)[: cfg.episodes]
-        return TaskResult(self.env.config.task, tuple(bool(x) for x in s), tuple(int(x) for x in l)), frames
+        g = np.concatenate(goals)[: cfg.episodes]
+        return TaskResult(self.env.config.task, tuple(bool(x) for x in s), tuple(int(x) for x in l),
+                          tuple(int(x) for x in g), self.env.n_subgoals), frames
 
 
 def packed_episode_keys(seed: int, task: str, episodes: int):
@@ -259,18 +262,20 @@ class PackedTaskRunner:
         names = list(variants)
         rows = [(n, e) for n in names for e in range(cfg.episodes)]
         env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, cfg.episodes)
-        succ, length = {}, {}
+        succ, length, goals = {}, {}, {}
         for i in range(0, len(rows), self.b):
             chunk = rows[i:i + self.b]
             r = self._run(*self._args([(variants[n], e) for n, e in chunk], env_keys, k_pol))
             s_, l_ = np.asarray(r.success), np.asarray(r.length)
+            g_ = np.asarray(r.final_state.metrics["subgoals"])
             for j, (n, e) in enumerate(chunk):
-                succ[(n, e)], length[(n, e)] = bool(s_[j]), int(l_[j])
+                succ[(n, e)], length[(n, e)], goals[(n, e)] = bool(s_[j]), int(l_[j]), int(g_[j])
             if progress is not None:
                 progress(min(i + self.b, len(rows)), len(rows))
         task = self.env.config.task
-        return {n: TaskResult(task, tuple(succ[(n, e)] for e in range(cfg.episodes)),
-                              tuple(length[(n, e)] for e in range(cfg.episodes))) for n in names}
+        eps = range(cfg.episodes)
+        return {n: TaskResult(task, tuple(succ[(n, e)] for e in eps), tuple(length[(n, e)] for e in eps),
+                              tuple(goals[(n, e)] for e in eps), self.env.n_subgoals) for n in names}
 
 
 def split_packable(variants: dict, depth: int, superset: TempoFitConfig | None = None):

@@ -39,6 +39,14 @@ def markdown_table(results: Results, *, lengths: bool = True) -> str:
         out.append("\nMean episode length (control steps).\n\n" + head)
         for t in tasks:
             out.append(f"| {t} | " + " | ".join(f"{results[v][t].mean_length:.1f}" for v in variants) + " |\n")
+    if all(results[v][t].subgoals for v in variants for t in tasks):
+        out.append("\nSubgoals met, mean fraction of each task's ordered subgoals (graded progress; "
+                   "`n` per task in brackets).\n\n" + head)
+        for t in tasks:
+            out.append(f"| {t} [{results[variants[0]][t].n_subgoals}] | "
+                       + " | ".join(f"{results[v][t].subgoal_frac:.3f}" for v in variants) + " |\n")
+        out.append("| **mean** | " + " | ".join(
+            f"{np.mean([results[v][t].subgoal_frac for t in tasks]):.3f}" for v in variants) + " |\n")
     return "".join(out)
 
 

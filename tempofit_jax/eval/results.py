@@ -13,12 +13,16 @@ from tempofit_jax.eval.wilson import wilson_interval
 class TaskResult:
     """Outcomes of the N seeded episodes of one variant on one task.
 
-    success: [N] bool per episode; length: [N] int control steps until success / the limit.
+    success: [N] bool per episode; length: [N] int control steps until success / the limit;
+    subgoals: [N] int, how many of the task's ``n_subgoals`` ordered subgoals each episode met
+    (graded progress; empty when not recorded).
     """
 
     task: str
     success: tuple[bool, ...]
     length: tuple[int, ...]
+    subgoals: tuple[int, ...] = ()
+    n_subgoals: int = 0
 
     def __post_init__(self):
         if len(self.success) != len(self.length) or not self.success:
@@ -26,6 +30,17 @@ class TaskResult:
                 f"TaskResult({self.task}): need N >= 1 successes and lengths of equal count, "
                 f"got {len(self.success)} and {len(self.length)}"
             )
+        if self.subgoals and (len(self.subgoals) != len(self.success) or self.n_subgoals < 1
+                              or not all(0 <= g <= self.n_subgoals for g in self.subgoals)):
+            raise ValueError(f"TaskResult({self.task}): subgoals must be N={len(self.success)} counts in "
+                             f"[0, n_subgoals={self.n_subgoals}], got {self.subgoals}")
+
+    @property
+    def subgoal_frac(self) -> float | None:
+        """Mean fraction of the ordered subgoals met (None when not recorded)."""
+        if not self.subgoals:
+            return None
+        return float(np.mean(self.subgoals)) / self.n_subgoals
 
     @property
     def n(self) -> int:
@@ -49,13 +64,18 @@ class TaskResult:
 
     def to_json(self) -> dict:
         lo, hi = self.ci
-        return {"task": self.task, "n": self.n, "successes": self.successes, "rate": self.rate,
-                "ci95": [lo, hi], "mean_length": self.mean_length,
-                "success": [bool(s) for s in self.success], "length": [int(l) for l in self.length]}
+        out = {"task": self.task, "n": self.n, "successes": self.successes, "rate": self.rate,
+               "ci95": [lo, hi], "mean_length": self.mean_length,
+               "success": [bool(s) for s in self.success], "length": [int(l) for l in self.length]}
+        if self.subgoals:
+            out.update(subgoals=[int(g) for g in self.subgoals], n_subgoals=self.n_subgoals,
+                       subgoal_frac=self.subgoal_frac)
+        return out
 
     @staticmethod
     def from_json(d: dict) -> "TaskResult":
-        return TaskResult(d["task"], tuple(bool(s) for s in d["success"]), tuple(int(l) for l in d["length"]))
+        return TaskResult(d["task"], tuple(bool(s) for s in d["success"]), tuple(int(l) for l in d["length"]),
+                          tuple(int(g) for g in d.get("subgoals", ())), int(d.get("n_subgoals", 0)))
 
 
 Results = dict[str, dict[str, TaskResult]]  # variant -> task -> outcomes

@@ -116,6 +116,15 @@ class Task:
     def waypoints(self, info: dict):
         raise NotImplementedError
 
+    # ordered subgoals (graded progress, CALVIN-style "how far did it get"); the last is success
+    n_subgoals: int = 1
+
+    def subgoals(self, info: dict) -> jax.Array:
+        """bool [n_subgoals]: which of the task's ordered subgoal conditions hold at this step.
+        The env counts how many were met in order (``info["subgoals"]``); the last condition
+        must be the task's success."""
+        return info["success"][None]
+
 
 def new_scene(name: str, cfg: EnvConfig) -> S.Scene:
     scene = S.Scene(name, cfg.physics_dt, cfg.solver_iterations, cfg.ls_iterations)

@@ -95,6 +95,12 @@ class PutTwoInBin(B.Task):
         info["failure"] = (pressed & (count != 2)) | (count > 2)
         return info
 
+    n_subgoals = 3
+
+    def subgoals(self, info):
+        """one cube in the bin; two cubes in the bin; success ("done" pressed at two)."""
+        return jnp.stack([info["in_bin"] >= 1, info["in_bin"] >= 2, info["success"]])
+
     def waypoints(self, info):
         objs = info["objects"]
         p = B.Plan()

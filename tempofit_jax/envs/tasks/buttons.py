@@ -55,6 +55,12 @@ class ButtonSequence(B.Task):
         info["failure"] = wrong & (info["progress"] < 3) | info.get("failure", False)
         return info
 
+    n_subgoals = 3
+
+    def subgoals(self, info):
+        """the first, second and third button of the order pressed (the third is success)."""
+        return info["progress"] >= jnp.arange(1, 4)
+
     def waypoints(self, info):
         p = B.Plan()
         pos = jnp.asarray(POSITIONS)

@@ -79,6 +79,13 @@ class CupShellGame(B.Task):
         info["failure"] = jnp.bool_(False)
         return info
 
+    n_subgoals = 3
+
+    def subgoals(self, info):
+        """the cube covered by a cup; the cube lifted after that (found again); success."""
+        lifted = info["objects"][0, 2] > S.CUBE_HALF + 0.02
+        return jnp.stack([info["covered"], info["covered"] & lifted, info["success"]])
+
     def waypoints(self, info):
         objs = info["objects"]
         cube = objs[0]

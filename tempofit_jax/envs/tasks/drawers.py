@@ -99,6 +99,21 @@ class TwoDrawers(B.Task):
         info["failure"] = jnp.bool_(False)
         return info
 
+    n_subgoals = 4
+
+    def subgoals(self, info):
+        """the cube released inside the open drawer; that drawer closed; the button pressed;
+        success."""
+        cube, d = info["objects"][0], info["drawer"]
+        cab = jnp.asarray(CABINETS)[d]
+        opening = info["hinges"][d]
+        centre_y = cab[1] - opening  # the drawer's interior centre moves with it
+        inside = ((jnp.abs(cube[0] - cab[0]) < IN_HALF[0]) & (jnp.abs(cube[1] - centre_y) < IN_HALF[1])
+                  & (cube[2] < TOP_Z))
+        closed = opening < 0.01
+        pressed = info["button_count"][0] > 0
+        return jnp.stack([inside & B.released(info), inside & closed, pressed, info["success"]])
+
     def waypoints(self, info):
         d = info["drawer"]
         cab = jnp.asarray(CABINETS)[d]

@@ -61,6 +61,13 @@ class StoveToggle(B.Task):
         info["failure"] = ~on & on_burner & B.released(info)
         return info
 
+    n_subgoals = 3
+
+    def subgoals(self, info):
+        """stove on; the pot lifted while it is on; success."""
+        lifted = info["objects"][0, 2] > POT_HALF[2] + 0.02
+        return jnp.stack([info["stove_on"], info["stove_on"] & lifted, info["success"]])
+
     def waypoints(self, info):
         p = B.Plan()
         p.press(SWITCH).home(hold=4)
