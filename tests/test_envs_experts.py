@@ -206,7 +206,8 @@ def test_bin_cubes_take_slots_in_order(task):
     """The expert's picks (cube 0, then cube 1) must be visible: over 256 resets the used cubes
     sit in strictly increasing slot order, every occupied subset of slots occurs (the layout
     stays uniformly random), and unused cubes are parked."""
-    env = make_env(EnvConfig(task=task, image_size=8, position_jitter=0.0))
+    no_images = lambda m, cams, h, w, **kw: (lambda d: jnp.zeros((len(cams), 1, 1, 3), jnp.uint8))
+    env = make_env(EnvConfig(task=task, image_size=8, position_jitter=0.0), renderer_factory=no_images)
     st = jax.device_get(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), 256)))
     objs, n = np.asarray(st.info["objects"])[..., :2], np.asarray(st.info["n_cubes"])
     subsets = set()
