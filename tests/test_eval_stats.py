@@ -10,9 +10,10 @@ import pytest
 
 from tempofit_jax.config import TempoFitConfig, default_memory_layers
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
-from tempofit_jax.eval.results import TaskResult, pooled, results_from_json
+from tempofit_jax.eval.cli import control_summary
+from tempofit_jax.eval.results import TaskResult, paired_subgoals, pooled, results_from_json
 from tempofit_jax.eval.variants import paper_variants, select
-from tempofit_jax.eval.wilson import intervals_overlap, wilson_interval
+from tempofit_jax.eval.wilson import intervals_overlap, sign_test, wilson_interval
 
 
 def _coverage(n, p, z=1.959963984540054):
@@ -95,10 +96,25 @@ def test_subgoals_summary_and_json(tmp_path):
     assert results_from_json(json.loads((tmp_path / "g.json").read_text())["results"]) == res
     md = markdown_table(res)
     assert "Subgoals met" in md and "| stove_toggle [3] | 0.083 | 0.500 |" in md
+    # paired: tempofit ahead in episodes 0, 1, 3, behind in 2; p = 2 (1 + 4) / 2^4
+    assert paired_subgoals(b, a) == (3, 1) and paired_subgoals(a, b) == (1, 3)
+    assert "| stove_toggle | +3 / -1 (p = 0.625) |" in md and "| **all** | +3 / -1 (p = 0.625) |" in md
+    line = control_summary(res, task="stove_toggle")
+    assert "ahead in 3, behind in 1 episodes (sign test p = 0.625): no significant difference" in line
     with pytest.raises(ValueError, match="subgoals must be"):
         TaskResult("x", (True, False), (1, 2), (1, 4), 3)
     with pytest.raises(ValueError, match="subgoals must be"):
         TaskResult("x", (True, False), (1, 2), (1,), 3)
+
+
+def test_sign_test_exact():
+    """Two-sided exact sign test against closed forms."""
+    assert sign_test(7, 0) == pytest.approx(2 * 0.5 ** 7) == sign_test(0, 7)
+    assert sign_test(5, 5) == 1.0 and sign_test(0, 0) == 1.0
+    assert sign_test(2, 8) == pytest.approx(2 * (1 + 10 + 45) / 2 ** 10)
+    assert sign_test(1, 9) < sign_test(2, 8) < sign_test(3, 7)
+    with pytest.raises(ValueError, match="counts must be"):
+        sign_test(-1, 2)
 
 
 def test_markdown_and_plot(tmp_path):

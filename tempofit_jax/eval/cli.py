@@ -14,7 +14,8 @@ from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCac
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 from tempofit_jax.eval.search import layer_windows, search, search_superset
 from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, select
-from tempofit_jax.eval.wilson import intervals_overlap
+from tempofit_jax.eval.results import paired_subgoals
+from tempofit_jax.eval.wilson import intervals_overlap, sign_test
 from tempofit_jax.train.runinfo import write_json as write_plain_json
 
 
@@ -78,10 +79,18 @@ def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: s
     if a not in results or b not in results or task not in results[a]:
         return None
     ra, rb = results[a][task], results[b][task]
-    verdict = ("no loss from memory (intervals overlap)" if rb.rate >= ra.rate or intervals_overlap(ra.ci, rb.ci)
-               else "memory HURTS on the control task (intervals disjoint)")
-    return (f"Markovian control `{task}`: {a} {100 * ra.rate:.1f}% vs {b} {100 * rb.rate:.1f}% "
-            f"({ra.n} episodes each): {verdict}.")
+    verdict = ("no loss in success (intervals overlap)" if rb.rate >= ra.rate or intervals_overlap(ra.ci, rb.ci)
+               else "memory HURTS success on the control task (intervals disjoint)")
+    line = (f"Markovian control `{task}`: {a} {100 * ra.rate:.1f}% vs {b} {100 * rb.rate:.1f}% "
+            f"({ra.n} episodes each): {verdict}")
+    if ra.subgoals and rb.subgoals:
+        more, fewer = paired_subgoals(ra, rb)
+        p = sign_test(more, fewer)
+        judged = ("memory costs progress there" if fewer > more and p < 0.05 else
+                  "memory helps progress there" if more > fewer and p < 0.05 else "no significant difference")
+        line += (f"; subgoals, paired: {b} ahead in {more}, behind in {fewer} episodes "
+                 f"(sign test p = {p:.3f}): {judged}")
+    return line + "."
 
 
 def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: RunnerCache | None = None):

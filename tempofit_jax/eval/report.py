@@ -8,7 +8,8 @@ import os
 import numpy as np
 
 from tempofit_jax.convert.atomic import atomic_path
-from tempofit_jax.eval.results import Results, pooled, results_to_json
+from tempofit_jax.eval.results import Results, paired_subgoals, pooled, results_to_json
+from tempofit_jax.eval.wilson import sign_test
 
 
 def _cell(r) -> str:
@@ -47,6 +48,18 @@ def markdown_table(results: Results, *, lengths: bool = True) -> str:
                        + " | ".join(f"{results[v][t].subgoal_frac:.3f}" for v in variants) + " |\n")
         out.append("| **mean** | " + " | ".join(
             f"{np.mean([results[v][t].subgoal_frac for t in tasks]):.3f}" for v in variants) + " |\n")
+        if len(variants) > 1:
+            base, others = variants[0], variants[1:]
+            out.append(f"\nPaired against `{base}` on the same episodes: episodes with more / fewer "
+                       "subgoals met, two-sided exact sign test p.\n\n| task | "
+                       + " | ".join(others) + " |\n|---|" + "---|" * len(others) + "\n")
+            for t in tasks + ["all"]:
+                cells = []
+                for v in others:
+                    pairs = [paired_subgoals(results[base][x], results[v][x]) for x in (tasks if t == "all" else [t])]
+                    more, fewer = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
+                    cells.append(f"+{more} / -{fewer} (p = {sign_test(more, fewer):.3f})")
+                out.append(f"| {'**all**' if t == 'all' else t} | " + " | ".join(cells) + " |\n")
     return "".join(out)
 
 

@@ -81,6 +81,18 @@ class TaskResult:
 Results = dict[str, dict[str, TaskResult]]  # variant -> task -> outcomes
 
 
+def paired_subgoals(base: TaskResult, other: TaskResult) -> tuple[int, int]:
+    """(episodes where ``other`` met more subgoals than ``base``, episodes where it met fewer),
+    episode by episode: both ran the same seeded episodes (the harness guarantees it)."""
+    if not base.subgoals or not other.subgoals:
+        raise ValueError(f"paired_subgoals({base.task}): both results need per-episode subgoals")
+    if base.n != other.n or base.task != other.task:
+        raise ValueError(f"paired_subgoals: {base.task} x{base.n} vs {other.task} x{other.n} are not the same episodes")
+    more = sum(o > b for b, o in zip(base.subgoals, other.subgoals))
+    fewer = sum(o < b for b, o in zip(base.subgoals, other.subgoals))
+    return int(more), int(fewer)
+
+
 def pooled(results: dict[str, TaskResult], tasks=None) -> TaskResult:
     """All episodes of the given tasks (default: all) pooled into one ``TaskResult`` ("mean")."""
     tasks = list(results) if tasks is None else list(tasks)

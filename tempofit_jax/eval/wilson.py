@@ -1,4 +1,4 @@
-"""Wilson score intervals for a binomial success rate."""
+"""Wilson score intervals for a binomial success rate; the exact sign test for paired outcomes."""
 
 from __future__ import annotations
 
@@ -31,3 +31,17 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
 def intervals_overlap(a: tuple[float, float], b: tuple[float, float]) -> bool:
     """Whether two closed intervals share a point."""
     return a[0] <= b[1] and b[0] <= a[1]
+
+
+def sign_test(wins: int, losses: int) -> float:
+    """Two-sided exact sign test: the probability, with wins and losses equally likely, of a
+    split at least as uneven as ``wins`` : ``losses`` (ties are dropped before calling).
+    Returns 1.0 when there is nothing to compare."""
+    if wins < 0 or losses < 0:
+        raise ValueError(f"sign_test: counts must be >= 0, got {wins}, {losses}")
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    k = min(wins, losses)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
