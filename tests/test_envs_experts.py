@@ -201,7 +201,7 @@ def test_open_bin_control_shows_the_count():
     assert np.abs(empty[0].astype(np.float32) - inside[0]).max() > 30
 
 
-@pytest.mark.parametrize("task", ["two_in_bin", "two_in_bin_open"])
+@pytest.mark.parametrize("task", ["two_in_bin"])  # the control variant shares the sampler (count 3)
 def test_bin_cubes_take_slots_in_order(task):
     """The expert's picks (cube 0, then cube 1) must be visible: over 256 resets the used cubes
     sit in strictly increasing slot order, every occupied subset of slots occurs (the layout

@@ -119,13 +119,14 @@ def perturbed(env, result):
     ps = {"calls": jnp.zeros(B, jnp.int32), "resets": jnp.zeros(B, jnp.int32)}
     keys = jax.random.split(jax.random.key(0), B)  # what result's run(ps, key(0)) splits
     run_p = make_rollout(env, _policy, B, replan_every=K, reset_fn=_reset, record=True, perturb=PERT)
-    return keys, jax.device_get(run_p(ps, keys)), result
+    perm = np.array([2, 3, 0, 1])
+    return keys, jax.device_get(run_p(ps, keys)), result, (perm, jax.device_get(run_p(ps, keys[perm])))
 
 
 def test_perturbation_keeps_labels_and_grip(perturbed):
     """Recorded actions are the policy's; executed ones differ only in translation, in bursts of
     1 ... max_len steps of one constant direction within [-scale, scale]."""
-    _, rp, r0 = perturbed
+    _, rp, r0, _ = perturbed
     np.testing.assert_array_equal(rp.actions, r0.actions)  # labels do not see the bursts
     np.testing.assert_array_equal(r0.executed, r0.actions)  # no perturbation: nothing changes
     np.testing.assert_array_equal(rp.executed[..., 3], rp.actions[..., 3])
@@ -150,7 +151,7 @@ def test_perturbation_keeps_labels_and_grip(perturbed):
 
 def test_perturbed_hand_follows_executed_actions(perturbed):
     """The commanded target integrates the executed (not the recorded) actions: float64 NumPy."""
-    _, rp, _ = perturbed
+    _, rp, _, _ = perturbed
     tgt = np.asarray(S.HAND_HOME, np.float64)[None].repeat(B, 0)
     for t in range(MAX):
         step = np.where(rp.done[t][:, None], 0.0, rp.executed[t, :, :3].astype(np.float64))
@@ -158,16 +159,16 @@ def test_perturbed_hand_follows_executed_actions(perturbed):
     np.testing.assert_allclose(rp.final_state.info["target"], tgt, atol=1e-5)
 
 
-def test_perturbation_is_per_episode(env, perturbed):
-    """An episode's bursts depend on its reset key only, not on the batch it runs in."""
-    keys, rp, _ = perturbed
-    ps = {"calls": jnp.zeros(2, jnp.int32), "resets": jnp.zeros(2, jnp.int32)}
-    run2 = make_rollout(env, _policy, 2, replan_every=K, reset_fn=_reset, record=True, perturb=PERT)
-    r2 = jax.device_get(run2(ps, keys[2:4]))
-    # the policy's pattern depends on the row index, so compare the burst masks and directions
-    d_full = rp.executed[..., :3] - rp.actions[..., :3]
-    d_two = r2.executed[..., :3] - r2.actions[..., :3]
-    np.testing.assert_array_equal(d_full[:, 2:4] != 0, d_two != 0)
+def test_perturbation_is_per_episode(perturbed):
+    """An episode's bursts depend on its reset key only, not on its row in the batch: the same
+    compiled rollout with the keys in another order moves the burst pattern with them (compared
+    while both copies of an episode are live; the policy's pattern depends on the row)."""
+    _, rp, _, (perm, rq) = perturbed
+    burst = lambda r: np.any(r.executed[..., :3] != r.actions[..., :3], -1)
+    bp, bq = burst(rp)[:, perm], burst(rq)
+    live = ~rp.done[:, perm] & ~rq.done
+    assert live.sum() > 20
+    np.testing.assert_array_equal(bp[live], bq[live])
 
 
 def test_bad_perturbation_raises(env):
