@@ -20,7 +20,7 @@ import numpy as np
 from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.envs.config import EnvConfig
 from tempofit_jax.envs.expert import expert_state, make_expert
-from tempofit_jax.envs.rollout import make_rollout
+from tempofit_jax.envs.rollout import check_demo_perturbation, make_rollout
 
 FORMAT_VERSION = 1
 CHUNK_KEYS = ("images", "proprio", "actions", "valid", "length", "success", "task_id",
@@ -129,11 +129,7 @@ def write_demos(out_dir: str, configs: list[EnvConfig], episodes_per_task: int, 
     if episodes_per_task < 1 or batch_size < 1:
         raise ValueError(f"write_demos: episodes_per_task and batch_size must be >= 1, got "
                          f"{episodes_per_task}, {batch_size}")
-    if perturb is not None:
-        perturb.check()
-        if replan_every != 1:
-            raise ValueError(f"write_demos: perturbed demos need replan_every=1 (got {replan_every}): "
-                             "a k-step plan's later actions do not answer the perturbed states")
+    check_demo_perturbation(perturb, replan_every, "write_demos")
     os.makedirs(out_dir, exist_ok=True)
     meta = {"format_version": FORMAT_VERSION, "cameras": list(CAMERAS), "seed": seed,
             "replan_every": replan_every, "tasks": {}, "chunks": [],

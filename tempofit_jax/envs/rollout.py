@@ -49,11 +49,23 @@ class ActionPerturbation(NamedTuple):
 _PERTURB_SALT = 0x7E57
 
 
+def check_demo_perturbation(perturb: ActionPerturbation | None, replan_every: int, where: str) -> None:
+    """Perturbed *demos* (recorded labels = the expert's actions) need the expert to re-plan
+    every step: a k-step plan's later actions do not answer the states a burst moved it to.
+    Raises ValueError naming ``where`` otherwise; also checks the perturbation's fields."""
+    if perturb is None:
+        return
+    perturb.check()
+    if replan_every != 1:
+        raise ValueError(f"{where}: a perturbation needs replan_every=1 (got {replan_every}): "
+                         "a k-step plan's later actions do not answer the perturbed states")
+
+
 def _perturb_step(p: ActionPerturbation, keys, t, a, left, direction):
-    """One step of the burst process for B episodes: keys [B] (per episode), t the step,
-    a [B, A] the policy's actions, left int32 [B] burst steps left, direction [B, 3].
-    Returns (executed actions, left', direction')."""
-    kt = jax.vmap(lambda k: jax.random.fold_in(k, t))(keys)
+    """One step of the burst process for B episodes: keys [B] (per episode), t int32 [B] each
+    episode's step, a [B, A] the policy's actions, left int32 [B] burst steps left, direction
+    [B, 3]. Returns (executed actions, left', direction')."""
+    kt = jax.vmap(jax.random.fold_in)(keys, t)
     draw = jax.vmap(lambda k: jax.random.split(k, 3))(kt)
     start = (left == 0) & jax.vmap(lambda k: jax.random.bernoulli(k, p.prob))(draw[:, 0])
     length = jax.vmap(lambda k: jax.random.randint(k, (), 1, p.max_len + 1))(draw[:, 1])
@@ -143,10 +155,10 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
             a = jnp.where(states.done[:, None], 0.0, a.astype(jnp.float32))
             ex = a
             if perturb is not None:
-                keys, t, left, direction = pz
-                ex, left, direction = _perturb_step(perturb, keys, t, a, left, direction)
+                keys, left, direction = pz
+                ex, left, direction = _perturb_step(perturb, keys, states.info["step"], a, left, direction)
                 ex = jnp.where(states.done[:, None], 0.0, ex)
-                pz = (keys, t + 1, left, direction)
+                pz = (keys, left, direction)
             out = None
             if record:
                 out = (states.obs["images"], states.obs["proprio"], a, states.done,
@@ -169,8 +181,7 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         pz = None
         if perturb is not None:
             pkeys = jax.vmap(lambda k: jax.random.fold_in(k, _PERTURB_SALT))(keys)
-            pz = (pkeys, jnp.zeros((), jnp.int32), jnp.zeros((n_episodes,), jnp.int32),
-                  jnp.zeros((n_episodes, 3), jnp.float32))
+            pz = (pkeys, jnp.zeros((n_episodes,), jnp.int32), jnp.zeros((n_episodes, 3), jnp.float32))
         (states, ps, _), out = jax.lax.scan(call, (states, policy_state, pz), None, length=n_calls)
         frames = actions = dones = proprio = info = executed = None
         if record:

@@ -110,10 +110,10 @@ class DataConfig:
         if self.replan_every < 1:
             raise ValueError(f"DataConfig.replan_every must be >= 1, got {self.replan_every}")
         if self.perturb_prob > 0:
-            self.perturbation().check()
-            if self.replan_every != 1:
-                raise ValueError(f"DataConfig: perturb_prob={self.perturb_prob} needs replan_every=1 "
-                                 f"(got {self.replan_every}): the labels must answer the perturbed states")
+            from tempofit_jax.envs.rollout import check_demo_perturbation
+
+            check_demo_perturbation(self.perturbation(), self.replan_every,
+                                    f"DataConfig (perturb_prob={self.perturb_prob})")
         elif self.perturb_prob < 0:
             raise ValueError(f"DataConfig.perturb_prob must be >= 0, got {self.perturb_prob}")
 

@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from tempofit_jax.envs.expert import expert_state, make_expert
-from tempofit_jax.envs.rollout import ActionPerturbation, make_rollout
+from tempofit_jax.envs.rollout import ActionPerturbation, check_demo_perturbation, make_rollout
 from tempofit_jax.train.data import FrameData, make_frame_data
 
 
@@ -52,9 +52,7 @@ def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int
     is the expert's answer to the state actually reached (a plan made k steps earlier does not
     know about the burst).
     """
-    if perturb is not None and replan_every != 1:
-        raise ValueError(f"make_recorder: perturbed demos need replan_every=1 (got {replan_every}): "
-                         "a k-step plan's later actions do not answer the perturbed states")
+    check_demo_perturbation(perturb, replan_every, "make_recorder")
     if env.token_table is None:
         raise ValueError("make_recorder: the env has no tokenizer; build it with tokenizer=task_tokenizer(...)")
     policy_fn, reset_fn = make_expert(env, horizon=replan_every, advance=replan_every)

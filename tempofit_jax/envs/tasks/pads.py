@@ -57,15 +57,15 @@ class ReturnToPad(B.Task):
         home_pad = on[info["start_pad"]]
         info["success"] = pressed & home_pad & B.released(info)
         info["failure"] = pressed & jnp.any(on & (jnp.arange(3) != info["start_pad"])) & B.released(info)
-        info["on_tray"] = B.resting_at(cube, jnp.asarray(TRAY), 0.04) & B.released(info)
         return info
 
     n_subgoals = 3
 
     def subgoals(self, info):
         """the cube put on the tray; the button pressed; success (the cube back on its pad)."""
+        on_tray = B.resting_at(info["objects"][0], jnp.asarray(TRAY), 0.04) & B.released(info)
         pressed = info["button_count"][0] > 0
-        return jnp.stack([info["on_tray"], pressed, info["success"]])
+        return jnp.stack([on_tray, pressed, info["success"]])
 
     def waypoints(self, info):
         cube = info["objects"][0]
