@@ -84,6 +84,14 @@ def expert_success(task: str, episodes: int, batch: int, seed: int, image_size: 
             "mean_length": float(ln[s].mean()) if s.any() else None, "max_steps": env.max_steps}
 
 
+def _write(path: str, out: dict) -> None:
+    if path:
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(out, f, indent=1)
+        os.replace(tmp, path)
+
+
 def main(args: Args) -> None:
     out = {"device": _device(), "jax": jax.__version__}
     if args.expert_success:
@@ -106,12 +114,9 @@ def main(args: Args) -> None:
                 rows.append({"task": t, "batch": b, "physics_steps_per_s": phys,
                              "render_steps_per_s": rend, "image_size": args.image_size})
                 print(f"{t:16s} {b:5d} {phys:16.1f} {rend:16.1f}", flush=True)
-        out["throughput"] = rows
-    if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(out, f, indent=1)
-        os.replace(tmp, args.out)
+                out["throughput"] = rows
+                _write(args.out, out)  # after every row: a run cut short keeps what it measured
+    _write(args.out, out)
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ class Row:
     batch: int = 1
     capacity: int = 0  # TempoFit C
     k: int = 1  # frame stacking history
+    drop: bool = False  # the always-masked cameras left out of the prefix (Pi0Config.without_cameras)
 
     @property
     def history(self) -> int:
@@ -49,6 +50,10 @@ def all_rows() -> list[Row]:
     rows += [Row(f"framestack_k{k}", "framestack", k=k) for k in (4, 8)]
     for b in (8, 32, 64):
         rows += [Row(f"memoryless_B{b}", "memoryless", batch=b), Row(f"tempofit_C8_B{b}", "tempofit", batch=b, capacity=8)]
+    for b in (1, 8):
+        sfx = "" if b == 1 else f"_B{b}"
+        rows += [Row(f"memoryless_drop{sfx}", "memoryless", batch=b, drop=True),
+                 Row(f"tempofit_C8_drop{sfx}", "tempofit", batch=b, capacity=8, drop=True)]
     return rows
 
 
@@ -56,6 +61,7 @@ ROW_SETS = {
     "all": [r.name for r in all_rows()],
     "b1": ["memoryless", "tempofit_C4", "tempofit_C8", "tempofit_C16", "tempofit_C32", "framestack_k4", "framestack_k8"],
     "batched": [f"{k}_B{b}" for b in (8, 32, 64) for k in ("memoryless", "tempofit_C8")],
+    "drop": ["memoryless", "memoryless_drop", "tempofit_C8", "tempofit_C8_drop"],
 }
 
 
@@ -64,7 +70,8 @@ class Args:
     config: str = "pi05_libero"
     """Registered model config (full size: pi05_libero)."""
     rows: str = "all"
-    """Comma-separated row names, or a set: all | b1 | batched."""
+    """Comma-separated row names, or a set: all | b1 | batched | drop (rows ending in "_drop": the
+    always-masked cameras left out of the prefix)."""
     calls: int = 50
     """Timed calls per row (after warm-up)."""
     warmup: int = 5
@@ -146,9 +153,13 @@ def run_row(args: Args, row: Row) -> dict:
     from tempofit_jax.policy import make_policy
 
     cfg, params = _setup(args)
+    # α_S pinned to the full prefix length: a dropped camera must not change the FGTB scale
+    tf_kw = {"alpha_s": float(cfg.prefix_len)} if row.drop else {}
+    if row.drop:
+        cfg = cfg.without_cameras(args.masked_cameras)
     obs = _observation(cfg, row.batch, args)
     if row.kind == "tempofit":
-        tf = TempoFitConfig(capacity=row.capacity)
+        tf = TempoFitConfig(capacity=row.capacity, **tf_kw)
     else:
         tf = TempoFitConfig(enabled=False)
     policy = make_policy(cfg, tf, num_steps=cfg.num_flow_steps, frame_stack=row.k if row.kind == "framestack" else 1)
@@ -171,7 +182,8 @@ def run_row(args: Args, row: Row) -> dict:
     ms = [1e3 * t for t in times]
     med = statistics.median(ms)
     return {
-        "row": row.name, "kind": row.kind, "batch": row.batch, "history": row.history,
+        "row": row.name, "kind": row.kind, "batch": row.batch, "history": row.history, "drop": row.drop,
+        "prefix_len": cfg.prefix_len,
         "median_ms": med, "min_ms": min(ms), "max_ms": max(ms),
         "steps_per_s": row.batch * 1e3 / med,
         "first_call_s": first_call_s, "compile_s_est": first_call_s - med / 1e3,
@@ -307,7 +319,8 @@ def _table(results: list[dict], base: dict | None) -> str:
     hdr = ("| row | B | history | median ms | min ms | max ms | ×memoryless | steps/s | peak MiB | ×peak | first call s |\n"
            "|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [hdr]
-    bases = {r["batch"]: r for r in results if r.get("kind") == "memoryless" and "error" not in r}
+    bases = {r["batch"]: r for r in results
+             if r.get("kind") == "memoryless" and not r.get("drop") and "error" not in r}
     for r in results:
         if "error" in r:
             lines.append(f"| {r['row']} | failed: {r['error'].splitlines()[-1][:80] if r['error'] else ''} |")

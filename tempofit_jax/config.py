@@ -272,6 +272,26 @@ class Pi0Config:
     def replace(self, **changes) -> "Pi0Config":
         return dataclasses.replace(self, **changes)
 
+    def without_cameras(self, cameras) -> "Pi0Config":
+        """The config of a robot that never has ``cameras``: same params, shorter prefix.
+
+        openpi feeds a camera a robot lacks as a zero image with mask False (LIBERO's right
+        wrist). Such tokens are neither attended to nor advance the positions, and TempoFit never
+        stores them as retrievable, so removing the camera from the prefix leaves every action and
+        the memory's valid entries unchanged (``tests/test_models_inputs.py``) while the prefix
+        loses ``tokens_per_camera`` tokens and one SigLIP pass per camera. Observations for the
+        returned config must not carry the dropped cameras.
+        """
+        cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+        unknown = [c for c in cameras if c not in self.camera_names]
+        if unknown or len(set(cameras)) != len(cameras):
+            raise ValueError(f"without_cameras: cameras must be distinct names of {list(self.camera_names)}, "
+                             f"got {list(cameras)}")
+        keep = tuple(c for c in self.camera_names if c not in cameras)
+        if not keep:
+            raise ValueError(f"without_cameras: dropping {list(cameras)} leaves no camera")
+        return dataclasses.replace(self, camera_names=keep)
+
     @classmethod
     def from_fixture(cls, config_json_path) -> "Pi0Config":
         """The config of an openpi fixture directory's ``config.json`` (see shared/fixtures/openpi)."""

@@ -4,6 +4,8 @@ donation, and the frame-stacking baseline."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -208,3 +210,40 @@ def test_bad_input_is_a_clear_error(policies, params):
         pol.reset(state, jnp.array([True, False]))
     with pytest.raises(ValueError, match="frame_stack_config: k: expected a positive int, got 0"):
         frame_stack_config(CFG, 0)
+
+
+def test_dropping_an_always_masked_camera_changes_no_action(policies, params):
+    """``Pi0Config.without_cameras``: a camera masked in every row (here the middle one, so the
+    tokens after it move) can leave the prefix; TempoFit's actions over C+1 steps (the ring wraps)
+    and the memory's valid K/V are unchanged, once α_S (default: the prefix length) is pinned."""
+    drop = "left_wrist_0_rgb"
+    tempo = dataclasses.replace(TEMPO, alpha_s=float(CFG.prefix_len))
+    small = make_policy(CFG.without_cameras(drop), tempo, num_steps=NUM_STEPS)
+    assert small.model_config.prefix_len == CFG.prefix_len - CFG.tokens_per_camera
+    obs_full, obs_small = [], []
+    for s in range(C + 1):
+        o = make_obs(20 + s)
+        o = o.replace(image_masks={**o.image_masks, drop: jnp.zeros((B,), bool)})
+        obs_full.append(o)
+        obs_small.append(o.replace(images={c: v for c, v in o.images.items() if c != drop},
+                                   image_masks={c: v for c, v in o.image_masks.items() if c != drop}))
+    a_full, st_full = run(make_policy(CFG, tempo, num_steps=NUM_STEPS), params, obs_full)
+    a_small, st_small = run(small, params, obs_small)
+    for t in range(C + 1):
+        rel = np.linalg.norm(a_small[t] - a_full[t]) / np.linalg.norm(a_full[t])
+        assert rel <= 1e-5, (t, rel)
+    n = CFG.tokens_per_camera
+    i = CFG.camera_names.index(drop)
+    keep = np.r_[0:i * n, (i + 1) * n:CFG.prefix_len]
+    full, sm = st_full.memory, st_small.memory
+    assert not np.asarray(full.token_valid)[:, :, i * n:(i + 1) * n].any()
+    np.testing.assert_array_equal(np.asarray(full.token_valid)[:, :, keep], sm.token_valid)
+    valid = np.asarray(sm.token_valid)[None, :, :, :, None, None]
+    for got, want in ((sm.k, full.k), (sm.v, full.v)):
+        want = np.asarray(want)[:, :, :, keep]
+        got, want = np.where(valid, got, 0), np.where(valid, want, 0)
+        assert np.linalg.norm(got - want) <= 1e-5 * np.linalg.norm(want)
+    with pytest.raises(ValueError, match=r"without_cameras: cameras must be distinct names of .*got \['wrist'\]"):
+        CFG.without_cameras("wrist")
+    with pytest.raises(ValueError, match="leaves no camera"):
+        CFG.without_cameras(CFG.camera_names)

@@ -1,0 +1,22 @@
+#!/bin/bash
+# GPU env-steps/s table (issue 4) and policy_step latency rows (issue 5) in one device call.
+# ROWS: bench_latency.py rows (the memoryless B=1 baseline first, so ratios come from this card).
+set -o pipefail
+T0=$(date +%s)
+TOTAL=${TOTAL:-570}
+PY=${PY:-python3}
+ROWS=${ROWS:-memoryless,memoryless_drop,tempofit_C8_drop,memoryless_B8,tempofit_C8_B8,memoryless_B32,tempofit_C8_B32,tempofit_C8}
+ENV_S=${ENV_S:-150}
+if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
+(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu.txt) 2>/dev/null
+cat $OUT/gpu.txt
+if [ "$ENV_S" -gt 0 ]; then
+  timeout $ENV_S $PY scripts/bench_envs.py --batches 16 64 256 1024 --out $OUT/bench_envs_gpu.json \
+    2>&1 | grep -v "^W0000\|warp" | tee $OUT/bench_envs.log
+fi
+LEFT=$(( TOTAL - 10 - ($(date +%s) - T0) ))
+echo "latency budget $LEFT s"
+timeout $LEFT $PY scripts/bench_latency.py --config pi05_libero --rows $ROWS --no-split --calls ${CALLS:-20} \
+  --out-dir $OUT/latency ${LAT_EXTRA:-} 2>&1 | grep -v "^W0000" | tee $OUT/latency.log
+echo "done after $(( $(date +%s) - T0 )) s"
