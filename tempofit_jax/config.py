@@ -280,7 +280,8 @@ class Pi0Config:
         stores them as retrievable, so removing the camera from the prefix leaves every action and
         the memory's valid entries unchanged (``tests/test_models_inputs.py``) while the prefix
         loses ``tokens_per_camera`` tokens and one SigLIP pass per camera. Observations for the
-        returned config must not carry the dropped cameras.
+        returned config must not carry the dropped cameras. TempoFit's default α_S is the prefix
+        length: set ``TempoFitConfig.alpha_s`` to the old ``prefix_len`` to keep its FGTB scale.
         """
         cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
         unknown = [c for c in cameras if c not in self.camera_names]

@@ -11,7 +11,7 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 (nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu.txt) 2>/dev/null
 $PY -c "import jax, flax, orbax.checkpoint as o; print(jax.__version__, flax.__version__, o.__version__, jax.devices())" | tee -a $OUT/gpu.txt
 echo "budget $TOTAL s, $STEPS steps"
-$PY scripts/train.py --train.out-dir $RUN --train.steps $STEPS --train.batch-size 128 \
+$PY scripts/train.py --train.out-dir $RUN --train.steps $STEPS --train.batch-size ${BATCH:-128} \
   --train.save-every 100000 --train.log-every 50 --train.data.episodes-per-task 64 --train.data.envs-per-batch 64 \
   --job-budget-s $(( TOTAL - 25 )) $EXTRA --no-progress 2>&1 | grep -v "^W0000\|warp" | tee $OUT/train.log
 echo "train job took $(( $(date +%s) - T0 )) s" | tee -a $OUT/train.log
