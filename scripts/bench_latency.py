@@ -38,6 +38,7 @@ class Row:
     capacity: int = 0  # TempoFit C
     k: int = 1  # frame stacking history
     drop: bool = False  # the always-masked cameras left out of the prefix (Pi0Config.without_cameras)
+    unroll: bool = False  # the flow sampler's steps inlined (make_policy(sampler_unroll=True))
 
     @property
     def history(self) -> int:
@@ -54,6 +55,9 @@ def all_rows() -> list[Row]:
         sfx = "" if b == 1 else f"_B{b}"
         rows += [Row(f"memoryless_drop{sfx}", "memoryless", batch=b, drop=True),
                  Row(f"tempofit_C8_drop{sfx}", "tempofit", batch=b, capacity=8, drop=True)]
+    rows += [Row("memoryless_unroll", "memoryless", unroll=True),
+             Row("memoryless_drop_unroll", "memoryless", drop=True, unroll=True),
+             Row("tempofit_C8_drop_unroll", "tempofit", capacity=8, drop=True, unroll=True)]
     return rows
 
 
@@ -62,6 +66,8 @@ ROW_SETS = {
     "b1": ["memoryless", "tempofit_C4", "tempofit_C8", "tempofit_C16", "tempofit_C32", "framestack_k4", "framestack_k8"],
     "batched": [f"{k}_B{b}" for b in (8, 32, 64) for k in ("memoryless", "tempofit_C8")],
     "drop": ["memoryless", "memoryless_drop", "tempofit_C8", "tempofit_C8_drop"],
+    "levers": ["memoryless", "memoryless_drop", "memoryless_unroll", "memoryless_drop_unroll",
+               "tempofit_C8_drop", "tempofit_C8_drop_unroll"],
 }
 
 
@@ -70,8 +76,8 @@ class Args:
     config: str = "pi05_libero"
     """Registered model config (full size: pi05_libero)."""
     rows: str = "all"
-    """Comma-separated row names, or a set: all | b1 | batched | drop (rows ending in "_drop": the
-    always-masked cameras left out of the prefix)."""
+    """Comma-separated row names, or a set: all | b1 | batched | drop | levers (rows with "_drop":
+    the always-masked cameras left out of the prefix; "_unroll": the flow steps inlined)."""
     calls: int = 50
     """Timed calls per row (after warm-up)."""
     warmup: int = 5
@@ -162,7 +168,8 @@ def run_row(args: Args, row: Row) -> dict:
         tf = TempoFitConfig(capacity=row.capacity, **tf_kw)
     else:
         tf = TempoFitConfig(enabled=False)
-    policy = make_policy(cfg, tf, num_steps=cfg.num_flow_steps, frame_stack=row.k if row.kind == "framestack" else 1)
+    policy = make_policy(cfg, tf, num_steps=cfg.num_flow_steps, frame_stack=row.k if row.kind == "framestack" else 1,
+                         sampler_unroll=True if row.unroll else 1)
     state = policy.init_state(row.batch, jax.random.key(2))
 
     t0 = time.perf_counter()
@@ -182,7 +189,7 @@ def run_row(args: Args, row: Row) -> dict:
     ms = [1e3 * t for t in times]
     med = statistics.median(ms)
     return {
-        "row": row.name, "kind": row.kind, "batch": row.batch, "history": row.history, "drop": row.drop,
+        "row": row.name, "kind": row.kind, "batch": row.batch, "history": row.history, "drop": row.drop, "unroll": row.unroll,
         "prefix_len": cfg.prefix_len,
         "median_ms": med, "min_ms": min(ms), "max_ms": max(ms),
         "steps_per_s": row.batch * 1e3 / med,
@@ -320,7 +327,7 @@ def _table(results: list[dict], base: dict | None) -> str:
            "|---|---|---|---|---|---|---|---|---|---|---|")
     lines = [hdr]
     bases = {r["batch"]: r for r in results
-             if r.get("kind") == "memoryless" and not r.get("drop") and "error" not in r}
+             if r.get("kind") == "memoryless" and not r.get("drop") and not r.get("unroll") and "error" not in r}
     for r in results:
         if "error" in r:
             lines.append(f"| {r['row']} | failed: {r['error'].splitlines()[-1][:80] if r['error'] else ''} |")

@@ -100,6 +100,7 @@ class Policy:
       tempofit: the TempoFit switches.
       num_steps: Euler steps of the flow sampler.
       frame_stack: k (1 = no frame stacking).
+      sampler_unroll: unroll factor of the flow sampler's scan (``True``: all steps inlined).
       prefix_config: the config the model runs with (``frame_stack_config`` when k > 1).
       layers: the resolved memory layers (empty when TempoFit is off).
       trace_count: how many times ``step`` has been traced (a retrace counter for tests).
@@ -110,6 +111,7 @@ class Policy:
     num_steps: int
     frame_stack: int
     memory_dtype: Any
+    sampler_unroll: int | bool = 1
     prefix_config: Pi0Config = dataclasses.field(init=False)
     layers: tuple[int, ...] = dataclasses.field(init=False)
     trace_count: int = dataclasses.field(init=False, default=0)
@@ -201,7 +203,8 @@ class Policy:
             check_array("policy_step: PolicyState.episode_id", state.episode_id, (b,), jnp.int32)
             noise = jax.vmap(lambda e: jax.random.normal(jax.random.fold_in(noise_rng, e), shape, jnp.float32))(
                 state.episode_id)
-        actions = pi0.sample_from_cache(params, self.prefix_config, cache, noise, num_steps=self.num_steps)
+        actions = pi0.sample_from_cache(params, self.prefix_config, cache, noise, num_steps=self.num_steps,
+                                       unroll=self.sampler_unroll)
         memory = state.memory
         if hook is not None:
             k_new, v_new = hook.collect_writes(hook_aux)
@@ -241,12 +244,13 @@ def make_policy(
     num_steps: int = 10,
     frame_stack: int = 1,
     memory_dtype=None,
+    sampler_unroll: int | bool = 1,
 ) -> Policy:
     """A :class:`Policy`. ``memory_dtype`` defaults to the model's compute dtype."""
     if memory_dtype is None:
         memory_dtype = jnp.bfloat16 if model_config.dtype == "bfloat16" else jnp.float32
     return Policy(model_config=model_config, tempofit=tempofit_config, num_steps=num_steps,
-                  frame_stack=frame_stack, memory_dtype=memory_dtype)
+                  frame_stack=frame_stack, memory_dtype=memory_dtype, sampler_unroll=sampler_unroll)
 
 
 def make_policy_step(model_config: Pi0Config, tempofit_config: TempoFitConfig, **kwargs):

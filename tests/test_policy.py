@@ -247,3 +247,19 @@ def test_dropping_an_always_masked_camera_changes_no_action(policies, params):
         CFG.without_cameras("wrist")
     with pytest.raises(ValueError, match="leaves no camera"):
         CFG.without_cameras(CFG.camera_names)
+
+
+def test_unrolled_sampler_gives_the_scan_actions(policies, params):
+    """``sampler_unroll=True`` inlines the flow steps: the same actions as the scan (float32
+    reassociation only) and the same memory writes."""
+    unrolled = make_policy(CFG, TEMPO, num_steps=NUM_STEPS, sampler_unroll=True)
+    obs = [make_obs(30), make_obs(31)]
+    a_scan, st_scan = run(policies["tempofit"], params, obs)
+    a_unr, st_unr = run(unrolled, params, obs)
+    for a, b in zip(a_unr, a_scan):
+        assert np.linalg.norm(a - b) <= 1e-6 * np.linalg.norm(b)
+    np.testing.assert_array_equal(np.asarray(st_unr.memory.k), np.asarray(st_scan.memory.k))
+    cache = pi0.prefix_pass(params, CFG, obs[0])[0]
+    noise = jnp.zeros((B, CFG.action_horizon, CFG.action_dim))
+    with pytest.raises(ValueError, match=r"unroll must be True/False or an int >= 1, got 0"):
+        pi0.sample_from_cache(params, CFG, cache, noise, unroll=0)

@@ -345,14 +345,19 @@ def velocity(params: dict, config: Pi0Config, cache: PrefixCache, x_t: Array, ti
 
 
 def sample_from_cache(params: dict, config: Pi0Config, cache: PrefixCache, noise: Array, *,
-                      num_steps: int | None = None, return_trajectory: bool = False):
+                      num_steps: int | None = None, return_trajectory: bool = False,
+                      unroll: int | bool = 1):
     """Euler flow sampling from t=1 (noise [B,AH,AD]) to t=0 with dt = -1/num_steps (a lax.scan).
 
+    ``unroll``: the scan's unroll factor (``True``: every step inlined, one straight-line
+    program of ``num_steps`` action-expert passes; same arithmetic as the loop).
     Returns actions [B,AH,AD] float32, or (actions, Trajectory) with ``return_trajectory``.
     """
     steps = config.num_flow_steps if num_steps is None else int(num_steps)
     if steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {steps}")
+    if not isinstance(unroll, (bool, int)) or (not isinstance(unroll, bool) and unroll < 1):
+        raise ValueError(f"unroll must be True/False or an int >= 1, got {unroll!r}")
     want = (cache.mask.shape[0], config.action_horizon, config.action_dim)
     if tuple(noise.shape) != want:
         raise ValueError(f"noise: expected {list(want)} [B,AH,AD], got {tuple(noise.shape)}")
@@ -365,7 +370,7 @@ def sample_from_cache(params: dict, config: Pi0Config, cache: PrefixCache, noise
         return (x + dt * v, t + dt), (x, v, t)
 
     init = (noise.astype(F32), jnp.asarray(1.0, F32))
-    (x0, _), (xs, vs, ts) = jax.lax.scan(step, init, None, length=steps)
+    (x0, _), (xs, vs, ts) = jax.lax.scan(step, init, None, length=steps, unroll=unroll)
     if not return_trajectory:
         return x0
     return x0, Trajectory(x=jnp.concatenate([xs, x0[None]], axis=0), v=vs, times=ts)
