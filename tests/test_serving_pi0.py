@@ -22,9 +22,9 @@ from openpi_client import action_chunk_broker, websocket_client_policy
 from tempofit_jax.config import TempoFitConfig, get_model_config
 from tempofit_jax.models import pi0
 from tempofit_jax.policy import make_policy
-from tempofit_jax.serving.loading import build_server, init_random_params
+from tempofit_jax.serving.loading import build_server, init_random_params, skip_absent_cameras
 from tempofit_jax.serving.server import ServerConfig, ServerThread
-from tempofit_jax.serving.spec import LIBERO
+from tempofit_jax.serving.spec import ALOHA, LIBERO
 
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")
 
@@ -194,3 +194,32 @@ def test_bad_image_size_is_reported_and_session_survives(setup):
     out = bounded(client.infer, libero_obs(rng))
     assert out["actions"].shape == (CFG.action_horizon, LIBERO.action_dim)
     client._ws.close()
+
+
+def test_skipping_the_absent_camera_serves_the_same_memory(setup):
+    """``skip_absent_cameras``: LIBERO's missing right wrist leaves the prefix (α_S pinned); a
+    session's memory equals the full-prefix reference's at the kept tokens, over 3 calls."""
+    _, params, _, _ = setup
+    cfg, robot, tf = skip_absent_cameras(CFG, LIBERO, TF)
+    assert cfg.camera_names == ("base_0_rgb", "left_wrist_0_rgb") and tf.alpha_s == CFG.prefix_len
+    assert [c for c, _ in robot.cameras] == list(cfg.camera_names)
+    assert skip_absent_cameras(CFG, ALOHA, TF) == (CFG, ALOHA, TF)  # nothing absent: unchanged
+    srv = build_server(make_policy(cfg, tf, num_steps=1), params, cfg, robot, encode, max_sessions=1,
+                       config=ServerConfig(window_ms=1.0))
+    with ServerThread(srv) as th:
+        client = bounded(websocket_client_policy.WebsocketClientPolicy, "127.0.0.1", th.port)
+        ref, rng = Reference(params), np.random.default_rng(5)
+        for k in range(3):
+            obs = libero_obs(rng, reset=(k == 0))
+            ref.step(obs)
+            out = bounded(client.infer, obs)
+            assert out["actions"].shape == (CFG.action_horizon, LIBERO.action_dim)
+        got, want = srv.engine.row_state(srv.sessions.sessions()[0].slot).memory, ref.state.memory
+        keep = slice(0, 2 * CFG.tokens_per_camera)  # the two real cameras; then the prompt
+        n_img = 3 * CFG.tokens_per_camera
+        for a, b in ((got.k, want.k), (got.v, want.v)):
+            a, b = np.asarray(a), np.asarray(b)
+            b = np.concatenate([b[:, :, :, keep], b[:, :, :, n_img:]], axis=3)
+            valid = np.asarray(got.token_valid)[None, :, :, :, None, None]
+            np.testing.assert_allclose(np.where(valid, a, 0), np.where(valid, b, 0), rtol=2e-4, atol=2e-5)
+        client._ws.close()

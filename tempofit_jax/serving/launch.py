@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Literal
 
 from tempofit_jax.config import TempoFitConfig
-from tempofit_jax.serving.loading import build_server, init_random_params, load_params
+from tempofit_jax.serving.loading import build_server, init_random_params, load_params, skip_absent_cameras
 from tempofit_jax.serving.normalize import load_norm_stats
 from tempofit_jax.serving.prompts import load_encoder
 from tempofit_jax.serving.server import PolicyServer, ServerConfig
@@ -49,6 +49,9 @@ class ServeArgs:
     """Cast params while loading."""
     tempofit: TempoFitConfig = TempoFitConfig()
     """TempoFit memory (--tempofit.no-enabled for the memoryless policy)."""
+    skip_absent_cameras: bool = True
+    """Leave the cameras the robot does not have (LIBERO's right wrist) out of the prefix: the same
+    actions, one SigLIP pass and its tokens less per step (serving.loading.skip_absent_cameras)."""
     num_steps: int = 10
     """Flow-matching Euler steps."""
     max_sessions: int = 4
@@ -98,7 +101,13 @@ def make_server(args: ServeArgs) -> PolicyServer:
         encode = load_encoder(Path(args.bundle) / "tokenizer.model", cfg)
         robot = libero_like("bundle", cfg.camera_names, norm.state.dim, norm.actions.dim)
         meta.update(model="bundle", source=str(args.bundle))
-    policy = make_policy(cfg, args.tempofit, num_steps=args.num_steps)
+    tempofit = args.tempofit
+    if args.skip_absent_cameras:
+        full = cfg.camera_names
+        cfg, robot, tempofit = skip_absent_cameras(cfg, robot, tempofit)
+        meta.update(skipped_cameras=[c for c in full if c not in cfg.camera_names],
+                    tempofit=dataclasses.asdict(tempofit))
+    policy = make_policy(cfg, tempofit, num_steps=args.num_steps)
     return build_server(
         policy, params, cfg, robot, encode, max_sessions=args.max_sessions, seed=args.seed, norm=norm,
         metadata=meta,

@@ -60,6 +60,25 @@ def init_random_params(config, seed: int) -> dict:
     return jax.tree.map(draw, pi0.param_shapes(config))
 
 
+def skip_absent_cameras(config, robot: RobotSpec, tempofit):
+    """(config, robot, tempofit) without the model cameras the robot does not have.
+
+    openpi feeds such a camera (LIBERO's right wrist) as a zero image with mask False; its
+    tokens change nothing (``Pi0Config.without_cameras``), so the prefix drops them: one SigLIP
+    pass and ``tokens_per_camera`` prefix tokens less per step, the same actions. TempoFit's
+    α_S, when left at its default (the prefix length), is pinned to the full prefix length so
+    the Frame-Gap Temporal Bias keeps its scale. Without absent cameras the inputs come back."""
+    import dataclasses
+
+    absent = tuple(c for c, k in robot.cameras if k is None)
+    if not absent:
+        return config, robot, tempofit
+    if tempofit.enabled and tempofit.alpha_s is None:
+        tempofit = dataclasses.replace(tempofit, alpha_s=float(config.prefix_len))
+    kept = tuple((c, k) for c, k in robot.cameras if k is not None)
+    return config.without_cameras(absent), dataclasses.replace(robot, cameras=kept), tempofit
+
+
 def build_server(
     policy,
     params,
