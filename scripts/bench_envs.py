@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import statistics
 import os
 import platform
 import time
@@ -32,6 +33,8 @@ class Args:
     tasks: tuple[str, ...] = ()  # default: all tasks (--expert-success) / two_drawers (speed)
     batches: tuple[int, ...] = (16, 64, 256)
     steps: int = 20
+    repeats: int = 3
+    """timed runs per (batch, mode) after the warm-up; the median is reported."""
     image_size: int = 64
     expert_success: bool = False
     episodes: int = 256
@@ -50,7 +53,8 @@ def _no_render(m, cams, h, w, **kw):
     return lambda d: jnp.zeros((len(cams), 1, 1, 3), jnp.uint8)
 
 
-def bench_steps(task: str, batch: int, steps: int, image_size: int, render: bool) -> float:
+def bench_steps(task: str, batch: int, steps: int, image_size: int, render: bool, repeats: int = 3) -> float:
+    """env-steps/s: the median of ``repeats`` timed runs of ``steps`` vmapped steps (after a warm-up)."""
     cfg = EnvConfig(task=task, image_size=image_size)
     env = make_env(cfg, renderer_factory=None if render else _no_render)
     reset = jax.jit(jax.vmap(env.reset))
@@ -63,9 +67,12 @@ def bench_steps(task: str, batch: int, steps: int, image_size: int, render: bool
     state = reset(jax.random.split(jax.random.key(0), batch))
     acts = jax.random.uniform(jax.random.key(1), (steps, batch, env.action_dim), minval=-1, maxval=1)
     jax.block_until_ready(many(state, acts))  # compile + warm-up
-    t = time.perf_counter()
-    jax.block_until_ready(many(state, acts))
-    return batch * steps / (time.perf_counter() - t)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(many(state, acts))
+        times.append(time.perf_counter() - t)
+    return batch * steps / statistics.median(times)
 
 
 def expert_success(task: str, episodes: int, batch: int, seed: int, image_size: int) -> dict:
@@ -109,10 +116,11 @@ def main(args: Args) -> None:
         print(f"{'task':16s} {'B':>5s} {'physics steps/s':>16s} {'+render steps/s':>16s}")
         for t in args.tasks or ("two_drawers",):
             for b in args.batches:
-                phys = bench_steps(t, b, args.steps, args.image_size, render=False)
-                rend = bench_steps(t, b, args.steps, args.image_size, render=True)
+                phys = bench_steps(t, b, args.steps, args.image_size, render=False, repeats=args.repeats)
+                rend = bench_steps(t, b, args.steps, args.image_size, render=True, repeats=args.repeats)
                 rows.append({"task": t, "batch": b, "physics_steps_per_s": phys,
-                             "render_steps_per_s": rend, "image_size": args.image_size})
+                             "render_steps_per_s": rend, "image_size": args.image_size,
+                             "steps": args.steps, "repeats": args.repeats})
                 print(f"{t:16s} {b:5d} {phys:16.1f} {rend:16.1f}", flush=True)
                 out["throughput"] = rows
                 _write(args.out, out)  # after every row: a run cut short keeps what it measured
