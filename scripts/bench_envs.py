@@ -12,10 +12,8 @@
 from __future__ import annotations
 
 import dataclasses
-import json
-import statistics
-import os
 import platform
+import statistics
 import time
 
 import jax
@@ -26,6 +24,7 @@ import tyro
 from tempofit_jax.envs import TASK_NAMES, EnvConfig, make_env
 from tempofit_jax.envs.expert import expert_state, make_expert
 from tempofit_jax.envs.rollout import make_rollout
+from tempofit_jax.train.runinfo import write_json
 
 
 @dataclasses.dataclass
@@ -91,14 +90,6 @@ def expert_success(task: str, episodes: int, batch: int, seed: int, image_size: 
             "mean_length": float(ln[s].mean()) if s.any() else None, "max_steps": env.max_steps}
 
 
-def _write(path: str, out: dict) -> None:
-    if path:
-        tmp = path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(out, f, indent=1)
-        os.replace(tmp, path)
-
-
 def main(args: Args) -> None:
     out = {"device": _device(), "jax": jax.__version__}
     if args.expert_success:
@@ -123,8 +114,10 @@ def main(args: Args) -> None:
                              "steps": args.steps, "repeats": args.repeats})
                 print(f"{t:16s} {b:5d} {phys:16.1f} {rend:16.1f}", flush=True)
                 out["throughput"] = rows
-                _write(args.out, out)  # after every row: a run cut short keeps what it measured
-    _write(args.out, out)
+                if args.out:  # after every row: a run cut short keeps what it measured
+                    write_json(out, args.out)
+    if args.out:
+        write_json(out, args.out)
 
 
 if __name__ == "__main__":

@@ -58,10 +58,9 @@ def probe_windows(data: FrameData, task: int, capacity: int, stride: int, n: int
     ends = np.asarray(data.episode_end)
     task_of = np.asarray(data.task)
     idx = np.arange(ends.size)
-    # start of each frame's episode: the previous frame's episode end
-    starts = np.zeros_like(ends)
-    for i in range(1, ends.size):
-        starts[i] = starts[i - 1] if ends[i] == ends[i - 1] else i
+    # start of each frame's episode: the last frame at or before it where episode_end changes
+    first = np.r_[True, ends[1:] != ends[:-1]]
+    starts = np.maximum.accumulate(np.where(first, idx, 0))
     ok = (task_of == task) & (idx - capacity * stride >= starts)
     cand = idx[ok]
     if cand.size == 0:
@@ -97,9 +96,11 @@ def _window_stats(k, v, mask, tf: TempoFitConfig):
     bias = None
     if tf.fgtb:
         bias = retrieval.fgtb_bias(t, tau, retrieval.alibi_slopes(kh), tf.beta, tf.resolved_alpha_s(s))
-    wts = retrieval.retrieval_weights(cur_k[:, :, :, None, :], hist_k, hist_m, bias)  # [W,K,1,S,C,S]
-    wts = wts[:, :, 0]  # [W,K,S,C,S]
-    k_ctx, v_ctx, has = retrieval.kk_retrieve(cur_k, hist_k, hist_v, hist_m, bias)
+    # kk_retrieve's two steps, so the weights it reads out with are the ones measured
+    w_g = retrieval.retrieval_weights(cur_k[:, :, :, None, :], hist_k, hist_m, bias)  # [W,K,1,S,C,S]
+    k_ctx, v_ctx = retrieval._read_out(w_g, hist_k, hist_v, cur_k.dtype)
+    has = jnp.any(hist_m, axis=(1, 2))
+    wts = w_g[:, :, 0]  # [W,K,S,C,S]
     apply = injection.injection_mask(cur_m, has)
     norm = tf.injection == "residual_norm"
     k_new = injection.residual_load(cur_k, k_ctx, apply, preserve_norm=norm, epsilon=tf.epsilon)

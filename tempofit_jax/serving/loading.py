@@ -8,6 +8,7 @@ model config, or freshly initialized weights (smoke tests, benchmarks).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import jax
@@ -68,8 +69,6 @@ def skip_absent_cameras(config, robot: RobotSpec, tempofit):
     pass and ``tokens_per_camera`` prefix tokens less per step, the same actions. TempoFit's
     α_S, when left at its default (the prefix length), is pinned to the full prefix length so
     the Frame-Gap Temporal Bias keeps its scale. Without absent cameras the inputs come back."""
-    import dataclasses
-
     absent = tuple(c for c, k in robot.cameras if k is None)
     if not absent:
         return config, robot, tempofit
