@@ -82,3 +82,28 @@ def test_precompiled_rollouts_give_the_same_results(bundle, env, cache):
     assert len(pre_cache) == 1  # memoryless shares the tempofit rollout
     for r in pre_cache._runners.values():
         assert not hasattr(r._runs[False], "lower")  # an executable, not a jit wrapper
+
+
+def test_compile_per_task_waves(bundle, env, cache, monkeypatch):
+    """``compile_scope="task"`` compiles one wave per task, right before that task runs, and
+    gives the results of the all-at-once compile; a bad scope is refused."""
+    from tempofit_jax.eval import harness
+
+    variants = {"memoryless": MEMORYLESS, "tempofit": TF}
+    cfg = harness.EvalConfig(tasks=(TASK, "button_sequence"), episodes=CFG.episodes, batch=CFG.batch,
+                             max_steps=CFG.max_steps, num_flow_steps=CFG.num_flow_steps)
+    envs = {TASK: env, "button_sequence": env}  # one compiled env serves both names
+    waves, ran = [], []
+    real_precompile, real_run = harness.precompile, harness.TaskRunner.run
+    monkeypatch.setattr(harness, "precompile", lambda rs, w: (waves.append((len(ran), list(rs))),
+                                                              real_precompile(rs, w)))
+    monkeypatch.setattr(harness.TaskRunner, "run", lambda self, **kw: (ran.append(self), real_run(self, **kw))[1])
+    per_task = evaluate(bundle, variants, cfg, envs=envs, runners=cache, compile_workers=2, compile_scope="task")
+    # a wave before the first task's two runs (tempofit, its memoryless twin) and before the second's
+    assert [w[0] for w in waves] == [0, 2] and len(ran) == 4
+    assert all(len(rs) == 1 for _, rs in waves)  # memoryless shares the tempofit rollout
+    waves.clear()
+    at_once = evaluate(bundle, variants, cfg, envs=envs, runners=cache, compile_workers=2)
+    assert len(waves) == 1 and at_once == per_task
+    with pytest.raises(ValueError, match="compile_scope"):
+        evaluate(bundle, variants, cfg, envs=envs, runners=cache, compile_scope="tasks")

@@ -46,6 +46,9 @@ class EvaluateArgs:
       progress: progress bar.
       compile_workers: threads compiling the (variant, task) rollouts up front (0 = one per CPU
         core; 1 = compile each on first use).
+      compile_per_task: compile in one wave per task (just before it runs) instead of all
+        (variant, task) rollouts at once: bounds the compiler's host memory to one task's
+        rollouts (``--variants all`` over the seven tasks at once needs more than 23 GB).
       pack: run memoryless and every TempoFit variant of the KK / residual family (Table IV's
         layers, β, C, norm and FGTB rows, and every search candidate) as rows of one compiled
         superset rollout per task (``MemoryKnobs``); episodes are then seeded per episode.
@@ -71,6 +74,7 @@ class EvaluateArgs:
     fsdp: int = 1
     progress: bool = True
     compile_workers: int = 1
+    compile_per_task: bool = False
     pack: bool = True
 
 
@@ -134,7 +138,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                     "partial": True, "packed": pack}
     results = evaluate(bundle, variants, cfg, envs=envs, runners=runners, compile_workers=workers,
                        progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup,
-                       on_task=lambda part: write_json(part, out / "results_partial.json", meta=partial_meta))
+                       on_task=lambda part: write_json(part, out / "results_partial.json", meta=partial_meta),
+                       compile_scope="task" if args.compile_per_task else "all")
     bar.close()
 
     lines = [markdown_table(results), "", "Variants:", ""]

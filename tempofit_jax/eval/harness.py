@@ -349,12 +349,16 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
              progress: Callable[[str], None] | None = None, share_memoryless: bool = True,
              runners: RunnerCache | None = None, compile_workers: int = 1, pack: bool = False,
              superset: TempoFitConfig | None = None,
-             on_task: Callable[[Results], None] | None = None) -> Results:
+             on_task: Callable[[Results], None] | None = None,
+             compile_scope: str = "all") -> Results:
     """Every variant on every task of ``cfg``. ``envs``: task -> Env (made from the bundle if
     None). ``progress(label)`` is called after each (variant, task). ``share_memoryless``: run
     memoryless variants on an enabled variant's compiled rollout with wiped memory.
     ``runners``: a cache of compiled rollouts to reuse (and fill). ``compile_workers > 1``:
-    compile every (variant, task) rollout up front in that many threads (:func:`precompile`).
+    compile every (variant, task) rollout up front in that many threads (:func:`precompile`);
+    ``compile_scope="task"`` compiles them in one wave per task, just before that task runs
+    (bounds the compiler's peak host memory to one task's rollouts: all Table IV rows over the
+    seven tasks at once need more than 23 GB of host memory, one task's about 5 GB).
 
     ``pack``: run memoryless and every TempoFit variant that shares one compile (same retrieval,
     injection family, store) as rows of **one** superset rollout per task (``MemoryKnobs``;
@@ -373,18 +377,23 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
                                else (None, [], list(variants)))
     static = {n: variants[n] for n in rest}
     host = _host_for_memoryless(static) if share_memoryless else None
-    if compile_workers > 1:
-        need = []
-        for task in cfg.tasks:
-            if sup is not None:
-                need.append(runners.get_packed(bundle, envs[task], sup, cfg))
-            for tf in static.values():
-                r = runners.get(bundle, envs[task], host if (is_memoryless(tf) and host is not None) else tf, cfg)
-                if r not in need:
-                    need.append(r)
-        precompile(need, compile_workers)
+    if compile_scope not in ("all", "task"):
+        raise ValueError(f"evaluate: compile_scope must be 'all' or 'task', got {compile_scope!r}")
+
+    def task_runners(task) -> list:
+        need = [runners.get_packed(bundle, envs[task], sup, cfg)] if sup is not None else []
+        for tf in static.values():
+            r = runners.get(bundle, envs[task], host if (is_memoryless(tf) and host is not None) else tf, cfg)
+            if r not in need:
+                need.append(r)
+        return need
+
+    if compile_workers > 1 and compile_scope == "all":
+        precompile([r for task in cfg.tasks for r in task_runners(task)], compile_workers)
     out: Results = {name: {} for name in variants}
     for task in cfg.tasks:
+        if compile_workers > 1 and compile_scope == "task":
+            precompile(task_runners(task), compile_workers)
 
         def runner(c):
             return runners.get(bundle, envs[task], c, cfg)
