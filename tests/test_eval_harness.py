@@ -107,3 +107,26 @@ def test_compile_per_task_waves(bundle, env, cache, monkeypatch):
     assert len(waves) == 1 and at_once == per_task
     with pytest.raises(ValueError, match="compile_scope"):
         evaluate(bundle, variants, cfg, envs=envs, runners=cache, compile_scope="tasks")
+
+
+def test_step_limits_build_longer_episodes(bundle, env):
+    """``--max-steps`` / ``--max-steps-scale`` become the envs' own episode limits (a rollout
+    budget beyond an env's limit would be cut at it); both at once, a bad scale, or given envs
+    with other limits are refused."""
+    from tempofit_jax.envs.tasks import TASKS
+    from tempofit_jax.eval.cli import step_limits
+
+    tasks = ("stove_toggle", "two_drawers")
+    lim = step_limits(EvaluateArgs(tasks=tasks, max_steps_scale=1.5))
+    assert lim == {t: {"max_steps": round(1.5 * TASKS[t]().default_max_steps)} for t in tasks}
+    assert lim["two_drawers"] == {"max_steps": 450}
+    assert step_limits(EvaluateArgs(tasks=tasks, max_steps=77)) == {t: {"max_steps": 77} for t in tasks}
+    assert step_limits(EvaluateArgs(tasks=tasks)) == {t: {} for t in tasks}
+    with pytest.raises(ValueError, match="not both"):
+        step_limits(EvaluateArgs(tasks=tasks, max_steps=10, max_steps_scale=2.0))
+    with pytest.raises(ValueError, match="max_steps_scale must be > 0"):
+        step_limits(EvaluateArgs(tasks=tasks, max_steps_scale=0.0))
+    assert bundle.make_env(TASK, **lim["stove_toggle"]).max_steps == 195
+    with pytest.raises(ValueError, match=r"stove_toggle': \(130, 195\)"):
+        cli_run(EvaluateArgs(tasks=(TASK,), max_steps_scale=1.5, episodes=1, batch=1, progress=False),
+                bundle=bundle, envs={TASK: env})

@@ -106,6 +106,10 @@ def test_bad_chunk_shapes_raise(env):
         make_rollout(env, wide, B)({}, jax.random.key(0))
     with pytest.raises(ValueError, match="replan_every must be >= 1"):
         make_rollout(env, wide, B, replan_every=0)
+    # a budget beyond the env's own limit would be cut there without a word: refused
+    with pytest.raises(ValueError, match=rf"max_steps must be in \[1, env.max_steps={env.max_steps}\].*got "
+                                         rf"{env.max_steps + 1}"):
+        make_rollout(env, wide, B, max_steps=env.max_steps + 1)
 
 
 # ---------------------------------------------------------------- DART-style perturbation

@@ -126,6 +126,12 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
     if perturb is not None:
         perturb.check()
     max_steps = env.max_steps if max_steps is None else int(max_steps)
+    if not 1 <= max_steps <= env.max_steps:
+        raise ValueError(
+            f"rollout: max_steps must be in [1, env.max_steps={env.max_steps}] (the env ends every "
+            f"episode at its own limit), got {max_steps}; for a longer budget build the env with "
+            f"EnvConfig(max_steps={max_steps})"
+        )
     n_calls = math.ceil(max_steps / replan_every)
     adim = env.action_dim
     reset_b = jax.vmap(env.reset)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from tempofit_jax.config import TempoFitConfig
 from tempofit_jax.envs.config import TASK_NAMES
+from tempofit_jax.envs.tasks import TASKS
 from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, evaluate
@@ -32,7 +33,10 @@ class EvaluateArgs:
       episodes: seeded episodes per task and variant (the same seeds for every variant).
       batch: episodes simulated in parallel.
       seed: test-episode seed base.
-      max_steps: control steps per episode (None = each task's default).
+      max_steps: control steps per episode (None = each task's default); the envs are built
+        with this limit (envs passed to :func:`run` must allow at least as many).
+      max_steps_scale: instead, each task's default limit times this factor (e.g. 2: a budget
+        twice the task's, for policies slower than the expert). Not with ``max_steps``.
       num_flow_steps: flow-sampler Euler steps.
       search: run the training-free layer / β / C search on validation seeds, then report its
         choice on the test seeds as the variant ``searched``.
@@ -64,6 +68,7 @@ class EvaluateArgs:
     batch: int = 20
     seed: int = TEST_SEED
     max_steps: int | None = None
+    max_steps_scale: float | None = None
     num_flow_steps: int = 10
     search: bool = False
     search_widths: tuple[int, ...] = (2, 3, 4)
@@ -97,6 +102,21 @@ def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: s
     return line + "."
 
 
+def step_limits(args: EvaluateArgs) -> dict[str, dict]:
+    """task -> the ``EnvConfig`` override of its episode limit ({} = the task's default)."""
+    if args.max_steps is not None and args.max_steps_scale is not None:
+        raise ValueError(f"EvaluateArgs: give max_steps ({args.max_steps}) or max_steps_scale "
+                         f"({args.max_steps_scale}), not both")
+    if args.max_steps_scale is not None and not args.max_steps_scale > 0:
+        raise ValueError(f"EvaluateArgs.max_steps_scale must be > 0, got {args.max_steps_scale}")
+    if args.max_steps is not None:
+        return {t: {"max_steps": int(args.max_steps)} for t in args.tasks}
+    if args.max_steps_scale is not None:
+        return {t: {"max_steps": max(1, round(args.max_steps_scale * TASKS[t]().default_max_steps))}
+                for t in args.tasks}
+    return {t: {} for t in args.tasks}
+
+
 def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: RunnerCache | None = None):
     """Evaluate, search (optional), write the reports; returns (results, search result or None)."""
     from tqdm.auto import tqdm
@@ -114,7 +134,15 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                      fsdp=args.fsdp, per_episode_seeds=pack)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
+    limits = step_limits(args)
+    if envs is None:
+        envs = {t: bundle.make_env(t, **limit) for t, limit in limits.items()}
+    elif args.max_steps_scale is not None:  # given envs must already have the scaled limits
+        bad = {t: (envs[t].max_steps, lim["max_steps"]) for t, lim in limits.items()
+               if envs[t].max_steps != lim["max_steps"]}
+        if bad:
+            raise ValueError(f"evaluate: max_steps_scale={args.max_steps_scale} asks for other episode "
+                             f"limits than the given envs have, task: (env's, asked) {bad}")
     runners = RunnerCache() if runners is None else runners
 
     sup = None
