@@ -175,9 +175,29 @@ def test_perturbation_is_per_episode(perturbed):
     np.testing.assert_array_equal(bp[live], bq[live])
 
 
+def test_grip_close_bursts(env, perturbed):
+    """``grip_close=1``: the same bursts (same translation, same steps: the close has its own
+    random stream) now also close the gripper where the policy commands it open (the mirrored
+    command |grip|), only during the bursts; closed commands and the labels are kept."""
+    keys, rp, _, _ = perturbed
+    ps = {"calls": jnp.zeros(B, jnp.int32), "resets": jnp.zeros(B, jnp.int32)}
+    rg = jax.device_get(make_rollout(env, _policy, B, replan_every=K, reset_fn=_reset, record=True,
+                                     perturb=PERT._replace(grip_close=1.0))(ps, keys))
+    live = ~rp.done & ~rg.done
+    assert live.sum() > 20
+    np.testing.assert_array_equal(rg.actions[live], rp.actions[live])
+    np.testing.assert_array_equal(rg.executed[..., :3][live], rp.executed[..., :3][live])
+    burst = np.any(rp.executed[..., :3] != rp.actions[..., :3], -1)
+    g = rp.actions[..., 3]
+    want = np.where(burst, np.abs(g), g)
+    np.testing.assert_array_equal(rg.executed[..., 3][live], want[live])
+    closed = live & burst & (g < 0)
+    assert closed.sum() > 0 and np.all(rg.executed[..., 3][closed] > 0)  # open commands were closed
+
+
 def test_bad_perturbation_raises(env):
     for bad, what in ((ActionPerturbation(prob=1.5), "prob"), (ActionPerturbation(max_len=0), "max_len"),
-                      (ActionPerturbation(scale=0.0), "scale")):
+                      (ActionPerturbation(scale=0.0), "scale"), (ActionPerturbation(grip_close=1.5), "grip_close")):
         with pytest.raises(ValueError, match=f"ActionPerturbation.{what}"):
             make_rollout(env, _policy, B, replan_every=K, perturb=bad)
 
@@ -192,3 +212,6 @@ def test_perturbed_demos_need_per_step_labels():
         DataConfig(perturb_prob=-0.1, replan_every=1)
     assert DataConfig().perturbation() is None
     assert DataConfig(perturb_prob=0.05, replan_every=1).perturbation() == ActionPerturbation(0.05, 4, 1.0)
+    assert DataConfig(perturb_prob=0.05, replan_every=1, perturb_grip_close=0.3).perturbation().grip_close == 0.3
+    with pytest.raises(ValueError, match="grip_close must be in"):
+        DataConfig(perturb_prob=0.05, replan_every=1, perturb_grip_close=2.0)

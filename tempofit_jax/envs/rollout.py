@@ -28,14 +28,20 @@ class ActionPerturbation(NamedTuple):
 
     At each control step an episode not already in a burst starts one with probability ``prob``;
     a burst lasts a uniform 1 ... ``max_len`` steps, during which the executed ``(dx, dy, dz)`` is
-    a fixed direction drawn uniformly from [-scale, scale]^3 (the gripper command is kept).
-    Between bursts the policy's own actions are executed unchanged, so an expert that reaches
-    waypoints exactly still does.
+    a fixed direction drawn uniformly from [-scale, scale]^3. With probability ``grip_close`` a
+    burst also closes the gripper where the policy commands it open (the executed command is
+    the open command mirrored, |grip|): a grasp closed on nothing, so that demos recorded this
+    way show the expert's answer to an empty closed gripper (open it, approach again). A closed
+    command is kept: an object dropped on the way is a state the scripted experts do not recover
+    from. Between bursts the policy's own actions are executed unchanged, so an expert that
+    reaches waypoints exactly still does. ``grip_close = 0`` draws exactly the bursts it drew
+    before the field existed.
     """
 
     prob: float = 0.05
     max_len: int = 4
     scale: float = 1.0
+    grip_close: float = 0.0
 
     def check(self) -> None:
         if not 0.0 <= self.prob <= 1.0:
@@ -44,6 +50,8 @@ class ActionPerturbation(NamedTuple):
             raise ValueError(f"ActionPerturbation.max_len must be >= 1, got {self.max_len}")
         if not 0.0 < self.scale <= 1.0:
             raise ValueError(f"ActionPerturbation.scale must be in (0, 1], got {self.scale}")
+        if not 0.0 <= self.grip_close <= 1.0:
+            raise ValueError(f"ActionPerturbation.grip_close must be in [0, 1], got {self.grip_close}")
 
 
 _PERTURB_SALT = 0x7E57
@@ -64,16 +72,21 @@ def check_demo_perturbation(perturb: ActionPerturbation | None, replan_every: in
 def _perturb_step(p: ActionPerturbation, keys, t, a, left, direction):
     """One step of the burst process for B episodes: keys [B] (per episode), t int32 [B] each
     episode's step, a [B, A] the policy's actions, left int32 [B] burst steps left, direction
-    [B, 3]. Returns (executed actions, left', direction')."""
+    [B, 4] (the translation, then 1 where the burst closes the gripper, else 0).
+    Returns (executed actions, left', direction')."""
     kt = jax.vmap(jax.random.fold_in)(keys, t)
     draw = jax.vmap(lambda k: jax.random.split(k, 3))(kt)
     start = (left == 0) & jax.vmap(lambda k: jax.random.bernoulli(k, p.prob))(draw[:, 0])
     length = jax.vmap(lambda k: jax.random.randint(k, (), 1, p.max_len + 1))(draw[:, 1])
     new_dir = jax.vmap(lambda k: jax.random.uniform(k, (3,), minval=-p.scale, maxval=p.scale))(draw[:, 2])
+    # the close's draw comes from its own stream, so grip_close=0 leaves the bursts as they were
+    close = jax.vmap(lambda k: jax.random.bernoulli(jax.random.fold_in(k, 3), p.grip_close))(kt)
+    new_dir = jnp.concatenate([new_dir, close.astype(jnp.float32)[:, None]], -1)
     left = jnp.where(start, length, left)
     direction = jnp.where(start[:, None], new_dir, direction)
     active = left > 0
-    executed = a.at[:, :3].set(jnp.where(active[:, None], direction, a[:, :3]))
+    executed = a.at[:, :3].set(jnp.where(active[:, None], direction[:, :3], a[:, :3]))
+    executed = executed.at[:, 3].set(jnp.where(active & (direction[:, 3] > 0), jnp.abs(a[:, 3]), a[:, 3]))
     return executed, jnp.maximum(left - 1, 0), direction
 
 
@@ -187,7 +200,7 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         pz = None
         if perturb is not None:
             pkeys = jax.vmap(lambda k: jax.random.fold_in(k, _PERTURB_SALT))(keys)
-            pz = (pkeys, jnp.zeros((n_episodes,), jnp.int32), jnp.zeros((n_episodes, 3), jnp.float32))
+            pz = (pkeys, jnp.zeros((n_episodes,), jnp.int32), jnp.zeros((n_episodes, 4), jnp.float32))
         (states, ps, _), out = jax.lax.scan(call, (states, policy_state, pz), None, length=n_calls)
         frames = actions = dones = proprio = info = executed = None
         if record:

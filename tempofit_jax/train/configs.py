@@ -86,6 +86,8 @@ class DataConfig:
         ``perturb_prob``, a burst of 1 ... ``perturb_max_len`` steps of random translation in
         [-scale, scale]^3 while the recorded labels stay the expert's; 0 = clean demos. Needs
         ``replan_every = 1``.
+      perturb_grip_close: probability that a burst also closes an open gripper (a grasp on
+        nothing): demos of the expert's answer to an empty closed gripper.
     """
 
     tasks: tuple[str, ...] = TASK_NAMES
@@ -99,6 +101,7 @@ class DataConfig:
     perturb_prob: float = 0.0
     perturb_max_len: int = 4
     perturb_scale: float = 1.0
+    perturb_grip_close: float = 0.0
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in TASK_NAMES]
@@ -123,7 +126,8 @@ class DataConfig:
             return None
         from tempofit_jax.envs.rollout import ActionPerturbation
 
-        return ActionPerturbation(self.perturb_prob, self.perturb_max_len, self.perturb_scale)
+        return ActionPerturbation(self.perturb_prob, self.perturb_max_len, self.perturb_scale,
+                                  self.perturb_grip_close)
 
 
 @dataclasses.dataclass(frozen=True)
