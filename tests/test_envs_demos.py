@@ -87,7 +87,7 @@ def test_perturbed_dataset(tmp_path):
     meta = write_demos(str(tmp_path / "p"), [EnvConfig(task="button_sequence", image_size=RES, max_steps=40)],
                        3, batch_size=3, seed=1, replan_every=1, tokenizer=_tok, progress=False,
                        keep_failures=True, perturb=pert)
-    assert meta["perturb"] == {"prob": 0.2, "max_len": 3, "scale": 1.0}
+    assert meta["perturb"] == {"prob": 0.2, "max_len": 3, "scale": 1.0, "grip_close": 0.0}
     (c,) = list(iter_chunks(str(tmp_path / "p")))
     v = c["valid"]
     diff = np.any(c["executed"] != c["actions"], -1)
