@@ -65,6 +65,7 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
     assert "| stove_toggle |" in printed[0] and (tmp_path / "cli" / "success.png").exists()
     assert cli_res["memoryless"][TASK] == res["memoryless"][TASK] and cli_res["tempofit"][TASK] == res["tf"][TASK]
     assert "Markovian control" not in printed[0]  # the control task was not run
+    assert json.loads((tmp_path / "cli" / "results.json").read_text())["meta"]["max_steps"] == {TASK: 10}
     assert len(cache) == n_compiled
 
 

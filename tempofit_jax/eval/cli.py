@@ -162,8 +162,10 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
 
     bar = tqdm(total=len(variants) * len(cfg.tasks), desc="evaluate (test seeds)", disable=not args.progress)
     workers = args.compile_workers or (os.cpu_count() or 1)
+    # the control steps an episode may take, per task (the env's limit or a shorter rollout budget)
+    limits_used = {t: min(envs[t].max_steps, cfg.max_steps or envs[t].max_steps) for t in cfg.tasks}
     partial_meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
-                    "partial": True, "packed": pack}
+                    "partial": True, "packed": pack, "max_steps": limits_used}
     results = evaluate(bundle, variants, cfg, envs=envs, runners=runners, compile_workers=workers,
                        progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup,
                        on_task=lambda part: write_json(part, out / "results_partial.json", meta=partial_meta),
@@ -183,7 +185,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     (out / "table.md").write_text(text)
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
             "variants": {n: {"type": type(c).__name__, **dataclasses.asdict(c)} for n, c in variants.items()},
-            "eval_config": dataclasses.asdict(cfg), "packed": pack}
+            "eval_config": dataclasses.asdict(cfg), "packed": pack, "max_steps": limits_used}
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png")
 
