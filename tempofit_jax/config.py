@@ -17,6 +17,7 @@ from typing import Literal
 Retrieval = Literal["kk", "qk"]
 Injection = Literal["residual_norm", "residual", "concat"]
 Store = Literal["raw", "fused"]
+RetrievalImpl = Literal["dense", "online"]
 
 
 def default_memory_layers(depth: int) -> tuple[int, ...]:
@@ -60,6 +61,10 @@ class TempoFitConfig:
       store: ``"raw"`` stores the frame's own pre-RoPE projections (the paper), ``"fused"`` the
         injected K~/V~ (a recurrent variant: history then carries earlier history). ``"fused"``
         needs a residual injection (with ``"concat"`` the current K/V are not modified).
+      retrieval_impl: how the retrieval is computed, not what: ``"dense"`` forms the whole
+        ``[S, C·S]`` weight map per KV head, ``"online"`` an online softmax over the C slots
+        that holds one slot's logits at a time (same result up to float32 rounding; less
+        memory at large B and C, see ``memory/retrieval.py``).
     """
 
     enabled: bool = True
@@ -72,6 +77,7 @@ class TempoFitConfig:
     injection: Injection = "residual_norm"
     epsilon: float = 1e-6
     store: Store = "raw"
+    retrieval_impl: RetrievalImpl = "dense"
 
     def __post_init__(self):
         if self.capacity < 1:
@@ -83,6 +89,8 @@ class TempoFitConfig:
                 "TempoFitConfig.injection must be 'residual_norm', 'residual' or 'concat', "
                 f"got {self.injection!r}"
             )
+        if self.retrieval_impl not in ("dense", "online"):
+            raise ValueError(f"TempoFitConfig.retrieval_impl must be 'dense' or 'online', got {self.retrieval_impl!r}")
         if self.store not in ("raw", "fused"):
             raise ValueError(f"TempoFitConfig.store must be 'raw' or 'fused', got {self.store!r}")
         if self.store == "fused" and self.injection == "concat":

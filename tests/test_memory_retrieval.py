@@ -63,20 +63,20 @@ def ref_retrieve(probes, k_hist, v_hist, mask, t, tau, *, beta, alpha_s, fgtb):
 # ------------------------------------------------------------------ jitted units (compiled once per shape)
 @pytest.fixture(scope="module")
 def fns():
-    def kk(k, kh, vh, mask, t, tau, beta, alpha, fgtb):
+    def kk(k, kh, vh, mask, t, tau, beta, alpha, fgtb, impl="dense"):
         bias = R.fgtb_bias(t, tau, R.alibi_slopes(k.shape[2]), beta, alpha) if fgtb else None
-        return R.kk_retrieve(k, kh, vh, mask, bias)
+        return R.kk_retrieve(k, kh, vh, mask, bias, impl=impl)
 
-    def qk(q, kh, vh, mask, t, tau, beta, alpha, fgtb):
+    def qk(q, kh, vh, mask, t, tau, beta, alpha, fgtb, impl="dense"):
         bias = R.fgtb_bias(t, tau, R.alibi_slopes(kh.shape[3]), beta, alpha) if fgtb else None
-        return R.qk_retrieve(q, kh, vh, mask, bias)
+        return R.qk_retrieve(q, kh, vh, mask, bias, impl=impl)
 
     def weights(k, kh, mask):
         return R.retrieval_weights(k[:, :, :, None], kh, mask)
 
     return {
-        "kk": jax.jit(kk, static_argnames="fgtb"),
-        "qk": jax.jit(qk, static_argnames="fgtb"),
+        "kk": jax.jit(kk, static_argnames=("fgtb", "impl")),
+        "qk": jax.jit(qk, static_argnames=("fgtb", "impl")),
         "w": jax.jit(weights),
     }
 
@@ -117,12 +117,16 @@ def test_fgtb_bias_matches_reference():
 
 
 # ------------------------------------------------------------------ against the float64 reference
+IMPLS = pytest.mark.parametrize("impl", ["dense", "online"])
+
+
+@IMPLS
 @settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), fgtb=st.booleans(), beta=st.floats(0.0, 2.0), p=st.sampled_from([0.0, 0.3, 1.0]))
-def test_kk_matches_reference(fns, seed, fgtb, beta, p):
+def test_kk_matches_reference(fns, impl, seed, fgtb, beta, p):
     probes, kh, vh, mask, t, tau = make_inputs(seed, 2, 2, p)
     alpha = float(SH)
-    k_ctx, v_ctx, has = fns["kk"](probes, kh, vh, mask, t, tau, beta, alpha, fgtb=fgtb)
+    k_ctx, v_ctx, has = fns["kk"](probes, kh, vh, mask, t, tau, beta, alpha, fgtb=fgtb, impl=impl)
     rk, rv, _ = ref_retrieve(probes, kh, vh, mask, t, tau, beta=beta, alpha_s=alpha, fgtb=fgtb)
     assert k_ctx.shape == v_ctx.shape == (B, S, 2, H) and k_ctx.dtype == jnp.float32
     np.testing.assert_allclose(k_ctx, rk, rtol=2e-5, atol=2e-6)
@@ -130,12 +134,13 @@ def test_kk_matches_reference(fns, seed, fgtb, beta, p):
     np.testing.assert_array_equal(has, mask.any(axis=(1, 2)))
 
 
+@IMPLS
 @settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), fgtb=st.booleans())
-def test_qk_matches_reference_grouped_heads(fns, seed, fgtb):
+def test_qk_matches_reference_grouped_heads(fns, impl, seed, fgtb):
     # 6 query heads over 2 KV heads (G = 3): query head n -> KV head n // 3
     probes, kh, vh, mask, t, tau = make_inputs(seed, 6, 2)
-    k_ctx, v_ctx, has = fns["qk"](probes, kh, vh, mask, t, tau, 0.5, float(SH), fgtb=fgtb)
+    k_ctx, v_ctx, has = fns["qk"](probes, kh, vh, mask, t, tau, 0.5, float(SH), fgtb=fgtb, impl=impl)
     rk, rv, _ = ref_retrieve(probes, kh, vh, mask, t, tau, beta=0.5, alpha_s=float(SH), fgtb=fgtb)
     np.testing.assert_allclose(k_ctx, rk, rtol=2e-5, atol=2e-6)
     np.testing.assert_allclose(v_ctx, rv, rtol=2e-5, atol=2e-6)
@@ -159,9 +164,10 @@ def test_qk_equals_kk_when_queries_are_keys(fns):
 
 
 # ------------------------------------------------------------------ invariants
+@IMPLS
 @settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
-def test_masked_tokens_get_exactly_zero_weight(fns, seed):
+def test_masked_tokens_get_exactly_zero_weight(fns, impl, seed):
     probes, kh, vh, mask, t, tau = make_inputs(seed, 1, 1, 0.5)
     w = np.asarray(fns["w"](probes, kh, mask))  # [B,1,1,S,C,SH]
     assert np.all(w[:, 0, 0][np.broadcast_to(~mask[:, None], (B, S, C, SH))] == 0.0)
@@ -173,30 +179,33 @@ def test_masked_tokens_get_exactly_zero_weight(fns, seed):
     kh2, vh2 = kh.copy(), vh.copy()
     kh2[~mask] = 1e3 * rng.normal(size=kh2[~mask].shape)
     vh2[~mask] = 1e3 * rng.normal(size=vh2[~mask].shape)
-    a = fns["kk"](probes, kh, vh, mask, t, tau, 0.5, float(SH), fgtb=True)
-    b = fns["kk"](probes, kh2, vh2, mask, t, tau, 0.5, float(SH), fgtb=True)
+    a = fns["kk"](probes, kh, vh, mask, t, tau, 0.5, float(SH), fgtb=True, impl=impl)
+    b = fns["kk"](probes, kh2, vh2, mask, t, tau, 0.5, float(SH), fgtb=True, impl=impl)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
 
 
-def test_other_episodes_get_no_weight(fns):
+@IMPLS
+def test_other_episodes_get_no_weight(fns, impl):
     probes, kh, vh, mask, t, tau = make_inputs(7, 1, 1)
-    base = fns["kk"](probes, kh, vh, mask, t, tau, 0.5, float(SH), fgtb=True)
+    base = fns["kk"](probes, kh, vh, mask, t, tau, 0.5, float(SH), fgtb=True, impl=impl)
     kh2, vh2, mask2, tau2 = kh.copy(), vh.copy(), mask.copy(), tau.copy()
     kh2[1] += 5.0
     vh2[1] *= -3.0
     mask2[1] = ~mask2[1]
     tau2[1] -= 1
-    out = fns["kk"](probes, kh2, vh2, mask2, t, tau2, 0.5, float(SH), fgtb=True)
+    out = fns["kk"](probes, kh2, vh2, mask2, t, tau2, 0.5, float(SH), fgtb=True, impl=impl)
     np.testing.assert_array_equal(out[0][0], base[0][0])
     np.testing.assert_array_equal(out[1][0], base[1][0])
     assert not np.array_equal(out[1][1], base[1][1])
 
 
-def test_empty_history_gives_zero_context(fns):
+@IMPLS
+def test_empty_history_gives_zero_context(fns, impl):
     probes, kh, vh, mask, t, tau = make_inputs(8, 1, 1)
     mask[0] = False
-    k_ctx, v_ctx, has = fns["kk"](probes, kh, vh, mask, t, tau, 0.5, float(SH), fgtb=True)
+    mask[1, 0] = False  # and an empty slot before valid ones: the online softmax's first step
+    k_ctx, v_ctx, has = fns["kk"](probes, kh, vh, mask, t, tau, 0.5, float(SH), fgtb=True, impl=impl)
     assert not bool(has[0]) and bool(has[1])
     assert np.all(np.asarray(k_ctx[0]) == 0) and np.all(np.asarray(v_ctx[0]) == 0)
 
@@ -236,3 +245,9 @@ def test_bad_input_errors_name_the_field():
         R.fgtb_bias(jnp.asarray(t), jnp.asarray(tau, jnp.float32), R.alibi_slopes(2), 0.1, 1.0)
     with pytest.raises(ValueError, match=r"alibi_slopes: n_heads: expected a positive int, got 0"):
         R.alibi_slopes(0)
+    with pytest.raises(ValueError, match=r"retrieval: impl must be 'dense' or 'online', got 'flash'"):
+        R.kk_retrieve(probes[:, :, :2], kh, vh, mask, impl="flash")
+    from tempofit_jax.config import TempoFitConfig
+
+    with pytest.raises(ValueError, match=r"TempoFitConfig.retrieval_impl must be 'dense' or 'online'"):
+        TempoFitConfig(retrieval_impl="flash")

@@ -263,3 +263,19 @@ def test_unrolled_sampler_gives_the_scan_actions(policies, params):
     noise = jnp.zeros((B, CFG.action_horizon, CFG.action_dim))
     with pytest.raises(ValueError, match=r"unroll must be True/False or an int >= 1, got 0"):
         pi0.sample_from_cache(params, CFG, cache, noise, unroll=0)
+
+
+def test_online_retrieval_gives_the_dense_actions(policies, params):
+    """``retrieval_impl="online"`` (one slot's logits at a time) over C+1 steps, the ring
+    wrapping: the same actions and the same stored memory as the dense retrieval within 1e-5
+    relative (float32 rounding only: keys of later layers see the earlier layers' injections)."""
+    online = make_policy(CFG, dataclasses.replace(TEMPO, retrieval_impl="online"), num_steps=NUM_STEPS)
+    obs = [make_obs(40 + i) for i in range(C + 1)]
+    a_dense, st_dense = run(policies["tempofit"], params, obs)
+    a_on, st_on = run(online, params, obs)
+    for a, b in zip(a_on, a_dense):
+        assert np.linalg.norm(a - b) <= 1e-5 * np.linalg.norm(b)
+    for x, y in ((st_on.memory.k, st_dense.memory.k), (st_on.memory.v, st_dense.memory.v)):
+        x, y = np.asarray(x), np.asarray(y)
+        assert np.linalg.norm(x - y) <= 1e-5 * np.linalg.norm(y)
+    assert not np.allclose(a_dense[-1], run(policies["memoryless"], params, obs)[0][-1])  # memory acted

@@ -93,7 +93,7 @@ class TempoFitHook:
             hist_mask = hist_mask & ((mem.t[:, None] - mem.tau) <= kn.capacity[:, None])[:, :, None]
         retrieve = retrieval.kk_retrieve if cfg.retrieval == "kk" else retrieval.qk_retrieve
         probes = k if cfg.retrieval == "kk" else q
-        k_ctx, v_ctx, has_history = retrieve(probes, mem.k[i], mem.v[i], hist_mask, bias)
+        k_ctx, v_ctx, has_history = retrieve(probes, mem.k[i], mem.v[i], hist_mask, bias, impl=cfg.retrieval_impl)
         k_ctx, v_ctx = k_ctx.astype(k.dtype), v_ctx.astype(v.dtype)
         apply = injection.injection_mask(mask, has_history)
         if kn is not None:

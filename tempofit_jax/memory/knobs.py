@@ -64,7 +64,7 @@ class MemoryKnobs:
 def _static_key(cfg: TempoFitConfig) -> tuple:
     """What one compiled superset shares: everything the knobs cannot vary."""
     family = "concat" if cfg.injection == "concat" else "residual"
-    return (cfg.retrieval, family, cfg.store, cfg.alpha_s, cfg.epsilon)
+    return (cfg.retrieval, family, cfg.store, cfg.alpha_s, cfg.epsilon, cfg.retrieval_impl)
 
 
 def can_share(a: TempoFitConfig, b: TempoFitConfig) -> bool:
@@ -82,7 +82,7 @@ def superset_config(configs, depth: int) -> TempoFitConfig:
         if not can_share(on[0], c):
             raise ValueError(
                 f"superset_config: {c} cannot share a compiled policy with {on[0]} (retrieval, "
-                f"injection family, store, alpha_s and epsilon must match)"
+                f"injection family, store, alpha_s, epsilon and retrieval_impl must match)"
             )
     layers = sorted({l for c in on for l in c.resolved_layers(depth)})
     injection = "concat" if on[0].injection == "concat" else "residual_norm"

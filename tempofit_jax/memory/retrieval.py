@@ -15,6 +15,13 @@ Invalid history tokens (empty slots, padded prompt tokens, masked cameras, clear
 get weight exactly 0, not a small number. An episode with no valid history token gets W = 0
 and K_ctx = V_ctx = 0, and ``has_history`` False so that injection leaves its K/V untouched.
 All logits, softmax and read-out accumulate in float32.
+
+Two implementations give the same result (up to float32 rounding): ``impl="dense"`` forms the
+whole weight map ``[B, K, G, S, C, S_h]`` (what :func:`retrieval_weights` returns, e.g. for the
+memory probe); ``impl="online"`` visits the C slots one at a time with a running max and sum
+(the online softmax of flash attention), reads keys and values out in one pass and divides by
+the sum at the end, so it never holds more than one slot's ``[B, K, G, S, S_h]`` logits: at
+π0.5 size and B = 64 the dense map is 1.9 GB per memory layer, one slot's 240 MB.
 """
 
 from __future__ import annotations
@@ -108,6 +115,52 @@ def _read_out(w: Array, k_hist: Array, v_hist: Array, out_dtype) -> tuple[Array,
     return read(k_hist), read(v_hist)
 
 
+def _online_read(probes: Array, k_hist: Array, v_hist: Array, hist_mask: Array, bias: Array | None,
+                 out_dtype) -> tuple[Array, Array]:
+    """The read-out of :func:`_read_out` (``retrieval_weights`` applied to the history, mean
+    over the G probes) by an online softmax over the C slots; see the module docstring. The
+    slots are indexed in place (no transposed copy of the history)."""
+    b, s, kh, g, h = probes.shape
+    c = k_hist.shape[1]
+    dt = jnp.result_type(probes.dtype, k_hist.dtype)
+    scale = jnp.float32(1.0 / np.sqrt(h))
+    bias = jnp.zeros((b, kh, c), jnp.float32) if bias is None else bias.astype(jnp.float32)
+    p_ = probes.astype(dt)
+    slot_of = lambda x, i: jax.lax.dynamic_index_in_dim(x, i, axis=1, keepdims=False)
+
+    def slot(i, carry):
+        m, l, acc_k, acc_v = carry  # [B,K,G,S] twice, [B,K,G,S,H] twice
+        logits = jnp.einsum("bskgh,bukh->bkgsu", p_, slot_of(k_hist, i).astype(dt),
+                            preferred_element_type=jnp.float32) * scale
+        logits = logits + jax.lax.dynamic_index_in_dim(bias, i, axis=2, keepdims=False)[:, :, None, None, None]
+        valid = slot_of(hist_mask, i)[:, None, None, None, :]
+        logits = jnp.where(valid, logits, -jnp.inf)
+        m_new = jnp.maximum(m, jnp.max(logits, axis=-1))
+        m_safe = jnp.where(jnp.isfinite(m_new), m_new, 0.0)
+        alpha = jnp.where(jnp.isfinite(m), jnp.exp(m - m_safe), 0.0)
+        e = jnp.where(valid, jnp.exp(logits - m_safe[..., None]), 0.0)
+        read = lambda x: jnp.einsum("bkgsu,bukh->bkgsh", e, slot_of(x, i).astype(jnp.float32))
+        return (m_new, l * alpha + jnp.sum(e, axis=-1),
+                acc_k * alpha[..., None] + read(k_hist), acc_v * alpha[..., None] + read(v_hist))
+
+    z = jnp.zeros((b, kh, g, s), jnp.float32)
+    za = jnp.zeros((b, kh, g, s, h), jnp.float32)
+    _, l, acc_k, acc_v = jax.lax.fori_loop(0, c, slot, (jnp.full_like(z, -jnp.inf), z, za, za))
+    inv = 1.0 / jnp.where(l > 0, l, 1.0)[..., None]  # no valid token: acc = 0 -> context 0
+    fin = lambda acc: jnp.moveaxis(jnp.mean(acc * inv, axis=2), 2, 1).astype(out_dtype)  # [B, S, K, H]
+    return fin(acc_k), fin(acc_v)
+
+
+def _retrieve(probes, k_hist, v_hist, hist_mask, bias, out_dtype, impl: str):
+    if impl == "dense":
+        return _read_out(retrieval_weights(probes, k_hist, hist_mask, bias), k_hist, v_hist, out_dtype)
+    if impl == "online":
+        if bias is not None:
+            check_array("retrieval: bias", bias, (probes.shape[0], probes.shape[2], k_hist.shape[1]), kind="float")
+        return _online_read(probes, k_hist, v_hist, hist_mask, bias, out_dtype)
+    raise ValueError(f"retrieval: impl must be 'dense' or 'online', got {impl!r}")
+
+
 def _check_hist(name, k_hist, v_hist, hist_mask, b, kh, h):
     check_array(f"{name}: k_hist", k_hist, (b, None, None, kh, h), kind="float")
     check_array(f"{name}: v_hist", v_hist, k_hist.shape, kind="float")
@@ -115,7 +168,8 @@ def _check_hist(name, k_hist, v_hist, hist_mask, b, kh, h):
 
 
 def kk_retrieve(
-    k: Array, k_hist: Array, v_hist: Array, hist_mask: Array, bias: Array | None = None
+    k: Array, k_hist: Array, v_hist: Array, hist_mask: Array, bias: Array | None = None, *,
+    impl: str = "dense",
 ) -> tuple[Array, Array, Array]:
     """Key-to-key retrieval: the current keys query the history keys, per KV head.
 
@@ -124,6 +178,7 @@ def kk_retrieve(
       k_hist, v_hist: [B, C, S_h, K, H] stored pre-RoPE keys / values.
       hist_mask: [B, C, S_h] bool, retrievable history tokens.
       bias: [B, K, C] FGTB or None.
+      impl: ``"dense"`` or ``"online"`` (module docstring; same result).
 
     Returns:
       ``(k_ctx, v_ctx, has_history)``: [B, S, K, H] twice (dtype of ``k``), and [B] bool.
@@ -131,13 +186,13 @@ def kk_retrieve(
     check_array("kk_retrieve: k", k, (None, None, None, None), kind="float")
     b, s, kh, h = k.shape
     _check_hist("kk_retrieve", k_hist, v_hist, hist_mask, b, kh, h)
-    w = retrieval_weights(k[:, :, :, None, :], k_hist, hist_mask, bias)
-    k_ctx, v_ctx = _read_out(w, k_hist, v_hist, k.dtype)
+    k_ctx, v_ctx = _retrieve(k[:, :, :, None, :], k_hist, v_hist, hist_mask, bias, k.dtype, impl)
     return k_ctx, v_ctx, jnp.any(hist_mask, axis=(1, 2))
 
 
 def qk_retrieve(
-    q: Array, k_hist: Array, v_hist: Array, hist_mask: Array, bias: Array | None = None
+    q: Array, k_hist: Array, v_hist: Array, hist_mask: Array, bias: Array | None = None, *,
+    impl: str = "dense",
 ) -> tuple[Array, Array, Array]:
     """Query-to-key retrieval (ablation): the current queries query the history keys.
 
@@ -150,6 +205,7 @@ def qk_retrieve(
     Args:
       q: [B, S, N, H] current pre-RoPE, unscaled queries.
       k_hist, v_hist: [B, C, S_h, K, H]; hist_mask: [B, C, S_h] bool; bias: [B, K, C] or None.
+      impl: ``"dense"`` or ``"online"`` (module docstring; same result).
 
     Returns:
       ``(k_ctx, v_ctx, has_history)``: [B, S, K, H] twice (dtype of ``q``), and [B] bool.
@@ -163,6 +219,5 @@ def qk_retrieve(
             f"qk_retrieve: q has {n} query heads, not a multiple of the {kh} KV heads of k_hist"
         )
     _check_hist("qk_retrieve", k_hist, v_hist, hist_mask, b, kh, h)
-    w = retrieval_weights(q.reshape(b, s, kh, n // kh, h), k_hist, hist_mask, bias)
-    k_ctx, v_ctx = _read_out(w, k_hist, v_hist, q.dtype)
+    k_ctx, v_ctx = _retrieve(q.reshape(b, s, kh, n // kh, h), k_hist, v_hist, hist_mask, bias, q.dtype, impl)
     return k_ctx, v_ctx, jnp.any(hist_mask, axis=(1, 2))
