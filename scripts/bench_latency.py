@@ -39,6 +39,7 @@ class Row:
     k: int = 1  # frame stacking history
     drop: bool = False  # the always-masked cameras left out of the prefix (Pi0Config.without_cameras)
     unroll: bool = False  # the flow sampler's steps inlined (make_policy(sampler_unroll=True))
+    online: bool = False  # TempoFit's retrieval as an online softmax over the slots (retrieval_impl="online")
 
     @property
     def history(self) -> int:
@@ -58,6 +59,8 @@ def all_rows() -> list[Row]:
     rows += [Row("memoryless_unroll", "memoryless", unroll=True),
              Row("memoryless_drop_unroll", "memoryless", drop=True, unroll=True),
              Row("tempofit_C8_drop_unroll", "tempofit", capacity=8, drop=True, unroll=True)]
+    rows += [Row(f"tempofit_C{c}_online", "tempofit", capacity=c, online=True) for c in (8, 32)]
+    rows += [Row(f"tempofit_C8_B{b}_online", "tempofit", batch=b, capacity=8, online=True) for b in (8, 32, 64)]
     return rows
 
 
@@ -68,6 +71,9 @@ ROW_SETS = {
     "drop": ["memoryless", "memoryless_drop", "tempofit_C8", "tempofit_C8_drop"],
     "levers": ["memoryless", "memoryless_drop", "memoryless_unroll", "memoryless_drop_unroll",
                "tempofit_C8_drop", "tempofit_C8_drop_unroll"],
+    "online": ["memoryless", "tempofit_C8", "tempofit_C8_online", "tempofit_C32", "tempofit_C32_online",
+               "memoryless_B8", "tempofit_C8_B8", "tempofit_C8_B8_online", "memoryless_B32", "tempofit_C8_B32",
+               "tempofit_C8_B32_online"],
 }
 
 
@@ -76,8 +82,9 @@ class Args:
     config: str = "pi05_libero"
     """Registered model config (full size: pi05_libero)."""
     rows: str = "all"
-    """Comma-separated row names, or a set: all | b1 | batched | drop | levers (rows with "_drop":
-    the always-masked cameras left out of the prefix; "_unroll": the flow steps inlined)."""
+    """Comma-separated row names, or a set: all | b1 | batched | drop | levers | online (rows with
+    "_drop": the always-masked cameras left out of the prefix; "_unroll": the flow steps inlined;
+    "_online": TempoFit's retrieval as an online softmax over the slots)."""
     calls: int = 50
     """Timed calls per row (after warm-up)."""
     warmup: int = 5
@@ -165,7 +172,7 @@ def run_row(args: Args, row: Row) -> dict:
         cfg = cfg.without_cameras(args.masked_cameras)
     obs = _observation(cfg, row.batch, args)
     if row.kind == "tempofit":
-        tf = TempoFitConfig(capacity=row.capacity, **tf_kw)
+        tf = TempoFitConfig(capacity=row.capacity, retrieval_impl="online" if row.online else "dense", **tf_kw)
     else:
         tf = TempoFitConfig(enabled=False)
     policy = make_policy(cfg, tf, num_steps=cfg.num_flow_steps, frame_stack=row.k if row.kind == "framestack" else 1,
@@ -190,6 +197,7 @@ def run_row(args: Args, row: Row) -> dict:
     med = statistics.median(ms)
     return {
         "row": row.name, "kind": row.kind, "batch": row.batch, "history": row.history, "drop": row.drop, "unroll": row.unroll,
+        "online": row.online,
         "prefix_len": cfg.prefix_len,
         "median_ms": med, "min_ms": min(ms), "max_ms": max(ms),
         "steps_per_s": row.batch * 1e3 / med,

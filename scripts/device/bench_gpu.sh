@@ -5,8 +5,10 @@ set -o pipefail
 T0=$(date +%s)
 TOTAL=${TOTAL:-570}
 PY=${PY:-python3}
-ROWS=${ROWS:-memoryless,memoryless_B8,tempofit_C8_B8,memoryless_B32,tempofit_C8_B32,memoryless_drop_unroll,memoryless_drop,memoryless_unroll,tempofit_C8_drop_unroll}
-ENV_S=${ENV_S:-120}
+# default: the online-retrieval rows against their dense twins (the env table and issue 5's rows
+# were measured in session 6; ENV_S=150 ROWS=... re-runs them)
+ROWS=${ROWS:-online}
+ENV_S=${ENV_S:-0}
 if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 (nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu.txt) 2>/dev/null
