@@ -19,8 +19,8 @@ All logits, softmax and read-out accumulate in float32.
 Two implementations give the same result (up to float32 rounding): ``impl="dense"`` forms the
 whole weight map ``[B, K, G, S, C, S_h]`` (what :func:`retrieval_weights` returns, e.g. for the
 memory probe); ``impl="online"`` visits the C slots one at a time with a running max and sum
-(the online softmax of flash attention), reads keys and values out in one pass and divides by
-the sum at the end, so it never holds more than one slot's ``[B, K, G, S, S_h]`` logits: at
+(the online softmax of flash attention), reads each slot's keys and values out as it goes and
+divides by the sum at the end, so it never holds more than one slot's ``[B, K, G, S, S_h]`` logits: at
 π0.5 size and B = 64 the dense map is 1.9 GB per memory layer, one slot's 240 MB.
 """
 
