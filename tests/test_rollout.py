@@ -215,3 +215,76 @@ def test_perturbed_demos_need_per_step_labels():
     assert DataConfig(perturb_prob=0.05, replan_every=1, perturb_grip_close=0.3).perturbation().grip_close == 0.3
     with pytest.raises(ValueError, match="grip_close must be in"):
         DataConfig(perturb_prob=0.05, replan_every=1, perturb_grip_close=2.0)
+
+
+# ---------------------------------------------------------------- learner takeover (DAgger-style)
+KD, SWITCH = 4, 10
+
+
+def _driver(state, obs):
+    """A learner whose call c returns the chunk (0.1 c + 0.01 j, -0.2, 0, 0.5) for j < AH."""
+    c = state["calls"].astype(jnp.float32)
+    j = jnp.arange(AH, dtype=jnp.float32)
+    n = obs["proprio"].shape[0]
+    dx = jnp.broadcast_to(0.1 * c + 0.01 * j[None], (n, AH))
+    chunk = jnp.stack([dx, jnp.full_like(dx, -0.2), jnp.zeros_like(dx), jnp.full_like(dx, 0.5)], -1)
+    return chunk, {"calls": state["calls"] + 1}
+
+
+@pytest.fixture(scope="module")
+def taken_over(env):
+    from tempofit_jax.envs.rollout import Takeover
+
+    keys = jax.random.split(jax.random.key(5), B)
+    ps = ({"calls": jnp.zeros(B, jnp.int32), "resets": jnp.zeros(B, jnp.int32)}, {"calls": jnp.zeros((), jnp.int32)})
+    run = make_rollout(env, _policy, B, replan_every=1, reset_fn=_reset, record=True,
+                       takeover=Takeover(_driver, replan_every=KD, max_switch=SWITCH))
+    return keys, jax.device_get(run(ps, keys))
+
+
+def test_takeover_executes_the_learner_then_the_labels(taken_over):
+    """Before an episode's switch step the learner's chunk actions are executed in turn (a new
+    chunk every KD steps); from it on, the recorded actions (the rollout policy's, asked every
+    step) are. The labels never see the learner."""
+    from tempofit_jax.envs.rollout import switch_steps
+
+    keys, r = taken_over
+    sw = np.asarray(switch_steps(keys, SWITCH))
+    assert np.all((sw >= 0) & (sw <= SWITCH)) and len(np.unique(sw)) > 1
+    T = r.actions.shape[0]
+    t = np.arange(T)[:, None]
+    live = ~r.done
+    np.testing.assert_array_equal(r.driven, (t < sw[None]) & live)
+    want = np.stack([np.broadcast_to(0.1 * (t // KD) + 0.01 * (t % KD), (T, B)), np.full((T, B), -0.2),
+                     np.zeros((T, B)), np.full((T, B), 0.5)], -1).astype(np.float32)
+    np.testing.assert_allclose(r.executed[r.driven], want[r.driven], rtol=0, atol=1e-6)
+    after = live & ~r.driven
+    assert after.sum() > 0
+    np.testing.assert_array_equal(r.executed[after], r.actions[after])
+    # labels: _policy's pattern, called once per step (its call counter = the step)
+    dz = 0.1 * t
+    np.testing.assert_allclose(-r.actions[..., 2][live], np.broadcast_to(dz, (T, B))[live], atol=1e-6)
+    assert int(r.policy_state[1]["calls"]) == math.ceil(T / KD)
+    assert np.all(r.executed[r.done] == 0)
+
+
+def test_takeover_hand_follows_executed_actions(taken_over):
+    """The hand's target integrates what was executed (learner, then expert; the env clips
+    actions to [-1, 1]): float64 NumPy."""
+    _, r = taken_over
+    tgt = np.asarray(S.HAND_HOME, np.float64)[None].repeat(B, 0)
+    for t in range(r.executed.shape[0]):
+        step = np.where(r.done[t][:, None], 0.0, np.clip(r.executed[t, :, :3].astype(np.float64), -1, 1))
+        tgt = np.clip(tgt + 0.02 * step, S.HAND_LOW, S.HAND_HIGH)
+    np.testing.assert_allclose(r.final_state.info["target"], tgt, atol=1e-5)
+
+
+def test_bad_takeover_raises(env):
+    from tempofit_jax.envs.rollout import Takeover
+
+    with pytest.raises(ValueError, match="takeover needs replan_every=1"):
+        make_rollout(env, _policy, B, replan_every=K, takeover=Takeover(_driver))
+    for bad, what in ((Takeover(_driver, replan_every=0), "replan_every"), (Takeover(_driver, max_switch=-1), "max_switch"),
+                      (Takeover(None), "policy_fn")):
+        with pytest.raises(ValueError, match=f"Takeover.{what}"):
+            make_rollout(env, _policy, B, replan_every=1, takeover=bad)

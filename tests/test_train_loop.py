@@ -149,3 +149,41 @@ def test_open_loop_report(first_run):
     assert TASK in markdown(rep)
     with pytest.raises(ValueError, match="replan_every"):
         open_loop_report(b, data, (TASK,), replan_every=0)
+
+
+def test_takeover_demos_from_a_bundle(first_run):
+    """Learner-first demos with the run's own bundle as the learner: the expert episodes are the
+    ones a run without takeover records, the takeover episodes come after them with their own
+    ids, and some of their frames were driven by the learner; bad set-ups are refused by name."""
+    from tempofit_jax.train.configs import get_config
+    from tempofit_jax.train.demos import generate_demos
+    from tempofit_jax.train.job import learner_takeover, make_envs
+    from tempofit_jax.train.text import SuiteTokenizer
+
+    _, out = first_run
+    data = DataConfig(tasks=(TASK,), episodes_per_task=2, envs_per_batch=2, image_size=32, only_successful=False,
+                      replan_every=1, takeover_episodes_per_task=2, takeover_max_frac=1.0)
+    cfg = TrainConfig(model="pi05_small_test", init_from=str(out), data=data)
+    tokenizer = SuiteTokenizer.load(TrainArgs().tokenizer)
+    envs = make_envs(tokenizer, get_config("pi05_small_test"), (TASK,), max_steps=15)
+    tk = learner_takeover(cfg, envs, echo=lambda s: None)
+    both, stats = generate_demos(envs, 2, 2, 0, replan_every=1, only_successful=False, takeover=tk)
+    plain, plain_stats = generate_demos(envs, 2, 2, 0, replan_every=1, only_successful=False)
+    assert [s.kind for s in stats] == ["expert", "takeover"]
+    assert stats[0] == plain_stats[0]
+    n = plain.n_frames
+    assert both.n_frames == n + stats[1].frames == 4 * 15
+    np.testing.assert_array_equal(both.images["base"][:n], plain.images["base"])
+    np.testing.assert_array_equal(both.actions[:n], plain.actions)
+    assert 0 < stats[1].driven_frames < stats[1].frames
+    assert len(np.unique(both.episode_end)) == 4
+    # the learner's frames differ from the expert's own episodes (other reset keys, other hand path)
+    assert not np.array_equal(both.state[n:], plain.state)
+
+    with pytest.raises(ValueError, match="needs a learner"):
+        learner_takeover(TrainConfig(model="pi05_small_test", data=data), envs)
+    envs64 = make_envs(tokenizer, get_config("pi05_small"), (TASK,), max_steps=15)
+    with pytest.raises(ValueError, match="takes 32 px images"):
+        learner_takeover(cfg, envs64)
+    with pytest.raises(ValueError, match="needs replan_every=1"):
+        DataConfig(takeover_episodes_per_task=4)

@@ -12,6 +12,13 @@ called with the mask of all finished episodes.
 short burst replaces the executed translation with a random one, while the recorded ``actions``
 stay what the policy (the expert) asked for. A policy trained on such data has seen its own kind
 of drift and the expert's correction of it (Laskey et al., DART, 2017).
+
+``takeover`` (a :class:`Takeover`) lets another policy (a trained learner) drive each episode's
+first steps while the rollout's policy (the expert) is still asked every step: the recorded
+``actions`` are the expert's answers to the states the learner led to, and from a per-episode
+switch step on the expert acts itself. Kept only where the expert then succeeds, such episodes
+are demonstrations of recovering from the learner's own mistakes (DAgger-style data, Ross et
+al., 2011, with the expert's takeover deciding which labels are trusted).
 """
 
 from __future__ import annotations
@@ -55,6 +62,36 @@ class ActionPerturbation(NamedTuple):
 
 
 _PERTURB_SALT = 0x7E57
+_TAKEOVER_SALT = 0x7A4E
+
+
+class Takeover(NamedTuple):
+    """A learner drives every episode until its switch step, then the rollout's policy acts.
+
+    ``policy_fn(driver_state, obs_batch) -> (chunk [B, AH >= replan_every, A], driver_state)``
+    is called every ``replan_every`` control steps and the chunk's actions are executed in turn
+    (as in an evaluation with that re-planning period). Each episode's switch step is drawn
+    uniformly from ``0 ... max_switch`` with a key derived from its reset key (reproducible,
+    independent of its row in the batch); 0 is a plain expert episode.
+    """
+
+    policy_fn: Callable
+    replan_every: int = 5
+    max_switch: int = 100
+
+    def check(self) -> None:
+        if not callable(self.policy_fn):
+            raise ValueError(f"Takeover.policy_fn must be callable, got {type(self.policy_fn).__name__}")
+        if self.replan_every < 1:
+            raise ValueError(f"Takeover.replan_every must be >= 1, got {self.replan_every}")
+        if self.max_switch < 0:
+            raise ValueError(f"Takeover.max_switch must be >= 0, got {self.max_switch}")
+
+
+def switch_steps(keys, max_switch: int):
+    """The per-episode switch steps of a :class:`Takeover` from the episodes' reset keys [B]."""
+    return jax.vmap(lambda k: jax.random.randint(jax.random.fold_in(k, _TAKEOVER_SALT), (), 0,
+                                                 max_switch + 1))(keys)
 
 
 def check_demo_perturbation(perturb: ActionPerturbation | None, replan_every: int, where: str) -> None:
@@ -99,7 +136,8 @@ class RolloutResult(NamedTuple):
     (the proprio observed before each step); info: None or the privileged info before each
     step, leaves [T, B, ...] (recorded when both ``record`` and ``privileged``); executed: None
     or float32 [T, B, action_dim] the actions applied (differs from ``actions`` only under
-    ``perturb``)."""
+    ``perturb`` or ``takeover``); driven: None or bool [T, B] the steps a takeover's learner
+    drove (recorded with ``takeover``)."""
 
     success: jax.Array
     length: jax.Array
@@ -111,12 +149,13 @@ class RolloutResult(NamedTuple):
     proprio: Any = None
     info: Any = None
     executed: Any = None
+    driven: Any = None
 
 
 def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int = 5,
                  reset_fn: Callable | None = None, max_steps: int | None = None,
                  privileged: bool = False, record: bool = False, jit: bool = True,
-                 perturb: ActionPerturbation | None = None):
+                 perturb: ActionPerturbation | None = None, takeover: Takeover | None = None):
     """Build ``run(policy_state, rng) -> RolloutResult`` (jitted once; call it many times).
 
     ``rng``: one key (split into the B episodes' reset keys) or a [B] array of reset keys.
@@ -131,6 +170,9 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
       perturb: optional :class:`ActionPerturbation` of the executed actions (the episodes'
         perturbation keys are derived from their reset keys, so they are reproducible and
         independent of the batch they run in).
+      takeover: optional :class:`Takeover`: its learner drives each episode up to the episode's
+        switch step while ``policy_fn`` (called every step: needs ``replan_every=1``) gives the
+        recorded actions; ``policy_state`` is then the pair ``(policy_state, driver_state)``.
     """
     if replan_every < 1:
         raise ValueError(f"rollout: replan_every must be >= 1, got {replan_every}")
@@ -138,6 +180,11 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         raise ValueError(f"rollout: n_episodes must be >= 1, got {n_episodes}")
     if perturb is not None:
         perturb.check()
+    if takeover is not None:
+        takeover.check()
+        if replan_every != 1:
+            raise ValueError(f"rollout: a takeover needs replan_every=1 (got {replan_every}): the "
+                             "recorded actions must answer every state the learner reaches")
     max_steps = env.max_steps if max_steps is None else int(max_steps)
     if not 1 <= max_steps <= env.max_steps:
         raise ValueError(
@@ -156,8 +203,28 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
             obs["info"] = states.info
         return obs
 
+    def drive(dz, ds, obs, done, labels):
+        """The takeover's step: refresh the learner's chunk every k steps, execute its action
+        where the episode is before its switch step, else the labels."""
+        i, buf, switch = dz
+        k = takeover.replan_every
+
+        def refresh(ds, buf):
+            c, ds = takeover.policy_fn(ds, obs)
+            if c.ndim != 3 or c.shape[0] != n_episodes or c.shape[1] < k or c.shape[2] != adim:
+                raise ValueError(f"rollout: Takeover.policy_fn must return an action chunk of shape "
+                                 f"[B={n_episodes}, AH >= {k}, {adim}], got {c.shape}")
+            return ds, c[:, :k].astype(jnp.float32)
+
+        ds, buf = jax.lax.cond(i % k == 0, refresh, lambda ds, buf: (ds, buf), ds, buf)
+        driven = (i < switch) & ~done
+        base = jnp.where(driven[:, None, None], buf[:, i % k][:, None], labels)
+        return (i + 1, buf, switch), ds, base, driven
+
     def call(carry, _):
-        states, ps, pz = carry
+        states, ps, pz, dz = carry
+        if takeover is not None:
+            ps, ds = ps
         chunk, ps = policy_fn(ps, observe(states))
         if chunk.ndim != 3 or chunk.shape[0] != n_episodes or chunk.shape[2] != adim:
             raise ValueError(
@@ -169,25 +236,36 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
                 f"rollout: action chunk horizon {chunk.shape[1]} < replan_every={replan_every}"
             )
 
-        def tick(carry, a):
+        labels = chunk[:, :replan_every].astype(jnp.float32)
+        base, driven = labels, jnp.zeros((n_episodes,), bool)
+        if takeover is not None:
+            dz, ds, base, driven = drive(dz, ds, observe(states), states.done, labels)
+            ps = (ps, ds)
+
+        def tick(carry, a_ex):
             states, pz = carry
-            a = jnp.where(states.done[:, None], 0.0, a.astype(jnp.float32))
-            ex = a
+            a, ex = a_ex
+            a = jnp.where(states.done[:, None], 0.0, a)
+            ex = jnp.where(states.done[:, None], 0.0, ex)
             if perturb is not None:
                 keys, left, direction = pz
-                ex, left, direction = _perturb_step(perturb, keys, states.info["step"], a, left, direction)
+                ex, left, direction = _perturb_step(perturb, keys, states.info["step"], ex, left, direction)
                 ex = jnp.where(states.done[:, None], 0.0, ex)
                 pz = (keys, left, direction)
             out = None
             if record:
                 out = (states.obs["images"], states.obs["proprio"], a, states.done,
-                       states.info if privileged else None, ex)
+                       states.info if privileged else None, ex, driven)
             return (step_b(states, ex), pz), out
 
-        (states, pz), out = jax.lax.scan(tick, (states, pz), jnp.swapaxes(chunk[:, :replan_every], 0, 1))
+        (states, pz), out = jax.lax.scan(tick, (states, pz),
+                                         (jnp.swapaxes(labels, 0, 1), jnp.swapaxes(base, 0, 1)))
         if reset_fn is not None:
-            ps = reset_fn(ps, states.done)
-        return (states, ps, pz), out
+            if takeover is not None:
+                ps = (reset_fn(ps[0], states.done), ps[1])
+            else:
+                ps = reset_fn(ps, states.done)
+        return (states, ps, pz, dz), out
 
     def run(policy_state, rng):
         # one key (split into the episodes' reset keys) or the B reset keys themselves
@@ -201,25 +279,31 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         if perturb is not None:
             pkeys = jax.vmap(lambda k: jax.random.fold_in(k, _PERTURB_SALT))(keys)
             pz = (pkeys, jnp.zeros((n_episodes,), jnp.int32), jnp.zeros((n_episodes, 4), jnp.float32))
-        (states, ps, _), out = jax.lax.scan(call, (states, policy_state, pz), None, length=n_calls)
-        frames = actions = dones = proprio = info = executed = None
+        dz = None
+        if takeover is not None:
+            buf = jnp.zeros((n_episodes, takeover.replan_every, adim), jnp.float32)
+            dz = (jnp.zeros((), jnp.int32), buf, switch_steps(keys, takeover.max_switch))
+        (states, ps, _, _), out = jax.lax.scan(call, (states, policy_state, pz, dz), None, length=n_calls)
+        frames = actions = dones = proprio = info = executed = driven = None
         if record:
-            imgs, prop, acts, dn, inf, ex = out
+            imgs, prop, acts, dn, inf, ex, dr = out
             flat = lambda x: x.reshape((n_calls * replan_every,) + x.shape[2:])
             frames, info = jax.tree.map(flat, imgs), jax.tree.map(flat, inf)
             actions, dones, proprio, executed = flat(acts), flat(dn), flat(prop), flat(ex)
+            driven = flat(dr) if takeover is not None else None
         length = jnp.where(states.done, states.metrics["length"], states.info["step"])
         return RolloutResult(states.metrics["success"], length, states, ps, frames, actions, dones,
-                             proprio, info, executed)
+                             proprio, info, executed, driven)
 
     return jax.jit(run) if jit else run
 
 
 def rollout(policy_fn, policy_state, env, rng, n_episodes, *, replan_every: int = 5,
             reset_fn=None, max_steps=None, privileged=False, record=False,
-            perturb=None) -> RolloutResult:
+            perturb=None, takeover=None) -> RolloutResult:
     """One-shot ``make_rollout(...)(policy_state, rng)`` (compiles each call: prefer
     ``make_rollout`` in loops)."""
     run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
-                       max_steps=max_steps, privileged=privileged, record=record, perturb=perturb)
+                       max_steps=max_steps, privileged=privileged, record=record, perturb=perturb,
+                       takeover=takeover)
     return run(policy_state, rng)

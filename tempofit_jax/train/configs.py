@@ -88,6 +88,14 @@ class DataConfig:
         ``replan_every = 1``.
       perturb_grip_close: probability that a burst also closes an open gripper (a grasp on
         nothing): demos of the expert's answer to an empty closed gripper.
+      takeover_episodes_per_task: extra episodes per task that a trained policy (the learner)
+        drives first, the expert labelling every step and taking over at a random switch step
+        (DAgger-style data, ``train.demos.LearnerTakeover``); kept where the expert then
+        succeeds. 0 = none. Needs ``replan_every = 1``.
+      takeover_policy: the learner's policy bundle; None = ``TrainConfig.init_from``.
+      takeover_max_frac: switch steps are uniform in 0 ... ``takeover_max_frac`` x the task's
+        step limit.
+      takeover_replan_every: the learner's re-planning period while it drives (the evaluation's).
     """
 
     tasks: tuple[str, ...] = TASK_NAMES
@@ -102,6 +110,10 @@ class DataConfig:
     perturb_max_len: int = 4
     perturb_scale: float = 1.0
     perturb_grip_close: float = 0.0
+    takeover_episodes_per_task: int = 0
+    takeover_policy: str | None = None
+    takeover_max_frac: float = 0.5
+    takeover_replan_every: int = 5
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in TASK_NAMES]
@@ -119,6 +131,17 @@ class DataConfig:
                                     f"DataConfig (perturb_prob={self.perturb_prob})")
         elif self.perturb_prob < 0:
             raise ValueError(f"DataConfig.perturb_prob must be >= 0, got {self.perturb_prob}")
+        if self.takeover_episodes_per_task < 0:
+            raise ValueError(f"DataConfig.takeover_episodes_per_task must be >= 0, got "
+                             f"{self.takeover_episodes_per_task}")
+        if self.takeover_episodes_per_task > 0 and self.replan_every != 1:
+            raise ValueError(f"DataConfig.takeover_episodes_per_task={self.takeover_episodes_per_task} needs "
+                             f"replan_every=1 (got {self.replan_every}): the expert must label every state "
+                             "the learner reaches")
+        if not 0.0 <= self.takeover_max_frac <= 1.0:
+            raise ValueError(f"DataConfig.takeover_max_frac must be in [0, 1], got {self.takeover_max_frac}")
+        if self.takeover_replan_every < 1:
+            raise ValueError(f"DataConfig.takeover_replan_every must be >= 1, got {self.takeover_replan_every}")
 
     def perturbation(self):
         """The demos' ``ActionPerturbation`` (None for clean demos)."""

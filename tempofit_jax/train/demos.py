@@ -8,37 +8,76 @@ so are whole episodes the expert failed (the policy learns from successes only).
 
 Episode ``e`` of task ``i`` is simulated from ``split(fold_in(key(seed), i), B)[e]`` of its
 rollout batch, so a demo set is reproducible from its ``DataConfig``.
+
+With a :class:`LearnerTakeover`, each task also gets episodes that a trained policy (the
+learner) drives up to a random switch step before the expert takes over, the expert labelling
+every step (``envs.rollout.Takeover``); the kept ones (the expert succeeded after taking over)
+show the way back from the learner's own mistakes.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any, Callable
 
 import jax
 import numpy as np
 
 from tempofit_jax.envs.expert import expert_state, make_expert
-from tempofit_jax.envs.rollout import ActionPerturbation, check_demo_perturbation, make_rollout
+from tempofit_jax.envs.rollout import ActionPerturbation, Takeover, check_demo_perturbation, make_rollout
 from tempofit_jax.train.data import FrameData, make_frame_data
 
 
 @dataclasses.dataclass(frozen=True)
 class DemoStats:
-    """Per task: episodes simulated, solved by the expert, kept, frames kept."""
+    """Per task and kind ("expert", or "takeover": learner first): episodes simulated, solved
+    by the expert, kept, frames kept, and of those the frames the learner drove."""
 
     task: str
     simulated: int
     solved: int
     kept: int
     frames: int
+    kind: str = "expert"
+    driven_frames: int = 0
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
 
 
+@dataclasses.dataclass(frozen=True)
+class LearnerTakeover:
+    """Takeover episodes for every task (see ``envs.rollout.Takeover``).
+
+    policy_fn: the learner, ``(state, obs_batch) -> (chunk [B, AH, 4] env units, state)``;
+    init_state: ``(n_episodes, key) -> state`` (a fresh learner state per batch);
+    episodes_per_task: takeover episodes simulated per task; replan_every: the learner's
+    re-planning period; max_frac: switch steps are uniform in ``0 ... max_frac * max_steps``
+    of the task's env.
+    """
+
+    policy_fn: Callable
+    init_state: Callable[[int, Any], Any]
+    episodes_per_task: int
+    replan_every: int = 5
+    max_frac: float = 0.5
+
+    def __post_init__(self):
+        if self.episodes_per_task < 1:
+            raise ValueError(f"LearnerTakeover.episodes_per_task must be >= 1, got {self.episodes_per_task}")
+        if not 0.0 <= self.max_frac <= 1.0:
+            raise ValueError(f"LearnerTakeover.max_frac must be in [0, 1], got {self.max_frac}")
+
+    def for_env(self, env) -> Takeover:
+        return Takeover(self.policy_fn, self.replan_every, int(round(self.max_frac * env.max_steps)))
+
+
+_TAKEOVER_SEED_SALT = 0x7A4E0
+
+
 def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int | None = None,
-                  perturb: ActionPerturbation | None = None):
+                  perturb: ActionPerturbation | None = None, takeover: Takeover | None = None):
     """``record(rng) -> dict`` of one jitted batch of expert episodes (``envs.rollout`` with
     ``record=True``), device arrays:
 
@@ -51,20 +90,28 @@ def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int
     the recorded actions stay the expert's, which needs ``replan_every == 1`` so that every label
     is the expert's answer to the state actually reached (a plan made k steps earlier does not
     know about the burst).
+
+    ``takeover``: a learner drives each episode up to its switch step (``envs.rollout.Takeover``);
+    then ``record(rng, driver_state)`` also returns "driven": bool [T,B].
     """
     check_demo_perturbation(perturb, replan_every, "make_recorder")
     if env.token_table is None:
         raise ValueError("make_recorder: the env has no tokenizer; build it with tokenizer=task_tokenizer(...)")
     policy_fn, reset_fn = make_expert(env, horizon=replan_every, advance=replan_every)
     run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
-                       max_steps=max_steps, privileged=True, record=True, jit=False, perturb=perturb)
+                       max_steps=max_steps, privileged=True, record=True, jit=False, perturb=perturb,
+                       takeover=takeover)
     table, mtable = env.token_table, env.mask_table
 
-    def record(rng):
-        r = run(expert_state(n_episodes), rng)
+    def record(rng, driver_state=None):
+        ps = expert_state(n_episodes) if takeover is None else (expert_state(n_episodes), driver_state)
+        r = run(ps, rng)
         instr = r.final_state.obs["instruction"]
-        return {"images": r.frames, "proprio": r.proprio, "actions": r.actions, "valid": ~r.done,
-                "tokens": table[instr], "token_mask": mtable[instr], "success": r.success}
+        out = {"images": r.frames, "proprio": r.proprio, "actions": r.actions, "valid": ~r.done,
+               "tokens": table[instr], "token_mask": mtable[instr], "success": r.success}
+        if takeover is not None:
+            out["driven"] = r.driven
+        return out
 
     return jax.jit(record)
 
@@ -94,6 +141,7 @@ def demos_to_numpy(rec: dict, task_index: int, episode_offset: int, *, only_succ
         "actions": take(rec["actions"]).astype(np.float32),
         "episode_id": (episode_offset + bi).astype(np.int64),
         "task": np.full(ti.shape, task_index, np.int32),
+        **({"driven": take(rec["driven"])} if "driven" in rec else {}),
     }
 
 
@@ -111,13 +159,21 @@ def concat_demos(parts: list[dict]) -> FrameData:
 
 
 def compile_recorders(envs: dict, n_episodes: int, *, replan_every: int = 5, workers: int = 1,
-                      perturb: ActionPerturbation | None = None) -> list:
+                      perturb: ActionPerturbation | None = None,
+                      takeover: LearnerTakeover | None = None) -> list:
     """One compiled :func:`make_recorder` per env, ahead of time; ``workers > 1`` compiles them
     in that many threads at once (XLA compiles outside the GIL: on a many-core host the
-    seven suite tasks then compile in about the time of the slowest one)."""
-    recs = [make_recorder(env, n_episodes, replan_every=replan_every, perturb=perturb) for env in envs.values()]
+    seven suite tasks then compile in about the time of the slowest one). With ``takeover``:
+    the takeover recorders (``record(rng, driver_state)``)."""
     key = jax.random.key(0)
-    compile_one = lambda r: r.lower(key).compile()
+    if takeover is None:
+        recs = [make_recorder(env, n_episodes, replan_every=replan_every, perturb=perturb) for env in envs.values()]
+        compile_one = lambda r: r.lower(key).compile()
+    else:
+        recs = [make_recorder(env, n_episodes, replan_every=replan_every, perturb=perturb,
+                              takeover=takeover.for_env(env)) for env in envs.values()]
+        example = takeover.init_state(n_episodes, key)
+        compile_one = lambda r: r.lower(key, example).compile()
     if workers <= 1 or len(recs) == 1:
         return [compile_one(r) for r in recs]
     from concurrent.futures import ThreadPoolExecutor
@@ -129,32 +185,44 @@ def compile_recorders(envs: dict, n_episodes: int, *, replan_every: int = 5, wor
 def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed: int, *,
                    replan_every: int = 5, progress=None, only_successful: bool = True,
                    compile_workers: int = 1, perturb: ActionPerturbation | None = None,
-                   ) -> tuple[FrameData, list[DemoStats]]:
+                   takeover: LearnerTakeover | None = None) -> tuple[FrameData, list[DemoStats]]:
     """Expert demos of every env in ``envs`` (task name -> Env, in task-index order).
 
     Returns the frames and per-task statistics. ``progress``: optional ``callable(n)`` called
     after each batch with the episodes simulated. ``compile_workers``: threads compiling the
     per-task recorders up front (:func:`compile_recorders`). ``perturb``: DART-style
-    demonstrations (:func:`make_recorder`).
+    demonstrations (:func:`make_recorder`). ``takeover``: after each task's expert episodes,
+    ``takeover.episodes_per_task`` learner-first episodes in batches of ``envs_per_batch``, from
+    ``fold_in(key(seed ^ 0x7A4E0), i)`` (their own stream; the expert episodes are unchanged).
     """
     parts, stats, offset = [], [], 0
     b = min(envs_per_batch, episodes_per_task)
     recorders = compile_recorders(envs, b, replan_every=replan_every, workers=compile_workers, perturb=perturb)
-    for i, (name, env) in enumerate(envs.items()):
-        record = recorders[i]
-        n_batches = math.ceil(episodes_per_task / b)
-        keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), i), n_batches)
-        kept = frames = solved = 0
-        for j in range(n_batches):
-            rec = record(keys[j])
-            solved += int(np.asarray(rec["success"]).sum())
-            part = demos_to_numpy(rec, i, offset, only_successful=only_successful)
-            offset += b
-            if part is not None:
-                parts.append(part)
-                kept += len(np.unique(part["episode_id"]))
-                frames += part["proprio"].shape[0]
-            if progress is not None:
-                progress(b)
-        stats.append(DemoStats(name, n_batches * b, solved, kept, frames))
+    jobs = [("expert", recorders, episodes_per_task, b, seed)]
+    if takeover is not None:
+        bt = min(envs_per_batch, takeover.episodes_per_task)
+        trecs = compile_recorders(envs, bt, replan_every=replan_every, workers=compile_workers, perturb=perturb,
+                                  takeover=takeover)
+        jobs.append(("takeover", trecs, takeover.episodes_per_task, bt, seed ^ _TAKEOVER_SEED_SALT))
+    for i, name in enumerate(envs):
+        for kind, recs, n_eps, bk, sd in jobs:
+            n_batches = math.ceil(n_eps / bk)
+            keys = jax.random.split(jax.random.fold_in(jax.random.key(sd), i), n_batches)
+            kept = frames = solved = driven = 0
+            for j in range(n_batches):
+                if kind == "expert":
+                    rec = recs[i](keys[j])
+                else:
+                    rec = recs[i](keys[j], takeover.init_state(bk, jax.random.fold_in(keys[j], 1)))
+                solved += int(np.asarray(rec["success"]).sum())
+                part = demos_to_numpy(rec, i, offset, only_successful=only_successful)
+                offset += bk
+                if part is not None:
+                    driven += int(part.pop("driven").sum()) if "driven" in part else 0
+                    parts.append(part)
+                    kept += len(np.unique(part["episode_id"]))
+                    frames += part["proprio"].shape[0]
+                if progress is not None:
+                    progress(bk)
+            stats.append(DemoStats(name, n_batches * bk, solved, kept, frames, kind, driven))
     return concat_demos(parts), stats

@@ -15,7 +15,7 @@ from tempofit_jax.envs import EnvConfig, make_env
 from tempofit_jax.eval.adapter import task_tokenizer
 from tempofit_jax.train.configs import TrainConfig, get_config
 from tempofit_jax.train.data import FrameData, make_frame_data
-from tempofit_jax.train.demos import generate_demos
+from tempofit_jax.train.demos import LearnerTakeover, generate_demos
 from tempofit_jax.train.loop import train
 from tempofit_jax.train.text import SUITE_TOKENIZER, SuiteTokenizer, train_suite_tokenizer
 
@@ -84,6 +84,48 @@ def make_envs(tokenizer: SuiteTokenizer, model_cfg, tasks, max_steps=None) -> di
             for t in tasks}
 
 
+def learner_takeover(cfg, envs: dict, echo=print):
+    """The ``LearnerTakeover`` of ``cfg.data`` (None without takeover episodes): the memoryless
+    policy of ``data.takeover_policy`` (default ``init_from``), checked to read the envs'
+    instruction tokens the way it was trained."""
+    d = cfg.data
+    if d.takeover_episodes_per_task == 0:
+        return None
+    path = d.takeover_policy or cfg.init_from
+    if path is None:
+        raise ValueError("DataConfig.takeover_episodes_per_task > 0 needs a learner: set "
+                         "DataConfig.takeover_policy or TrainConfig.init_from to a policy bundle")
+    import jax.numpy as jnp
+
+    from tempofit_jax.config import MEMORYLESS
+    from tempofit_jax.eval.bundle import load_bundle
+    from tempofit_jax.eval.harness import policy_fns
+
+    bundle = load_bundle(path)
+    tok = task_tokenizer(bundle.tokenizer.encode, bundle.tokenizer.bos_id, bundle.model.max_token_len,
+                         discrete_state=bundle.model.discrete_state_input)
+    for name, env in envs.items():
+        if env.config.image_size != bundle.model.siglip.image_size:
+            raise ValueError(f"DataConfig.takeover_policy {path}: takes {bundle.model.siglip.image_size} px "
+                             f"images, the {name} env renders {env.config.image_size} px")
+        want = np.stack([np.asarray(tok(text)[0]) for text in env.instructions])
+        if want.shape != np.asarray(env.token_table).shape or not np.array_equal(want, np.asarray(env.token_table)):
+            raise ValueError(f"DataConfig.takeover_policy {path}: its tokenizer reads the {name} instructions "
+                             "differently from the training tokenizer (TrainArgs.tokenizer)")
+        bundle.adapter.check_prompt_fits(env.mask_table)
+    # the evaluation's sampler (EvalConfig.num_flow_steps = 10 Euler steps)
+    policy, policy_fn, _ = policy_fns(bundle, MEMORYLESS, num_steps=10)
+    params = bundle.params
+
+    def init_state(n, key):
+        return params, policy.init_state(n, key), jnp.zeros((n,), bool)
+
+    echo(f"takeover learner: {path} (memoryless, re-plans every {d.takeover_replan_every} steps, "
+         f"switch <= {d.takeover_max_frac:g} of each task's step limit)")
+    return LearnerTakeover(policy_fn, init_state, d.takeover_episodes_per_task, d.takeover_replan_every,
+                           d.takeover_max_frac)
+
+
 def run(args: TrainArgs, echo=print) -> Path:
     """The whole job; returns the run directory."""
     from tqdm.auto import tqdm
@@ -106,14 +148,18 @@ def run(args: TrainArgs, echo=print) -> Path:
     else:
         envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps)
         workers = args.compile_workers or min(len(envs), os.cpu_count() or 1)
-        bar = tqdm(total=len(envs) * cfg.data.episodes_per_task, desc="demos", disable=not args.progress)
+        takeover = learner_takeover(cfg, envs, echo)
+        n_eps = cfg.data.episodes_per_task + cfg.data.takeover_episodes_per_task
+        bar = tqdm(total=len(envs) * n_eps, desc="demos", disable=not args.progress)
         data, demo_stats = generate_demos(envs, cfg.data.episodes_per_task, cfg.data.envs_per_batch,
                                           cfg.data.seed, replan_every=cfg.data.replan_every, progress=bar.update,
                                           only_successful=cfg.data.only_successful, compile_workers=workers,
-                                          perturb=cfg.data.perturbation())
+                                          perturb=cfg.data.perturbation(), takeover=takeover)
         bar.close()
         for s in demo_stats:
-            echo(f"  {s.task}: expert solved {s.solved}/{s.simulated}, kept {s.kept} episodes, {s.frames} frames")
+            drove = f" ({s.driven_frames} driven by the learner)" if s.kind == "takeover" else ""
+            echo(f"  {s.task} [{s.kind}]: expert solved {s.solved}/{s.simulated}, kept {s.kept} episodes, "
+                 f"{s.frames} frames{drove}")
         if args.demo_cache is not None:
             save_frames(data, Path(args.demo_cache))
     demo_s = time.time() - t0
