@@ -57,3 +57,64 @@ def merge_results(parts: list[tuple[Results, dict]], *, variant_order=None) -> t
     meta = {"seed": seeds.pop(), "parts": len(parts),
             "episodes_per_task": sorted({r.n for per in out.values() for r in per.values()})}
     return out, meta
+
+
+def _episode_plan(meta: dict) -> tuple:
+    ec = meta.get("eval_config", {})
+    return meta.get("seed"), bool(meta.get("packed", ec.get("per_episode_seeds", False)))
+
+
+def compare_runs(base: tuple[Results, dict], other: tuple[Results, dict], *, variant: str = "memoryless",
+                 other_variant: str | None = None) -> list[dict]:
+    """Episode-by-episode comparison of one variant in two evaluations of the same seeded
+    episodes (two policies, or one policy before and after a change): per task and pooled,
+    successes and subgoal fractions of each, and the paired subgoal split (+ / −) with its
+    exact sign test.
+
+    Both runs must have the same seed base, the same episode keying (packed or per batch) and
+    the same episode count per task; tasks found in only one run are left out. Returns rows
+    {"task", "base": TaskResult, "other": TaskResult, "more", "fewer", "p"}, the last with task
+    "all" (episodes of every task pooled; its "base_subgoal_frac" / "other_subgoal_frac" are the
+    mean of the tasks' fractions).
+    """
+    from tempofit_jax.eval.results import paired_subgoals, pooled
+    from tempofit_jax.eval.wilson import sign_test
+
+    (rb, mb), (ro, mo) = base, other
+    other_variant = variant if other_variant is None else other_variant
+    if _episode_plan(mb) != _episode_plan(mo):
+        raise ValueError(f"compare_runs: the runs met different episodes (seed base, packed) "
+                         f"{_episode_plan(mb)} vs {_episode_plan(mo)}")
+    for res, v, which in ((rb, variant, "base"), (ro, other_variant, "other")):
+        if v not in res:
+            raise ValueError(f"compare_runs: the {which} run has no variant {v!r} (it has {sorted(res)})")
+    tb, to = rb[variant], ro[other_variant]
+    tasks = [t for t in TASK_NAMES if t in tb and t in to]
+    if not tasks:
+        raise ValueError(f"compare_runs: no task in both runs ({sorted(tb)} vs {sorted(to)})")
+    rows, more_all, fewer_all = [], 0, 0
+    for t in tasks:
+        more, fewer = paired_subgoals(tb[t], to[t])
+        more_all, fewer_all = more_all + more, fewer_all + fewer
+        rows.append({"task": t, "base": tb[t], "other": to[t], "more": more, "fewer": fewer,
+                     "p": sign_test(more, fewer)})
+
+    rows.append({"task": "all", "base": pooled(tb, tasks), "other": pooled(to, tasks), "more": more_all, "fewer": fewer_all,
+                 "p": sign_test(more_all, fewer_all),
+                 "base_subgoal_frac": sum(tb[t].subgoal_frac for t in tasks) / len(tasks),
+                 "other_subgoal_frac": sum(to[t].subgoal_frac for t in tasks) / len(tasks)})
+    return rows
+
+
+def comparison_table(rows: list[dict], base_name: str = "base", other_name: str = "other") -> str:
+    """Markdown table of :func:`compare_runs` rows."""
+    out = [f"| task | success, {base_name} | success, {other_name} | subgoals, {base_name} | "
+           f"subgoals, {other_name} | {other_name} vs {base_name}, paired (+ / −, p) |",
+           "|---|---|---|---|---|---|"]
+    for r in rows:
+        b, o = r["base"], r["other"]
+        fb = r.get("base_subgoal_frac", b.subgoal_frac)
+        fo = r.get("other_subgoal_frac", o.subgoal_frac)
+        out.append(f"| {r['task']} | {b.successes} / {b.n} | {o.successes} / {o.n} | {fb:.3f} | {fo:.3f} | "
+                   f"+{r['more']} / −{r['fewer']} ({r['p']:.3g}) |")
+    return "\n".join(out)
