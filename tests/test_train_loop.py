@@ -187,3 +187,29 @@ def test_takeover_demos_from_a_bundle(first_run):
         learner_takeover(cfg, envs64)
     with pytest.raises(ValueError, match="needs replan_every=1"):
         DataConfig(takeover_episodes_per_task=4)
+
+
+def test_bfloat16_compute_loss_and_grads(first_run):
+    """``TrainConfig.compute_dtype="bfloat16"``: the loss on the same frames, noise and params is
+    the float32 one to bf16 precision; the grads stay float32 (params and optimizer are) and
+    point the same way."""
+    import dataclasses
+
+    from tempofit_jax.train.loop import make_loss_fn
+
+    tmp, out = first_run
+    b = load_bundle(out)
+    data = jax.device_put(load_frames(tmp / "demos.npz"))
+    cfg32 = b.model
+    cfg16 = dataclasses.replace(cfg32, dtype="bfloat16")
+    key = jax.random.key(3)
+    l32, g32 = jax.value_and_grad(make_loss_fn(cfg32, b.adapter, 8))(b.params, key, data)
+    l16, g16 = jax.value_and_grad(make_loss_fn(cfg16, b.adapter, 8))(b.params, key, data)
+    assert l16.dtype == jnp.float32 and float(l32) > 0
+    assert abs(float(l16) - float(l32)) <= 0.03 * float(l32)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(g16))
+    a, c = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)]) for g in (g32, g16))
+    assert np.all(np.isfinite(c))
+    assert float(a @ c / (np.linalg.norm(a) * np.linalg.norm(c))) > 0.98
+    with pytest.raises(ValueError, match="compute_dtype"):
+        TrainConfig(compute_dtype="float16")

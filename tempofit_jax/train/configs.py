@@ -174,6 +174,9 @@ class TrainConfig:
       log_every / save_every: logging and checkpoint periods (steps).
       seed: init and batch-sampling seed.
       param_dtype_export: dtype of the shipped params.
+      compute_dtype: the forward/backward pass's activations ("bfloat16": mixed precision,
+        with float32 params, optimizer state, norms, RoPE, softmax and loss, as openpi trains);
+        the bundle's model config keeps the model's own dtype.
       time_budget_s: wall-clock cap (seconds) on the optimizer loop of this session (compile
         included); when it is reached the run saves a checkpoint and exports the EMA params of
         the step it got to (``run_info.json`` says so), and re-running resumes. None = no cap.
@@ -190,6 +193,7 @@ class TrainConfig:
     save_every: int = 500
     seed: int = 0
     param_dtype_export: Literal["bfloat16", "float32"] = "bfloat16"
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
     time_budget_s: float | None = None
     optim: OptimConfig = OptimConfig(peak_lr=3e-4, warmup_steps=200, end_lr=3e-5)
     data: DataConfig = DataConfig()
@@ -201,3 +205,5 @@ class TrainConfig:
         if self.time_budget_s is not None and not self.time_budget_s > 0:
             raise ValueError(f"TrainConfig.time_budget_s must be > 0 or None, got {self.time_budget_s}")
         self.optim.total(self.steps)  # the schedule must fit the run
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"TrainConfig.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")

@@ -48,7 +48,8 @@ def make_loss_fn(model_config, adapter: Adapter, batch_size: int):
     def loss_fn(params, rng, data: FrameData):
         k_batch, k_loss = jax.random.split(rng)
         b = adapter.train_batch(sample_frames(data, k_batch, batch_size, horizon))
-        return jnp.mean(pi0.compute_loss(params, model_config, k_loss, b["obs"], b["actions"]))
+        loss = pi0.compute_loss(params, model_config, k_loss, b["obs"], b["actions"])
+        return jnp.mean(loss.astype(jnp.float32))
 
     return loss_fn
 
@@ -138,7 +139,8 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
     if log_path.exists():
         truncate_log(log_path, start)
 
-    step_fn = make_train_step(make_loss_fn(model_cfg, adapter, cfg.batch_size), tx, cfg.ema_decay, sched,
+    loss_cfg = dataclasses.replace(model_cfg, dtype=cfg.compute_dtype)
+    step_fn = make_train_step(make_loss_fn(loss_cfg, adapter, cfg.batch_size), tx, cfg.ema_decay, sched,
                               ema_warmup=cfg.ema_warmup)
     dev_data = jax.device_put(data)
     t0 = time.time()
