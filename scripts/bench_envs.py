@@ -35,6 +35,8 @@ class Args:
     repeats: int = 3
     """timed runs per (batch, mode) after the warm-up; the median is reported."""
     image_size: int = 64
+    supersample: int = 1
+    """EnvConfig.supersample of the rendered rows (k x k rays per pixel)."""
     expert_success: bool = False
     episodes: int = 256
     batch_size: int = 64
@@ -52,9 +54,10 @@ def _no_render(m, cams, h, w, **kw):
     return lambda d: jnp.zeros((len(cams), 1, 1, 3), jnp.uint8)
 
 
-def bench_steps(task: str, batch: int, steps: int, image_size: int, render: bool, repeats: int = 3) -> float:
+def bench_steps(task: str, batch: int, steps: int, image_size: int, render: bool, repeats: int = 3,
+                supersample: int = 1) -> float:
     """env-steps/s: the median of ``repeats`` timed runs of ``steps`` vmapped steps (after a warm-up)."""
-    cfg = EnvConfig(task=task, image_size=image_size)
+    cfg = EnvConfig(task=task, image_size=image_size, supersample=supersample)
     env = make_env(cfg, renderer_factory=None if render else _no_render)
     reset = jax.jit(jax.vmap(env.reset))
     step = jax.jit(jax.vmap(env.step))
@@ -108,9 +111,11 @@ def main(args: Args) -> None:
         for t in args.tasks or ("two_drawers",):
             for b in args.batches:
                 phys = bench_steps(t, b, args.steps, args.image_size, render=False, repeats=args.repeats)
-                rend = bench_steps(t, b, args.steps, args.image_size, render=True, repeats=args.repeats)
+                rend = bench_steps(t, b, args.steps, args.image_size, render=True, repeats=args.repeats,
+                                   supersample=args.supersample)
                 rows.append({"task": t, "batch": b, "physics_steps_per_s": phys,
                              "render_steps_per_s": rend, "image_size": args.image_size,
+                             "supersample": args.supersample,
                              "steps": args.steps, "repeats": args.repeats})
                 print(f"{t:16s} {b:5d} {phys:16.1f} {rend:16.1f}", flush=True)
                 out["throughput"] = rows

@@ -51,7 +51,7 @@ def main(a: Args) -> None:
     if a.demo_cache is not None and a.demo_cache.exists():
         data = load_frames(a.demo_cache)
     else:
-        envs = make_envs(b.tokenizer, b.model, a.tasks)
+        envs = make_envs(b.tokenizer, b.model, a.tasks, **b.env_defaults)
         data, _ = generate_demos(envs, a.episodes, a.episodes, a.seed)
         if a.demo_cache is not None:
             save_frames(data, a.demo_cache)

@@ -52,7 +52,7 @@ def main(a: Args) -> None:
     from tempofit_jax.train.runinfo import write_json
 
     b = load_bundle(a.policy)
-    envs = make_envs(b.tokenizer, b.model, a.tasks)
+    envs = make_envs(b.tokenizer, b.model, a.tasks, **b.env_defaults)
     data, _ = generate_demos(envs, a.episodes, a.episodes, a.seed)
     rep = memory_probe(b, data, a.tasks, tempofit=a.tempofit, stride=a.stride, windows=a.windows)
     a.out_dir.mkdir(parents=True, exist_ok=True)

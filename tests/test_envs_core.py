@@ -25,6 +25,8 @@ def _model(task):
     ("substeps", 0, "substeps"),
     ("max_steps", 0, "EnvConfig.max_steps"),
     ("n_distractors", 9, "EnvConfig.n_distractors"),
+    ("supersample", 0, "EnvConfig.supersample"),
+    ("supersample", 5, "EnvConfig.supersample"),
 ])
 def test_config_rejects_bad_fields(field, value, msg):
     with pytest.raises(ValueError, match=msg):
@@ -132,3 +134,26 @@ def test_tokens_are_a_table_of_the_instructions():
         assert [w for w in text.split() if w in buttons.COLORS] == order
     assert "tokens" not in make_env(EnvConfig(task="button_sequence"),
                                     renderer_factory=_const_renderer).reset(jax.random.key(0)).obs
+
+
+def test_supersampled_render_is_the_block_mean_of_the_finer_render():
+    """supersample=2 at 16 px: exactly the 2 x 2 block means (float64 NumPy, rounded) of the same
+    scene rendered at 32 px with one ray per pixel; edges get in-between shades (more distinct
+    colours than the one-ray 16 px image has)."""
+    from tempofit_jax.envs.core import box_downsample
+
+    key = jax.random.key(4)
+    cfg = dict(task="two_in_bin_open")
+    fine = jax.jit(make_env(EnvConfig(image_size=32, **cfg)).reset)(key).obs["images"]
+    ss = jax.jit(make_env(EnvConfig(image_size=16, supersample=2, **cfg)).reset)(key).obs["images"]
+    one = jax.jit(make_env(EnvConfig(image_size=16, **cfg)).reset)(key).obs["images"]
+    for cam in ("base", "wrist"):
+        f = np.asarray(fine[cam], np.float64)
+        want = np.round(f.reshape(16, 2, 16, 2, 3).mean(axis=(1, 3))).astype(np.uint8)
+        got = np.asarray(ss[cam])
+        assert got.shape == (16, 16, 3) and got.dtype == np.uint8
+        np.testing.assert_array_equal(got, want)
+    colours = lambda im: len(np.unique(np.asarray(im).reshape(-1, 3), axis=0))
+    assert colours(ss["base"]) > colours(one["base"])
+    with pytest.raises(ValueError, match="not a multiple"):
+        box_downsample(jnp.zeros((5, 4, 3), jnp.uint8), 2)

@@ -213,3 +213,34 @@ def test_bfloat16_compute_loss_and_grads(first_run):
     assert float(a @ c / (np.linalg.norm(a) * np.linalg.norm(c))) > 0.98
     with pytest.raises(ValueError, match="compute_dtype"):
         TrainConfig(compute_dtype="float16")
+
+
+def test_bundle_env_defaults_follow_the_training_data(first_run, tmp_path):
+    """A run trained on supersampled images records it; its bundle builds envs that render the
+    same way, a learner of it refuses envs that do not; runs without the field get {}."""
+    import shutil
+
+    from tempofit_jax.train.configs import get_config
+    from tempofit_jax.train.job import learner_takeover, make_envs
+    from tempofit_jax.train.text import SuiteTokenizer
+
+    _, out = first_run
+    assert load_bundle(out).env_defaults == {"supersample": 1}
+    ss = tmp_path / "ss"
+    shutil.copytree(out, ss, ignore=shutil.ignore_patterns("checkpoints"))
+    tc = json.loads((ss / "train_config.json").read_text())
+    tc["data"]["supersample"] = 2
+    (ss / "train_config.json").write_text(json.dumps(tc))
+    b = load_bundle(ss)
+    assert b.env_defaults == {"supersample": 2}
+    assert b.env_config(TASK).supersample == 2 and b.env_config(TASK, supersample=1).supersample == 1
+    del tc["data"]["supersample"]  # a run from before the field
+    (ss / "train_config.json").write_text(json.dumps(tc))
+    assert load_bundle(ss).env_defaults == {} and load_bundle(ss).env_config(TASK).supersample == 1
+    data = DataConfig(tasks=(TASK,), image_size=32, replan_every=1, takeover_episodes_per_task=2, supersample=2)
+    tokenizer = SuiteTokenizer.load(TrainArgs().tokenizer)
+    envs = make_envs(tokenizer, get_config("pi05_small_test"), (TASK,), supersample=2)
+    with pytest.raises(ValueError, match="trained on supersample=1"):
+        learner_takeover(TrainConfig(model="pi05_small_test", init_from=str(out), data=data), envs)
+    with pytest.raises(ValueError, match="DataConfig.supersample"):
+        DataConfig(supersample=8)

@@ -37,6 +37,9 @@ class EnvConfig:
       shadows: cast shadow rays in the renderer.
       token_len: fixed length T of tokenized instructions (used only with a tokenizer).
       position_jitter: uniform +- jitter (m) added to sampled object positions.
+      supersample: k: each pixel is the mean of k x k rays (anti-aliasing, as MuJoCo's
+        multisampled offscreen buffer; edges get sub-pixel shades), at k^2 the rendering cost.
+        1 = one ray per pixel (what the bundled policy was trained on).
     """
 
     task: str = "stove_toggle"
@@ -52,6 +55,7 @@ class EnvConfig:
     shadows: bool = False
     token_len: int = 32
     position_jitter: float = 0.01
+    supersample: int = 1
 
     def __post_init__(self):
         if self.task not in TASK_NAMES:
@@ -71,6 +75,8 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.n_distractors must be in [0, 4], got {self.n_distractors}")
         if self.token_len < 1:
             raise ValueError(f"EnvConfig.token_len must be >= 1, got {self.token_len}")
+        if not 1 <= self.supersample <= 4:
+            raise ValueError(f"EnvConfig.supersample must be in [1, 4], got {self.supersample}")
         if not 0 <= self.position_jitter <= 0.02:
             raise ValueError(
                 f"EnvConfig.position_jitter must be in [0, 0.02], got {self.position_jitter}"

@@ -53,6 +53,16 @@ class EnvState:
     info: dict
 
 
+def box_downsample(images: jax.Array, k: int) -> jax.Array:
+    """uint8 [..., k*H, k*W, C] -> uint8 [..., H, W, C]: each pixel the rounded mean of its
+    k x k block (the supersampled renderer's resolve step)."""
+    *lead, hk, wk, c = images.shape
+    if hk % k or wk % k:
+        raise ValueError(f"box_downsample: image {hk}x{wk} is not a multiple of k={k}")
+    x = images.reshape(*lead, hk // k, k, wk // k, k, c).astype(jnp.float32)
+    return jnp.round(x.mean(axis=(-4, -2))).astype(jnp.uint8)
+
+
 def _tokenize_table(tokenizer: Tokenizer, texts: Sequence[str], length: int):
     toks, masks = [], []
     for text in texts:
@@ -100,10 +110,12 @@ class Env:
                 tokenizer, self.instructions, config.token_len)
         if renderer_factory is None:
             from tempofit_jax.envs.render import make_renderer as renderer_factory
-        self._render = renderer_factory(
-            self.mj_model, CAMERAS, config.image_size, config.image_size,
+        k = config.supersample
+        render = renderer_factory(
+            self.mj_model, CAMERAS, config.image_size * k, config.image_size * k,
             shadows=config.shadows, pixel_chunk=config.pixel_chunk,
         )
+        self._render = render if k == 1 else (lambda data: box_downsample(render(data), k))
         self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
 
     # -- shapes -----------------------------------------------------------------------------

@@ -33,11 +33,13 @@ class Bundle:
     tokenizer: SuiteTokenizer
     adapter: Adapter
     path: Path | None = None
+    env_defaults: dict = dataclasses.field(default_factory=dict)
 
     def env_config(self, task: str, **overrides) -> EnvConfig:
         """The EnvConfig of ``task`` at the policy's image size, with task segments of up to
-        ``max_token_len`` tokens."""
-        kw = dict(task=task, image_size=self.model.siglip.image_size, token_len=self.model.max_token_len)
+        ``max_token_len`` tokens and the env settings it was trained with (``env_defaults``)."""
+        kw = dict(task=task, image_size=self.model.siglip.image_size, token_len=self.model.max_token_len,
+                  **self.env_defaults)
         kw.update(overrides)
         return EnvConfig(**kw)
 
@@ -50,10 +52,22 @@ class Bundle:
         return env
 
 
+# DataConfig fields that are EnvConfig fields: how the policy's training images were rendered
+ENV_FIELDS_FROM_TRAINING = ("supersample",)
+
+
+def env_defaults_from_train_config(train_config: dict) -> dict:
+    """The env settings recorded in a run's ``train_config.json`` (``data`` section), for the
+    fields of :data:`ENV_FIELDS_FROM_TRAINING` that it holds (older runs hold none)."""
+    data = train_config.get("data", {})
+    return {k: data[k] for k in ENV_FIELDS_FROM_TRAINING if k in data}
+
+
 def make_bundle(params: dict, model: Pi0Config, norm: NormStats, tokenizer: SuiteTokenizer,
-                path: Path | None = None) -> Bundle:
+                path: Path | None = None, env_defaults: dict | None = None) -> Bundle:
     prompt = StatePromptTable.from_encoder(tokenizer.encode) if model.discrete_state_input else None
-    return Bundle(params, model, norm, tokenizer, Adapter(model, norm, prompt=prompt), path)
+    return Bundle(params, model, norm, tokenizer, Adapter(model, norm, prompt=prompt), path,
+                  dict(env_defaults or {}))
 
 
 def load_bundle(path: str | os.PathLike, *, dtype: str = "float32") -> Bundle:
@@ -64,5 +78,7 @@ def load_bundle(path: str | os.PathLike, *, dtype: str = "float32") -> Bundle:
         raise FileNotFoundError(f"policy bundle {path}: missing {missing} (expected {list(BUNDLE_FILES)})")
     model = model_config_from_json(json.loads((path / "model_config.json").read_text()))
     params = load_params(path / "params", dtype=dtype)
+    tc = path / "train_config.json"
+    env_defaults = env_defaults_from_train_config(json.loads(tc.read_text())) if tc.exists() else {}
     return make_bundle(params, model, load_norm_stats(path / "norm_stats.json"),
-                       SuiteTokenizer.load(path / "tokenizer.model"), path)
+                       SuiteTokenizer.load(path / "tokenizer.model"), path, env_defaults)

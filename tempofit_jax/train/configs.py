@@ -96,6 +96,8 @@ class DataConfig:
       takeover_max_frac: switch steps are uniform in 0 ... ``takeover_max_frac`` x the task's
         step limit.
       takeover_replan_every: the learner's re-planning period while it drives (the evaluation's).
+      supersample: the envs' anti-aliasing (``EnvConfig.supersample``); recorded in the bundle's
+        ``train_config.json``, so the evaluation renders the same way.
     """
 
     tasks: tuple[str, ...] = TASK_NAMES
@@ -114,6 +116,7 @@ class DataConfig:
     takeover_policy: str | None = None
     takeover_max_frac: float = 0.5
     takeover_replan_every: int = 5
+    supersample: int = 1
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in TASK_NAMES]
@@ -140,6 +143,8 @@ class DataConfig:
                              "the learner reaches")
         if not 0.0 <= self.takeover_max_frac <= 1.0:
             raise ValueError(f"DataConfig.takeover_max_frac must be in [0, 1], got {self.takeover_max_frac}")
+        if not 1 <= self.supersample <= 4:
+            raise ValueError(f"DataConfig.supersample must be in [1, 4], got {self.supersample}")
         if self.takeover_replan_every < 1:
             raise ValueError(f"DataConfig.takeover_replan_every must be >= 1, got {self.takeover_replan_every}")
 

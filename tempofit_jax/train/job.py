@@ -75,12 +75,13 @@ def load_frames(path: Path) -> FrameData:
                                token_mask=z["token_mask"], episode_id=episode_id, task=z["task"])
 
 
-def make_envs(tokenizer: SuiteTokenizer, model_cfg, tasks, max_steps=None) -> dict:
-    """task -> Env at the model's image size, instructions tokenized as the policy's task segment."""
+def make_envs(tokenizer: SuiteTokenizer, model_cfg, tasks, max_steps=None, **env_kw) -> dict:
+    """task -> Env at the model's image size, instructions tokenized as the policy's task segment;
+    ``env_kw``: further ``EnvConfig`` fields (e.g. a bundle's ``env_defaults``)."""
     tok = task_tokenizer(tokenizer.encode, tokenizer.bos_id, model_cfg.max_token_len,
                          discrete_state=model_cfg.discrete_state_input)
     return {t: make_env(EnvConfig(task=t, image_size=model_cfg.siglip.image_size,
-                                  token_len=model_cfg.max_token_len, max_steps=max_steps), tokenizer=tok)
+                                  token_len=model_cfg.max_token_len, max_steps=max_steps, **env_kw), tokenizer=tok)
             for t in tasks}
 
 
@@ -108,6 +109,10 @@ def learner_takeover(cfg, envs: dict, echo=print):
         if env.config.image_size != bundle.model.siglip.image_size:
             raise ValueError(f"DataConfig.takeover_policy {path}: takes {bundle.model.siglip.image_size} px "
                              f"images, the {name} env renders {env.config.image_size} px")
+        k = bundle.env_defaults.get("supersample", 1)
+        if env.config.supersample != k:
+            raise ValueError(f"DataConfig.takeover_policy {path}: trained on supersample={k} images, the "
+                             f"{name} env renders with supersample={env.config.supersample} (DataConfig.supersample)")
         want = np.stack([np.asarray(tok(text)[0]) for text in env.instructions])
         if want.shape != np.asarray(env.token_table).shape or not np.array_equal(want, np.asarray(env.token_table)):
             raise ValueError(f"DataConfig.takeover_policy {path}: its tokenizer reads the {name} instructions "
@@ -146,7 +151,7 @@ def run(args: TrainArgs, echo=print) -> Path:
         data = load_frames(Path(args.demo_cache))
         echo(f"read {data.n_frames} demo frames from {args.demo_cache}")
     else:
-        envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps)
+        envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps, supersample=cfg.data.supersample)
         workers = args.compile_workers or min(len(envs), os.cpu_count() or 1)
         takeover = learner_takeover(cfg, envs, echo)
         n_eps = cfg.data.episodes_per_task + cfg.data.takeover_episodes_per_task
