@@ -151,22 +151,24 @@ def test_open_loop_report(first_run):
         open_loop_report(b, data, (TASK,), replan_every=0)
 
 
-def test_takeover_demos_from_a_bundle(first_run):
-    """Learner-first demos with the run's own bundle as the learner: the expert episodes are the
-    ones a run without takeover records, the takeover episodes come after them with their own
-    ids, and some of their frames were driven by the learner; bad set-ups are refused by name."""
+def test_takeover_demos(first_run):
+    """Learner-first demos: the expert episodes are the ones a run without takeover records, the
+    takeover episodes come after them with their own ids, and some of their frames were driven
+    by the learner (here a fixed-action learner, so the rollout compiles quickly)."""
+    import jax.numpy as jnp
+
     from tempofit_jax.train.configs import get_config
-    from tempofit_jax.train.demos import generate_demos
-    from tempofit_jax.train.job import learner_takeover, make_envs
+    from tempofit_jax.train.demos import LearnerTakeover, generate_demos
+    from tempofit_jax.train.job import make_envs
     from tempofit_jax.train.text import SuiteTokenizer
 
-    _, out = first_run
-    data = DataConfig(tasks=(TASK,), episodes_per_task=2, envs_per_batch=2, image_size=32, only_successful=False,
-                      replan_every=1, takeover_episodes_per_task=2, takeover_max_frac=1.0)
-    cfg = TrainConfig(model="pi05_small_test", init_from=str(out), data=data)
+    def learner(state, obs):
+        n = obs["proprio"].shape[0]
+        return jnp.tile(jnp.array([0.6, -0.4, 0.2, 1.0]), (n, 5, 1)), state + 1
+
     tokenizer = SuiteTokenizer.load(TrainArgs().tokenizer)
     envs = make_envs(tokenizer, get_config("pi05_small_test"), (TASK,), max_steps=15)
-    tk = learner_takeover(cfg, envs, echo=lambda s: None)
+    tk = LearnerTakeover(learner, lambda n, key: jnp.zeros((), jnp.int32), 2, replan_every=5, max_frac=1.0)
     both, stats = generate_demos(envs, 2, 2, 0, replan_every=1, only_successful=False, takeover=tk)
     plain, plain_stats = generate_demos(envs, 2, 2, 0, replan_every=1, only_successful=False)
     assert [s.kind for s in stats] == ["expert", "takeover"]
@@ -177,8 +179,40 @@ def test_takeover_demos_from_a_bundle(first_run):
     np.testing.assert_array_equal(both.actions[:n], plain.actions)
     assert 0 < stats[1].driven_frames < stats[1].frames
     assert len(np.unique(both.episode_end)) == 4
-    # the learner's frames differ from the expert's own episodes (other reset keys, other hand path)
-    assert not np.array_equal(both.state[n:], plain.state)
+    # while the learner drives, the hand follows its constant action: the proprio's x rises
+    # by 0.6 * max_delta per step at first (then the expert takes over)
+    dx = np.diff(both.state[n:n + 15, 0])
+    assert dx[0] > 0.005
+    with pytest.raises(ValueError, match="episodes_per_task must be >= 1"):
+        LearnerTakeover(learner, lambda n, key: 0, 0)
+
+
+def test_takeover_learner_from_a_bundle(first_run):
+    """The learner of ``DataConfig.takeover_policy`` / ``init_from``: the bundle's params in a
+    memoryless policy that acts on env observations, checked against the envs; bad set-ups are
+    refused by name."""
+    from tempofit_jax.train.configs import get_config
+    from tempofit_jax.train.job import learner_takeover, make_envs
+    from tempofit_jax.train.text import SuiteTokenizer
+
+    _, out = first_run
+    data = DataConfig(tasks=(TASK,), image_size=32, replan_every=1, takeover_episodes_per_task=3,
+                      takeover_max_frac=0.25, takeover_replan_every=2)
+    cfg = TrainConfig(model="pi05_small_test", init_from=str(out), data=data)
+    tokenizer = SuiteTokenizer.load(TrainArgs().tokenizer)
+    envs = make_envs(tokenizer, get_config("pi05_small_test"), (TASK,), max_steps=15)
+    tk = learner_takeover(cfg, envs, echo=lambda s: None)
+    assert (tk.episodes_per_task, tk.replan_every, tk.max_frac) == (3, 2, 0.25)
+    assert tk.for_env(envs[TASK]).max_switch == 4  # round(0.25 * 15)
+    env = envs[TASK]
+    obs = jax.vmap(env.reset)(jax.random.split(jax.random.key(1), 2)).obs
+    state = tk.init_state(2, jax.random.key(2))
+    b = load_bundle(out)
+    for x, y in zip(jax.tree.leaves(state[0]), jax.tree.leaves(b.params)):  # the bundle's params
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert not np.asarray(state[2]).any()  # memory never wiped: memoryless by config
+    chunk, _ = tk.policy_fn(state, obs)
+    assert chunk.shape == (2, b.model.action_horizon, 4) and np.all(np.isfinite(np.asarray(chunk)))
 
     with pytest.raises(ValueError, match="needs a learner"):
         learner_takeover(TrainConfig(model="pi05_small_test", data=data), envs)
@@ -203,8 +237,8 @@ def test_bfloat16_compute_loss_and_grads(first_run):
     cfg32 = b.model
     cfg16 = dataclasses.replace(cfg32, dtype="bfloat16")
     key = jax.random.key(3)
-    l32, g32 = jax.value_and_grad(make_loss_fn(cfg32, b.adapter, 8))(b.params, key, data)
-    l16, g16 = jax.value_and_grad(make_loss_fn(cfg16, b.adapter, 8))(b.params, key, data)
+    l32, g32 = jax.jit(jax.value_and_grad(make_loss_fn(cfg32, b.adapter, 8)))(b.params, key, data)
+    l16, g16 = jax.jit(jax.value_and_grad(make_loss_fn(cfg16, b.adapter, 8)))(b.params, key, data)
     assert l16.dtype == jnp.float32 and float(l32) > 0
     assert abs(float(l16) - float(l32)) <= 0.03 * float(l32)
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(g16))
