@@ -225,7 +225,8 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         states, ps, pz, dz = carry
         if takeover is not None:
             ps, ds = ps
-        chunk, ps = policy_fn(ps, observe(states))
+        obs = observe(states)
+        chunk, ps = policy_fn(ps, obs)
         if chunk.ndim != 3 or chunk.shape[0] != n_episodes or chunk.shape[2] != adim:
             raise ValueError(
                 f"rollout: policy_fn must return an action chunk of shape [B={n_episodes}, AH, "
@@ -239,7 +240,7 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         labels = chunk[:, :replan_every].astype(jnp.float32)
         base, driven = labels, jnp.zeros((n_episodes,), bool)
         if takeover is not None:
-            dz, ds, base, driven = drive(dz, ds, observe(states), states.done, labels)
+            dz, ds, base, driven = drive(dz, ds, obs, states.done, labels)
             ps = (ps, ds)
 
         def tick(carry, a_ex):

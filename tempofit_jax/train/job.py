@@ -114,7 +114,7 @@ def learner_takeover(cfg, envs: dict, echo=print):
             raise ValueError(f"DataConfig.takeover_policy {path}: trained on supersample={k} images, the "
                              f"{name} env renders with supersample={env.config.supersample} (DataConfig.supersample)")
         want = np.stack([np.asarray(tok(text)[0]) for text in env.instructions])
-        if want.shape != np.asarray(env.token_table).shape or not np.array_equal(want, np.asarray(env.token_table)):
+        if not np.array_equal(want, np.asarray(env.token_table)):
             raise ValueError(f"DataConfig.takeover_policy {path}: its tokenizer reads the {name} instructions "
                              "differently from the training tokenizer (TrainArgs.tokenizer)")
         bundle.adapter.check_prompt_fits(env.mask_table)
