@@ -194,6 +194,10 @@ def attention(attn: dict, configs: Sequence[GemmaConfig], xs: Sequence[Array | N
     extras, aux = None, None
     if kv_hook is not None:
         k, v, extras, aux = _apply_hook(kv_hook, layer, q, k, v, token_mask, positions)
+        # Keep XLA from fusing the hook's select into RoPE / attention: fused, the unchanged
+        # tokens can round differently (1 ulp, seen with jax 0.12.1 on CPU) and an empty memory
+        # would no longer give the memoryless computation bit for bit (DESIGN.md).
+        k, v = jax.lax.optimization_barrier((k, v))
 
     q = apply_rope(q, positions)
     q = q * cfg0.head_dim ** -0.5
