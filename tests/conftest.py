@@ -4,6 +4,17 @@ XLA compilation dominates this suite's time on a CPU. Many modules compile the s
 (the same env step, the same tiny policy), so a persistent compilation cache shared by the
 test processes of one run (``pytest -n 2`` workers included) saves those repeats. It lives in
 the pytest cache directory of the checkout and can be deleted at any time.
+
+The test processes also compile with LLVM optimization level 0
+(``--xla_backend_optimization_level``; set ``TEMPOFIT_TEST_XLA_OPT_LEVEL`` to another level, or to
+``default`` for XLA's own; an explicit level in ``XLA_FLAGS`` wins). The HLO passes (fusion,
+layouts) run as always; only the machine-code optimization is skipped. Measured on this 2-core
+CPU, cold cache, ``pytest -n 2``: 654 s at level 0, 823 s at level 1, 968 s at XLA's default
+(the simulations run slower at level 0, the compiles are much faster). Level 0 can hide the
+1-ulp rounding differences between two differently fused programs, which the cross-program
+invariant "empty memory = the memoryless policy, bit for bit" must see:
+``tests/test_policy.py::test_bit_for_bit_at_default_xla_optimization`` re-runs those checks at
+XLA's default level in a fresh process.
 """
 
 from __future__ import annotations
@@ -11,7 +22,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import jax
+_LEVEL = os.environ.get("TEMPOFIT_TEST_XLA_OPT_LEVEL", "0")
+if _LEVEL != "default" and "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_backend_optimization_level={int(_LEVEL)}").strip()
+
+import jax  # noqa: E402  (after XLA_FLAGS: the backend reads them when it starts)
 
 _CACHE = Path(os.environ.get("TEMPOFIT_TEST_JAX_CACHE", Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax"))
 _CACHE.mkdir(parents=True, exist_ok=True)

@@ -279,3 +279,21 @@ def test_online_retrieval_gives_the_dense_actions(policies, params):
         x, y = np.asarray(x), np.asarray(y)
         assert np.linalg.norm(x - y) <= 1e-5 * np.linalg.norm(y)
     assert not np.allclose(a_dense[-1], run(policies["memoryless"], params, obs)[0][-1])  # memory acted
+
+
+def test_bit_for_bit_at_default_xla_optimization():
+    """The two cross-program invariants above (empty memory, and a reset episode, act exactly as
+    the memoryless policy) at XLA's default optimization, in a fresh process: the suite compiles
+    at LLVM level 0 (``conftest.py``), which can hide the 1-ulp rounding differences between two
+    differently fused programs that these checks exist to catch."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, TEMPOFIT_TEST_XLA_OPT_LEVEL="default")
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "xla_backend_optimization_level" not in f)
+    tests = [f"{__file__}::{name}" for name in ("test_empty_memory_is_memoryless_bit_for_bit_then_memory_acts",
+                                                "test_reset_clears_only_marked_episodes")]
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *tests],
+                       env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and "2 passed" in r.stdout, r.stdout[-4000:] + r.stderr[-2000:]
