@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -229,7 +230,7 @@ def test_bfloat16_compute_loss_and_grads(first_run):
     point the same way."""
     import dataclasses
 
-    from tempofit_jax.train.loop import make_loss_fn
+    from tempofit_jax.train.loop import make_loss_fn, make_sampler
 
     tmp, out = first_run
     b = load_bundle(out)
@@ -237,8 +238,9 @@ def test_bfloat16_compute_loss_and_grads(first_run):
     cfg32 = b.model
     cfg16 = dataclasses.replace(cfg32, dtype="bfloat16")
     key = jax.random.key(3)
-    l32, g32 = jax.jit(jax.value_and_grad(make_loss_fn(cfg32, b.adapter, 8)))(b.params, key, data)
-    l16, g16 = jax.jit(jax.value_and_grad(make_loss_fn(cfg16, b.adapter, 8)))(b.params, key, data)
+    batch = make_sampler(8, cfg32.action_horizon)(data, key, 0)
+    l32, g32 = jax.jit(jax.value_and_grad(make_loss_fn(cfg32, b.adapter)))(b.params, key, batch)
+    l16, g16 = jax.jit(jax.value_and_grad(make_loss_fn(cfg16, b.adapter)))(b.params, key, batch)
     assert l16.dtype == jnp.float32 and float(l32) > 0
     assert abs(float(l16) - float(l32)) <= 0.03 * float(l32)
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(g16))
@@ -278,3 +280,55 @@ def test_bundle_env_defaults_follow_the_training_data(first_run, tmp_path):
         learner_takeover(TrainConfig(model="pi05_small_test", init_from=str(out), data=data), envs)
     with pytest.raises(ValueError, match="DataConfig.supersample"):
         DataConfig(supersample=8)
+
+
+def test_train_step_compiled_during_the_demos(first_run):
+    """``prepare_training`` before any frame exists (a fine-tune: the norm stats come from the
+    ``init_from`` bundle), the step compiled in a background thread: the run is the one the
+    lazily compiled step gives, loss for loss and param for param. The env's ``FrameSpec`` is
+    that of its demo frames; a prep for other frames is refused, a failed compile falls back."""
+    from concurrent.futures import Future
+
+    from tempofit_jax.train.configs import get_config
+    from tempofit_jax.train.job import make_envs
+    from tempofit_jax.train.loop import FrameSpec, prepare_training, train
+    from tempofit_jax.train.text import SuiteTokenizer
+
+    tmp, out = first_run
+    data = load_frames(tmp / "demos.npz")
+    tokenizer = SuiteTokenizer.load(TrainArgs().tokenizer)
+    envs = make_envs(tokenizer, get_config("pi05_small_test"), (TASK,), max_steps=15)
+    spec = FrameSpec.of_env(envs[TASK])
+    assert spec == FrameSpec.of(data)
+    base = _args(tmp, 6).train
+
+    def cfg(name):
+        return dataclasses.replace(base, out_dir=str(tmp / name), init_from=str(out), log_every=1)
+
+    lazy = train(cfg("lazy"), data, tokenizer, progress=False)
+    prep = prepare_training(cfg("early"), tokenizer, spec).compile_async()
+    assert (tmp / "early" / "norm_stats.json").read_text() == (out / "norm_stats.json").read_text()
+    early = train(cfg("early"), data, tokenizer, progress=False, prep=prep)
+    assert json.loads((early / "run_info.json").read_text())["train_step_precompiled"] is True
+    assert json.loads((lazy / "run_info.json").read_text())["train_step_precompiled"] is False
+    rows = [[json.loads(l)["loss"] for l in (d / "loss_log.jsonl").read_text().splitlines()] for d in (lazy, early)]
+    assert len(rows[0]) == 6 and rows[0] == rows[1]
+    for x, y in zip(jax.tree.leaves(load_params(lazy / "params")), jax.tree.leaves(load_params(early / "params"))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    # the job does the same when it simulates the demos itself (here: no demo cache)
+    args = _args(tmp, 6)
+    job = run(dataclasses.replace(args, train=cfg("job"), demo_cache=None), echo=lambda s: None)
+    info = json.loads((job / "run_info.json").read_text())
+    assert info["train_step_precompiled"] is True and info["demo_stats"] != "from cache"
+
+    other = dataclasses.replace(spec, token_len=spec.token_len + 1)
+    with pytest.raises(ValueError, match="prep= was prepared for other frames"):
+        train(cfg("other"), data, tokenizer, progress=False, prep=prepare_training(cfg("other"), tokenizer, other))
+    broken = prepare_training(cfg("broken"), tokenizer, spec)
+    broken.future = Future()
+    broken.future.set_exception(RuntimeError("no compiler today"))
+    info = json.loads((train(cfg("broken"), data, tokenizer, progress=False, prep=broken) / "run_info.json").read_text())
+    assert info["train_step_precompiled"] is False and "no compiler today" in info["precompile_error"]
+    with pytest.raises(ValueError, match="no norm stats before the demos"):
+        prepare_training(dataclasses.replace(base, out_dir=str(tmp / "fresh")), tokenizer, spec)

@@ -16,7 +16,7 @@ from tempofit_jax.eval.adapter import task_tokenizer
 from tempofit_jax.train.configs import TrainConfig, get_config
 from tempofit_jax.train.data import FrameData, make_frame_data
 from tempofit_jax.train.demos import LearnerTakeover, generate_demos
-from tempofit_jax.train.loop import train
+from tempofit_jax.train.loop import FrameSpec, prepare_training, resolve_norm_stats, train
 from tempofit_jax.train.text import SUITE_TOKENIZER, SuiteTokenizer, train_suite_tokenizer
 
 
@@ -38,6 +38,9 @@ class TrainArgs:
       export_reserve_s: seconds kept back for the checkpoint, the export and the plots.
       compile_workers: threads compiling the per-task demo recorders at once (0 = one per
         CPU core, at most one per task).
+      precompile_train_step: compile the train step in a background thread while the demos
+        are simulated (needs the run's norm stats up front: a resumed run or an ``init_from``
+        bundle; otherwise the step compiles at the first step as before).
     """
 
     train: TrainConfig = TrainConfig()
@@ -47,6 +50,7 @@ class TrainArgs:
     max_steps: int | None = None
     progress: bool = True
     compile_workers: int = 0
+    precompile_train_step: bool = True
     job_budget_s: float | None = None
     export_reserve_s: float = 30.0
 
@@ -146,13 +150,16 @@ def run(args: TrainArgs, echo=print) -> Path:
         raise ValueError(f"TrainConfig.data.image_size={cfg.data.image_size} but model {cfg.model!r} "
                          f"takes {model_cfg.siglip.image_size} px images")
     t0 = time.time()
-    demo_stats = None
+    demo_stats, prep = None, None
     if args.demo_cache is not None and Path(args.demo_cache).exists():
         data = load_frames(Path(args.demo_cache))
         echo(f"read {data.n_frames} demo frames from {args.demo_cache}")
     else:
         envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps, supersample=cfg.data.supersample)
         workers = args.compile_workers or min(len(envs), os.cpu_count() or 1)
+        if args.precompile_train_step and resolve_norm_stats(cfg) is not None:
+            # the train step's shapes are known now: compile it while the demos simulate
+            prep = prepare_training(cfg, tokenizer, FrameSpec.of_env(next(iter(envs.values())))).compile_async()
         takeover = learner_takeover(cfg, envs, echo)
         n_eps = cfg.data.episodes_per_task + cfg.data.takeover_episodes_per_task
         bar = tqdm(total=len(envs) * n_eps, desc="demos", disable=not args.progress)
@@ -179,6 +186,10 @@ def run(args: TrainArgs, echo=print) -> Path:
         budget = left if cfg.time_budget_s is None else min(left, cfg.time_budget_s)
         cfg = dataclasses.replace(cfg, time_budget_s=budget)
         echo(f"training budget: {budget:.0f} s")
-    out = train(cfg, data, tokenizer, data_info=info, progress=args.progress)
+    if prep is not None and FrameSpec.of(data) != prep.spec:
+        echo(f"the demo frames ({FrameSpec.of(data)}) are not the ones the train step was compiled for "
+             f"({prep.spec}): compiling it again")
+        prep = None
+    out = train(cfg, data, tokenizer, data_info=info, progress=args.progress, prep=prep)
     echo(f"policy bundle -> {out}")
     return out

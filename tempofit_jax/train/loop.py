@@ -40,18 +40,153 @@ from tempofit_jax.train.state import init_train_state
 from tempofit_jax.train.step import make_train_step
 
 
-def make_loss_fn(model_config, adapter: Adapter, batch_size: int):
-    """``loss(params, rng, data: FrameData)``: draws a batch of single frames on device, builds
-    the observations and normalized chunks, returns the mean flow-matching loss."""
-    horizon = model_config.action_horizon
+def make_sampler(batch_size: int, horizon: int):
+    """``sample(data, rng, step) -> batch``, jitted: the frames (:func:`sample_frames`) of train
+    step ``step``, drawn with the first half of ``split(fold_in(rng, step))``; the step's loss
+    noise is the second half (:func:`make_loss_fn`). The batch's shapes do not depend on how
+    many frames ``data`` holds, so the train step can compile before the demos exist."""
 
-    def loss_fn(params, rng, data: FrameData):
-        k_batch, k_loss = jax.random.split(rng)
-        b = adapter.train_batch(sample_frames(data, k_batch, batch_size, horizon))
+    @jax.jit
+    def sample(data: FrameData, rng, step):
+        k_batch, _ = jax.random.split(jax.random.fold_in(rng, step))
+        return sample_frames(data, k_batch, batch_size, horizon)
+
+    return sample
+
+
+def make_loss_fn(model_config, adapter: Adapter):
+    """``loss(params, key, batch)``: ``key`` = ``fold_in(rng, step)`` (what
+    :func:`~tempofit_jax.train.step.make_train_step` passes), ``batch`` the raw frames of
+    :func:`make_sampler`. Builds the observations and normalized chunks on device and returns
+    the mean flow-matching loss (float32 whatever the compute dtype)."""
+
+    def loss_fn(params, key, batch):
+        _, k_loss = jax.random.split(key)
+        b = adapter.train_batch(batch)
         loss = pi0.compute_loss(params, model_config, k_loss, b["obs"], b["actions"])
         return jnp.mean(loss.astype(jnp.float32))
 
     return loss_fn
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameSpec:
+    """What the train step's shapes depend on: the demo frames' cameras and per-frame sizes."""
+
+    cameras: tuple[str, ...]
+    image_size: int
+    state_dim: int
+    action_dim: int
+    token_len: int
+
+    @classmethod
+    def of(cls, data: FrameData) -> "FrameSpec":
+        sizes = sorted({tuple(im.shape[1:3]) for im in data.images.values()})
+        if len(sizes) != 1 or sizes[0][0] != sizes[0][1]:
+            raise ValueError(f"FrameSpec: the cameras' images must share one square size, got {sizes}")
+        return cls(tuple(data.images), int(sizes[0][0]), int(data.state.shape[1]), int(data.actions.shape[1]),
+                   int(data.tokens.shape[1]))
+
+    @classmethod
+    def of_env(cls, env) -> "FrameSpec":
+        """The frames that the demos of ``env`` (an ``envs.Env`` with a tokenizer) hold."""
+        from tempofit_jax.envs import CAMERAS
+
+        if env.token_table is None:
+            raise ValueError("FrameSpec.of_env: the env has no tokenizer (its demos would hold no tokens)")
+        return cls(tuple(CAMERAS), int(env.config.image_size), int(env.proprio_dim), int(env.action_dim),
+                   int(env.token_table.shape[1]))
+
+    def like(self, n: int = 1) -> FrameData:
+        """A ``FrameData`` of ``jax.ShapeDtypeStruct`` leaves with ``n`` frames (the dtypes of
+        :func:`~tempofit_jax.train.data.make_frame_data`)."""
+        sd = jax.ShapeDtypeStruct
+        return FrameData(
+            images={c: sd((n, self.image_size, self.image_size, 3), jnp.uint8) for c in self.cameras},
+            state=sd((n, self.state_dim), jnp.float32), actions=sd((n, self.action_dim), jnp.float32),
+            tokens=sd((n, self.token_len), jnp.int32), token_mask=sd((n, self.token_len), jnp.bool_),
+            episode_end=sd((n,), jnp.int32), task=sd((n,), jnp.int32))
+
+
+def resolve_norm_stats(cfg: TrainConfig, data: FrameData | None = None):
+    """The run's norm stats: re-read from ``out_dir`` (a resumed run), else the ones the
+    ``init_from`` params were trained with (fine-tuning keeps them), else computed from
+    ``data``; written to ``out_dir/norm_stats.json``. None when only ``data`` could give them
+    and it is None."""
+    out = Path(cfg.out_dir)
+    stats_path = out / "norm_stats.json"
+    init_dir = resolve_init_from(cfg.init_from) if cfg.init_from is not None else None
+    if stats_path.exists():
+        return load_norm_stats(stats_path)
+    if init_dir is not None and (init_dir.parent / "norm_stats.json").exists():
+        norm = load_norm_stats(init_dir.parent / "norm_stats.json")
+    elif data is None:
+        return None
+    else:
+        norm = compute_norm_stats(np.asarray(data.state), np.asarray(data.actions), cfg.data.norm_mode)
+    out.mkdir(parents=True, exist_ok=True)
+    save_norm_stats(norm, stats_path)
+    return norm
+
+
+@dataclasses.dataclass
+class TrainPrep:
+    """What the train step is built from, before any demo frame exists: the model, norm stats,
+    adapter, optimizer and the jitted step, for frames of ``spec``. :meth:`compile_async`
+    compiles the step in a background thread (XLA compiles outside the GIL), so that on a GPU
+    the compile overlaps the demo simulation instead of delaying the first step."""
+
+    cfg: TrainConfig
+    spec: FrameSpec
+    model_config: object
+    norm: object
+    adapter: Adapter
+    tx: object
+    step_fn: object
+    future: object = None
+
+    def state_like(self):
+        params = jax.eval_shape(lambda: pi0.init_params(self.model_config, jax.random.key(0)))
+        return jax.eval_shape(lambda p: init_train_state(p, self.tx), params)
+
+    def batch_like(self):
+        h = self.model_config.action_horizon
+        return jax.eval_shape(lambda d, k: sample_frames(d, k, self.cfg.batch_size, h), self.spec.like(),
+                              jax.random.key(0))
+
+    def compile_async(self) -> "TrainPrep":
+        """Start compiling the step for (``state_like``, ``batch_like``, a key); returns self.
+        :func:`train` waits for it, and falls back to the jitted step if it failed."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        if self.future is None:
+            pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="train-step-compile")
+            self.future = pool.submit(
+                lambda: self.step_fn.lower(self.state_like(), self.batch_like(), jax.random.key(0)).compile())
+            pool.shutdown(wait=False)
+        return self
+
+
+def prepare_training(cfg: TrainConfig, tokenizer, spec: FrameSpec, norm=None) -> TrainPrep:
+    """The :class:`TrainPrep` of ``cfg`` for frames of ``spec``. ``norm``: the run's norm stats
+    (default :func:`resolve_norm_stats` without data: a resumed run's or the ``init_from``
+    bundle's; a ValueError if neither exists)."""
+    model_cfg = get_config(cfg.model)
+    size = model_cfg.siglip.image_size
+    if spec.image_size != size:
+        raise ValueError(f"train: demo images are {spec.image_size} px, the model {cfg.model!r} takes {size} px")
+    if norm is None:
+        norm = resolve_norm_stats(cfg)
+        if norm is None:
+            raise ValueError("prepare_training: no norm stats before the demos (no resumed run in "
+                             "TrainConfig.out_dir, no TrainConfig.init_from bundle with norm_stats.json); pass norm=")
+    prompt = StatePromptTable.from_encoder(tokenizer.encode) if model_cfg.discrete_state_input else None
+    adapter = Adapter(model_cfg, norm, env_cameras=spec.cameras, prompt=prompt)
+    tx = make_optimizer(cfg.optim, cfg.steps)
+    loss_cfg = dataclasses.replace(model_cfg, dtype=cfg.compute_dtype)
+    step_fn = make_train_step(make_loss_fn(loss_cfg, adapter), tx, cfg.ema_decay, lr_schedule(cfg.optim, cfg.steps),
+                              ema_warmup=cfg.ema_warmup)
+    return TrainPrep(cfg, spec, model_cfg, norm, adapter, tx, step_fn)
 
 
 def param_count(params) -> int:
@@ -84,7 +219,7 @@ def load_init_params(params_dir: Path, like: dict) -> dict:
 
 
 def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | None = None,
-          progress: bool = True) -> Path:
+          progress: bool = True, prep: TrainPrep | None = None) -> Path:
     """Train on ``data`` (demo frames) and write the run directory; returns its path.
 
     ``tokenizer``: object with ``encode(text) -> list[int]``, ``bos_id`` and ``model_path``
@@ -95,38 +230,30 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
 
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    model_cfg = get_config(cfg.model)
-    size = model_cfg.siglip.image_size
+    size = (prep.model_config if prep is not None else get_config(cfg.model)).siglip.image_size
     for cam, im in data.images.items():
         if tuple(im.shape[1:]) != (size, size, 3):
             raise ValueError(f"train: demo images[{cam!r}] are {tuple(im.shape[1:])}, the model "
                              f"{cfg.model!r} takes ({size}, {size}, 3)")
-
-    # norm stats: computed once per run directory, re-read on resume
-    stats_path = out / "norm_stats.json"
-    init_dir = resolve_init_from(cfg.init_from) if cfg.init_from is not None else None
-    if stats_path.exists():
-        norm = load_norm_stats(stats_path)
-    elif init_dir is not None and (init_dir.parent / "norm_stats.json").exists():
-        # fine-tuning keeps the stats the params were trained with
-        norm = load_norm_stats(init_dir.parent / "norm_stats.json")
-        save_norm_stats(norm, stats_path)
-    else:
-        norm = compute_norm_stats(np.asarray(data.state), np.asarray(data.actions), cfg.data.norm_mode)
-        save_norm_stats(norm, stats_path)
-    prompt = StatePromptTable.from_encoder(tokenizer.encode) if model_cfg.discrete_state_input else None
-    adapter = Adapter(model_cfg, norm, env_cameras=tuple(data.images), prompt=prompt)
+    spec = FrameSpec.of(data)
+    if prep is None:
+        prep = prepare_training(cfg, tokenizer, spec, norm=resolve_norm_stats(cfg, data))
+    elif dataclasses.replace(prep.cfg, time_budget_s=cfg.time_budget_s) != cfg or prep.spec != spec:
+        what = "frames" if prep.spec != spec else "TrainConfig"
+        what += f" ({prep.spec} vs the data's {spec})" if prep.spec != spec else ""
+        raise ValueError(f"train: prep= was prepared for other {what}")
+    model_cfg, adapter = prep.model_config, prep.adapter
     adapter.check_prompt_fits(np.asarray(data.token_mask))
     write_json(model_config_to_json(model_cfg), out / "model_config.json")
     write_json(cfg, out / "train_config.json")
     if Path(tokenizer.model_path).resolve() != (out / "tokenizer.model").resolve():
         shutil.copyfile(tokenizer.model_path, out / "tokenizer.model")
 
-    tx = make_optimizer(cfg.optim, cfg.steps)
-    sched = lr_schedule(cfg.optim, cfg.steps)
+    tx = prep.tx
     rng = jax.random.key(cfg.seed)
     k_init, k_train = jax.random.split(rng)
     params0 = pi0.init_params(model_cfg, k_init)
+    init_dir = resolve_init_from(cfg.init_from) if cfg.init_from is not None else None
     mngr = ckpt.checkpoint_manager(out)
     if init_dir is not None and mngr.latest_step() is None:
         params0 = load_init_params(init_dir, params0)
@@ -139,9 +266,13 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
     if log_path.exists():
         truncate_log(log_path, start)
 
-    loss_cfg = dataclasses.replace(model_cfg, dtype=cfg.compute_dtype)
-    step_fn = make_train_step(make_loss_fn(loss_cfg, adapter, cfg.batch_size), tx, cfg.ema_decay, sched,
-                              ema_warmup=cfg.ema_warmup)
+    step_fn, precompiled, precompile_error = prep.step_fn, False, None
+    if prep.future is not None:
+        try:
+            step_fn, precompiled = prep.future.result(), True
+        except Exception as e:  # noqa: BLE001  (the jitted step compiles at the first call instead)
+            precompile_error = f"{type(e).__name__}: {e}"
+    sample = make_sampler(cfg.batch_size, model_cfg.action_horizon)
     dev_data = jax.device_put(data)
     t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=start, desc="train", disable=not progress, smoothing=0.1)
@@ -150,7 +281,8 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
         if cfg.time_budget_s is not None and step > start and time.time() - t0 >= cfg.time_budget_s:
             stopped_at_budget = True
             break
-        state, met = step_fn(state, dev_data, k_train)
+        batch = sample(dev_data, k_train, np.int32(step))
+        state, met = step_fn(state, batch, k_train)
         if step == start:
             jax.block_until_ready(met)
             first_step_s = time.time() - t0  # compile + one step
@@ -186,7 +318,8 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
         "frames": data.n_frames, "episodes": int(len(np.unique(np.asarray(data.episode_end)))),
         "steps": int(state.step), "steps_planned": cfg.steps, "stopped_at_time_budget": stopped_at_budget,
         "resumed_from": start, "train_seconds_this_session": train_s,
-        "first_step_seconds": first_step_s,
+        "first_step_seconds": first_step_s, "train_step_precompiled": precompiled,
+        **({"precompile_error": precompile_error} if precompile_error else {}),
         "steps_per_second": ((int(state.step) - start - 1) / (train_s - first_step_s)
                              if first_step_s is not None and int(state.step) - start > 1 else None),
         "final_logged": last or (rows[-1] if rows else None),
