@@ -1,0 +1,13 @@
+#!/bin/bash
+# Train-step throughput on the GPU (scripts/bench_train.py): compute dtype × batch, compile time,
+# XLA temp memory. BATCHES / DTYPES / STEPS choose the rows (≈ 60 s of compile each on an H100).
+set -o pipefail
+T0=$(date +%s)
+PY=${PY:-python3}
+if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
+export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
+(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu.txt) 2>/dev/null
+cat $OUT/gpu.txt
+timeout ${LIMIT:-540} $PY scripts/bench_train.py --batches ${BATCHES:-128 256} --dtypes ${DTYPES:-float32 bfloat16} \
+  --steps ${STEPS:-50} --out-dir $OUT/bench_train 2>&1 | grep -v "^W0000\|warp" | tee $OUT/bench_train.log
+echo "done after $(( $(date +%s) - T0 )) s"
