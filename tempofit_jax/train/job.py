@@ -160,6 +160,7 @@ def run(args: TrainArgs, echo=print) -> Path:
         if args.precompile_train_step and resolve_norm_stats(cfg) is not None:
             # the train step's shapes are known now: compile it while the demos simulate
             prep = prepare_training(cfg, tokenizer, FrameSpec.of_env(next(iter(envs.values())))).compile_async()
+            echo("train step: compiling in the background while the demos simulate")
         takeover = learner_takeover(cfg, envs, echo)
         n_eps = cfg.data.episodes_per_task + cfg.data.takeover_episodes_per_task
         bar = tqdm(total=len(envs) * n_eps, desc="demos", disable=not args.progress)

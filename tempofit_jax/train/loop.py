@@ -266,6 +266,7 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
     if log_path.exists():
         truncate_log(log_path, start)
 
+    t0 = time.time()  # the time budget counts a wait for the background compile, as it would the compile
     step_fn, precompiled, precompile_error = prep.step_fn, False, None
     if prep.future is not None:
         try:
@@ -274,7 +275,6 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
             precompile_error = f"{type(e).__name__}: {e}"
     sample = make_sampler(cfg.batch_size, model_cfg.action_horizon)
     dev_data = jax.device_put(data)
-    t0 = time.time()
     bar = tqdm(total=cfg.steps, initial=start, desc="train", disable=not progress, smoothing=0.1)
     acc, last, stopped_at_budget, first_step_s = [], None, False, None
     for step in range(start, cfg.steps):
