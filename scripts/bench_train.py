@@ -66,7 +66,7 @@ def bench_row(a: Args, dtype: str, batch: int, data, tokenizer, spec, norm) -> d
                       out_dir=str(a.out_dir / "scratch"))
     prep = prepare_training(cfg, tokenizer, spec, norm=norm)
     t0 = time.perf_counter()
-    compiled = prep.step_fn.lower(prep.state_like(), prep.batch_like(), jax.random.key(0)).compile()
+    compiled = prep.compile()
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None

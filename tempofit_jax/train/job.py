@@ -157,9 +157,11 @@ def run(args: TrainArgs, echo=print) -> Path:
     else:
         envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps, supersample=cfg.data.supersample)
         workers = args.compile_workers or min(len(envs), os.cpu_count() or 1)
-        if args.precompile_train_step and resolve_norm_stats(cfg) is not None:
+        norm = resolve_norm_stats(cfg) if args.precompile_train_step else None
+        if norm is not None:
             # the train step's shapes are known now: compile it while the demos simulate
-            prep = prepare_training(cfg, tokenizer, FrameSpec.of_env(next(iter(envs.values())))).compile_async()
+            spec = FrameSpec.of_env(next(iter(envs.values())))
+            prep = prepare_training(cfg, tokenizer, spec, norm=norm).compile_async()
             echo("train step: compiling in the background while the demos simulate")
         takeover = learner_takeover(cfg, envs, echo)
         n_eps = cfg.data.episodes_per_task + cfg.data.takeover_episodes_per_task
@@ -187,9 +189,9 @@ def run(args: TrainArgs, echo=print) -> Path:
         budget = left if cfg.time_budget_s is None else min(left, cfg.time_budget_s)
         cfg = dataclasses.replace(cfg, time_budget_s=budget)
         echo(f"training budget: {budget:.0f} s")
-    if prep is not None and FrameSpec.of(data) != prep.spec:
-        echo(f"the demo frames ({FrameSpec.of(data)}) are not the ones the train step was compiled for "
-             f"({prep.spec}): compiling it again")
+    if prep is not None and (got := FrameSpec.of(data)) != prep.spec:
+        echo(f"the demo frames ({got}) are not the ones the train step was compiled for ({prep.spec}): "
+             "compiling it again")
         prep = None
     out = train(cfg, data, tokenizer, data_info=info, progress=args.progress, prep=prep)
     echo(f"policy bundle -> {out}")

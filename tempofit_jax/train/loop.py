@@ -131,15 +131,14 @@ def resolve_norm_stats(cfg: TrainConfig, data: FrameData | None = None):
 
 @dataclasses.dataclass
 class TrainPrep:
-    """What the train step is built from, before any demo frame exists: the model, norm stats,
-    adapter, optimizer and the jitted step, for frames of ``spec``. :meth:`compile_async`
+    """What the train step is built from, before any demo frame exists: the model, the adapter
+    (with the run's norm stats), optimizer and the jitted step, for frames of ``spec``. :meth:`compile_async`
     compiles the step in a background thread (XLA compiles outside the GIL), so that on a GPU
     the compile overlaps the demo simulation instead of delaying the first step."""
 
     cfg: TrainConfig
     spec: FrameSpec
     model_config: object
-    norm: object
     adapter: Adapter
     tx: object
     step_fn: object
@@ -154,15 +153,18 @@ class TrainPrep:
         return jax.eval_shape(lambda d, k: sample_frames(d, k, self.cfg.batch_size, h), self.spec.like(),
                               jax.random.key(0))
 
+    def compile(self):
+        """The step compiled ahead of time for (``state_like``, ``batch_like``, a key)."""
+        return self.step_fn.lower(self.state_like(), self.batch_like(), jax.random.key(0)).compile()
+
     def compile_async(self) -> "TrainPrep":
-        """Start compiling the step for (``state_like``, ``batch_like``, a key); returns self.
-        :func:`train` waits for it, and falls back to the jitted step if it failed."""
+        """Start :meth:`compile` in a background thread; returns self. :func:`train` waits for
+        it, and falls back to the jitted step if it failed."""
         from concurrent.futures import ThreadPoolExecutor
 
         if self.future is None:
             pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="train-step-compile")
-            self.future = pool.submit(
-                lambda: self.step_fn.lower(self.state_like(), self.batch_like(), jax.random.key(0)).compile())
+            self.future = pool.submit(self.compile)
             pool.shutdown(wait=False)
         return self
 
@@ -186,7 +188,7 @@ def prepare_training(cfg: TrainConfig, tokenizer, spec: FrameSpec, norm=None) ->
     loss_cfg = dataclasses.replace(model_cfg, dtype=cfg.compute_dtype)
     step_fn = make_train_step(make_loss_fn(loss_cfg, adapter), tx, cfg.ema_decay, lr_schedule(cfg.optim, cfg.steps),
                               ema_warmup=cfg.ema_warmup)
-    return TrainPrep(cfg, spec, model_cfg, norm, adapter, tx, step_fn)
+    return TrainPrep(cfg, spec, model_cfg, adapter, tx, step_fn)
 
 
 def param_count(params) -> int:
@@ -238,10 +240,10 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
     spec = FrameSpec.of(data)
     if prep is None:
         prep = prepare_training(cfg, tokenizer, spec, norm=resolve_norm_stats(cfg, data))
-    elif dataclasses.replace(prep.cfg, time_budget_s=cfg.time_budget_s) != cfg or prep.spec != spec:
-        what = "frames" if prep.spec != spec else "TrainConfig"
-        what += f" ({prep.spec} vs the data's {spec})" if prep.spec != spec else ""
-        raise ValueError(f"train: prep= was prepared for other {what}")
+    elif prep.spec != spec:
+        raise ValueError(f"train: prep= was prepared for other frames ({prep.spec} vs the data's {spec})")
+    elif dataclasses.replace(prep.cfg, time_budget_s=cfg.time_budget_s) != cfg:  # the budget is not in the step
+        raise ValueError("train: prep= was prepared for another TrainConfig")
     model_cfg, adapter = prep.model_config, prep.adapter
     adapter.check_prompt_fits(np.asarray(data.token_mask))
     write_json(model_config_to_json(model_cfg), out / "model_config.json")
