@@ -9,6 +9,7 @@ ones; the demo and the evaluate CLI write their outputs.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -47,8 +48,8 @@ def test_same_seeds_same_episodes_and_recording(bundle, env, cache):
 
 
 def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
-    n_compiled = len(cache)
     res = evaluate(bundle, {"memoryless": MEMORYLESS, "tf": TF}, CFG, envs={TASK: env}, runners=cache)
+    n_compiled = len(cache)  # the rollouts the demo and the CLI below must reuse
     assert list(res) == ["memoryless", "tf"] and res["tf"][TASK].n == 2
     args = DemoArgs(out_dir=tmp_path / "demo", tasks=(TASK,), episodes=2, batch=2, progress=False)
     out = run_demo(bundle, args, tempofit=TF, envs={TASK: env}, echo=lambda s: None, eval_config=CFG,
@@ -65,8 +66,15 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
     assert "| stove_toggle |" in printed[0] and (tmp_path / "cli" / "success.png").exists()
     assert cli_res["memoryless"][TASK] == res["memoryless"][TASK] and cli_res["tempofit"][TASK] == res["tf"][TASK]
     assert "Markovian control" not in printed[0]  # the control task was not run
-    assert json.loads((tmp_path / "cli" / "results.json").read_text())["meta"]["max_steps"] == {TASK: 10}
+    meta = json.loads((tmp_path / "cli" / "results.json").read_text())["meta"]
+    assert meta["max_steps"] == {TASK: 10} and meta["eval_config"]["replan_every"] == CFG.replan_every
     assert len(cache) == n_compiled
+    horizon = bundle.model.action_horizon
+    for bad in (0, horizon + 1):  # refused before anything compiles or is written
+        with pytest.raises(ValueError, match=rf"replan_every must be in \[1, {horizon}\].*got {bad}"):
+            cli_run(dataclasses.replace(cli_args, out_dir=tmp_path / "bad", replan_every=bad), bundle=bundle,
+                    envs={TASK: env}, echo=printed.append, runners=cache)
+    assert not (tmp_path / "bad").exists() and len(cache) == n_compiled
 
 
 def test_precompiled_rollouts_give_the_same_results(bundle, env, cache):

@@ -38,6 +38,9 @@ class EvaluateArgs:
       max_steps_scale: instead, each task's default limit times this factor (e.g. 2: a budget
         twice the task's, for policies slower than the expert). Not with ``max_steps``.
       num_flow_steps: flow-sampler Euler steps.
+      replan_every: control steps executed from each action chunk before the policy is called
+        again (openpi's ``replan_steps``; 1 ≤ it ≤ the policy's action horizon). One policy call
+        is one frame of TempoFit memory, so it also sets the frame gap in control steps.
       search: run the training-free layer / β / C search on validation seeds, then report its
         choice on the test seeds as the variant ``searched``.
       search_widths: layer-window widths the search tries.
@@ -70,6 +73,7 @@ class EvaluateArgs:
     max_steps: int | None = None
     max_steps_scale: float | None = None
     num_flow_steps: int = 10
+    replan_every: int = 5
     search: bool = False
     search_widths: tuple[int, ...] = (2, 3, 4)
     search_betas: tuple[float, ...] = BETAS
@@ -128,9 +132,14 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     table4 = all_variants(depth)
     names = list(table4) if tuple(args.variants) == ("all",) else list(args.variants)
     variants = select(table4, names)
+    horizon = bundle.model.action_horizon
+    if not 1 <= args.replan_every <= horizon:
+        raise ValueError(f"EvaluateArgs.replan_every must be in [1, {horizon}] (the policy's action "
+                         f"horizon), got {args.replan_every}")
     pack = args.pack and args.devices is None  # packed evaluation is single-device
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
-                     max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, devices=args.devices,
+                     max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, replan_every=args.replan_every,
+                     devices=args.devices,
                      fsdp=args.fsdp, per_episode_seeds=pack)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
