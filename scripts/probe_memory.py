@@ -17,7 +17,7 @@ from pathlib import Path
 import tyro
 
 from tempofit_jax.config import TempoFitConfig
-from tempofit_jax.envs.config import TASK_NAMES
+from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.eval.demo import BUNDLED_POLICY
 
 
@@ -30,7 +30,8 @@ class Args:
       episodes: expert episodes per task.
       seed: their seed base.
       windows: probed frames per task (each with its C predecessors).
-      stride: control steps between two policy calls (the rollout's replan_every).
+      stride: control steps between two policy calls (the evaluation's replan_every; stages 3-5
+        were probed at 5, the protocol before session 9).
       tempofit: retrieval / injection settings (layers ignored: every layer is probed).
     """
 
@@ -40,7 +41,7 @@ class Args:
     episodes: int = 4
     seed: int = 999
     windows: int = 16
-    stride: int = 5
+    stride: int = EVAL_REPLAN_EVERY
     tempofit: TempoFitConfig = TempoFitConfig()
 
 

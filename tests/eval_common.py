@@ -17,7 +17,7 @@ from tempofit_jax.train.normalize import compute_norm_stats
 from tempofit_jax.train.text import SuiteTokenizer
 
 TASK = "stove_toggle"
-CFG = EvalConfig(tasks=(TASK,), episodes=2, batch=2, max_steps=10, num_flow_steps=2)
+CFG = EvalConfig(tasks=(TASK,), episodes=2, batch=2, max_steps=10, num_flow_steps=2, replan_every=5)
 TF = TempoFitConfig()  # the paper default: for depth 4, layer 1, C = 8 (also the CLI's "tempofit" row)
 
 

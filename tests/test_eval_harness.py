@@ -60,7 +60,8 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
     assert json.loads((tmp_path / "demo" / "results.json").read_text())["meta"]["episodes_per_task"] == 2
     printed = []
     cli_args = EvaluateArgs(out_dir=tmp_path / "cli", variants=("memoryless", "tempofit"), tasks=(TASK,),
-                            episodes=2, batch=2, max_steps=10, num_flow_steps=2, progress=False, pack=False)
+                            episodes=2, batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every,
+                            progress=False, pack=False)
     # the CLI's rows are the same configs: no new compile, the same outcomes
     cli_res, _ = cli_run(cli_args, bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
     assert "| stove_toggle |" in printed[0] and (tmp_path / "cli" / "success.png").exists()
@@ -139,3 +140,14 @@ def test_step_limits_build_longer_episodes(bundle, env):
     with pytest.raises(ValueError, match=r"stove_toggle': \(130, 195\)"):
         cli_run(EvaluateArgs(tasks=(TASK,), max_steps_scale=1.5, episodes=1, batch=1, progress=False),
                 bundle=bundle, envs={TASK: env})
+
+
+def test_one_replanning_protocol_everywhere():
+    """The evaluation, the demo, the CLI and the learner-first demos replan at the suite's one
+    protocol (``EVAL_REPLAN_EVERY``), so the learner drives the states it is evaluated in."""
+    from tempofit_jax.envs.config import EVAL_REPLAN_EVERY
+    from tempofit_jax.eval.harness import EvalConfig
+    from tempofit_jax.train.configs import DataConfig
+
+    assert (EvalConfig().replan_every == EvaluateArgs().replan_every == DemoArgs().replan_every
+            == DataConfig().takeover_replan_every == EVAL_REPLAN_EVERY)

@@ -19,6 +19,14 @@ TASK_NAMES = (
     "two_in_bin_open",
 )
 
+# The suite's evaluation protocol: control steps executed from each action chunk before the policy
+# is called again (openpi's ``replan_steps``). One policy call is one TempoFit memory frame, so C
+# frames span C x this many control steps. 2, not openpi's LIBERO 5: on the bundled policy (stage
+# 5, 24 episodes x 7 tasks, the same scenes) replanning every 5 / 2 / 1 steps met 0.170 / 0.293 /
+# 0.330 of the subgoals memoryless (paired 5 -> 2: +58 / -15 episodes, p = 4e-7); 1 gains little
+# more (+45 / -28, p = 0.06) at twice the policy calls (docs/RESULTS.md, "Replanning").
+EVAL_REPLAN_EVERY = 2
+
 
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:

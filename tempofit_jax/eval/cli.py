@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 
 from tempofit_jax.config import TempoFitConfig
-from tempofit_jax.envs.config import TASK_NAMES
+from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.envs.tasks import TASKS
 from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
@@ -73,7 +73,7 @@ class EvaluateArgs:
     max_steps: int | None = None
     max_steps_scale: float | None = None
     num_flow_steps: int = 10
-    replan_every: int = 5
+    replan_every: int = EVAL_REPLAN_EVERY
     search: bool = False
     search_widths: tuple[int, ...] = (2, 3, 4)
     search_betas: tuple[float, ...] = BETAS

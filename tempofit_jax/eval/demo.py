@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
-from tempofit_jax.envs.config import TASK_NAMES
+from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.eval.harness import EvalConfig, TEST_SEED, RunnerCache, precompile
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
@@ -36,6 +36,7 @@ class DemoArgs:
       episodes: seeded episodes per task (the same for both variants).
       batch: episodes simulated in parallel.
       seed: episode seed base.
+      replan_every: control steps executed per policy call (``envs.config.EVAL_REPLAN_EVERY``).
       gif: write the comparison GIF.
       progress: show a progress bar.
       compile_workers: threads compiling the per-task rollouts up front (0 = one per CPU core).
@@ -47,6 +48,7 @@ class DemoArgs:
     episodes: int = 4
     batch: int = 4
     seed: int = TEST_SEED
+    replan_every: int = EVAL_REPLAN_EVERY
     gif: bool = True
     progress: bool = True
     compile_workers: int = 0
@@ -66,7 +68,7 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     if not tempofit.enabled or tempofit.injection == "concat":
         raise ValueError("run_demo: tempofit must be an enabled residual-injection config")
     cfg = eval_config or EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch,
-                                    seed=args.seed)
+                                    seed=args.seed, replan_every=args.replan_every)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     envs = {} if envs is None else envs
@@ -93,7 +95,7 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     (out / "table.md").write_text(table)
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
             "tempofit": dataclasses.asdict(tempofit), "memoryless": dataclasses.asdict(MEMORYLESS),
-            "control_task": CONTROL_TASK}
+            "control_task": CONTROL_TASK, "eval_config": dataclasses.asdict(cfg)}
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png", title="memoryless vs TempoFit")
     if args.gif:

@@ -25,7 +25,7 @@ import numpy as np
 
 from tempofit_jax import sharding
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
-from tempofit_jax.envs.config import TASK_NAMES
+from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.envs.rollout import make_rollout
 from tempofit_jax.eval.results import Results, TaskResult
 from tempofit_jax.eval.variants import FrameStacking, is_memoryless
@@ -45,7 +45,8 @@ class EvalConfig:
       episodes: N seeded episodes per task (and variant).
       batch: episodes simulated in parallel (a divisor is not needed: the last batch is cut).
       seed: base seed of the episodes (test set); disjoint from the demo seeds (train uses 0).
-      replan_every: control steps executed per policy call (one "frame" of memory per call).
+      replan_every: control steps executed per policy call (one "frame" of memory per call);
+        default ``envs.config.EVAL_REPLAN_EVERY``, the suite's protocol.
       max_steps: control-step budget per episode (None = the task's default).
       num_flow_steps: Euler steps of the flow sampler.
       devices: None = one device (unsharded); n = split each batch's episodes over the first n
@@ -62,7 +63,7 @@ class EvalConfig:
     episodes: int = 20
     batch: int = 20
     seed: int = TEST_SEED
-    replan_every: int = 5
+    replan_every: int = EVAL_REPLAN_EVERY
     max_steps: int | None = None
     num_flow_steps: int = 10
     devices: int | None = None

@@ -23,7 +23,7 @@ import dataclasses
 from typing import Literal
 
 from tempofit_jax.config import GemmaConfig, Pi0Config, SigLIPConfig, get_model_config
-from tempofit_jax.envs.config import TASK_NAMES
+from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.train.optim import OptimConfig
 
 SMALL_CAMERAS = ("base", "wrist")
@@ -115,7 +115,7 @@ class DataConfig:
     takeover_episodes_per_task: int = 0
     takeover_policy: str | None = None
     takeover_max_frac: float = 0.5
-    takeover_replan_every: int = 5
+    takeover_replan_every: int = EVAL_REPLAN_EVERY
     supersample: int = 1
 
     def __post_init__(self):
