@@ -11,7 +11,7 @@ from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.envs.tasks import TASKS
 from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
-from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, evaluate
+from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 from tempofit_jax.eval.search import layer_windows, search, search_superset
 from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, select
@@ -132,10 +132,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     table4 = all_variants(depth)
     names = list(table4) if tuple(args.variants) == ("all",) else list(args.variants)
     variants = select(table4, names)
-    horizon = bundle.model.action_horizon
-    if not 1 <= args.replan_every <= horizon:
-        raise ValueError(f"EvaluateArgs.replan_every must be in [1, {horizon}] (the policy's action "
-                         f"horizon), got {args.replan_every}")
+    check_replan_every(args.replan_every, bundle, "EvaluateArgs")
     pack = args.pack and args.devices is None  # packed evaluation is single-device
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, replan_every=args.replan_every,

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
-from tempofit_jax.eval.harness import EvalConfig, TEST_SEED, RunnerCache, precompile
+from tempofit_jax.eval.harness import EvalConfig, TEST_SEED, RunnerCache, check_replan_every, precompile
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 
@@ -67,6 +67,8 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     tempofit = TempoFitConfig() if tempofit is None else tempofit
     if not tempofit.enabled or tempofit.injection == "concat":
         raise ValueError("run_demo: tempofit must be an enabled residual-injection config")
+    if eval_config is None:
+        check_replan_every(args.replan_every, bundle, "DemoArgs")
     cfg = eval_config or EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch,
                                     seed=args.seed, replan_every=args.replan_every)
     out = Path(args.out_dir)

@@ -79,6 +79,14 @@ class EvalConfig:
                              f"{self.episodes}, {self.batch}, {self.replan_every}")
 
 
+def check_replan_every(replan_every: int, bundle, where: str) -> None:
+    """``replan_every`` must lie in [1, the bundle's action horizon] (a chunk holds that many)."""
+    horizon = bundle.model.action_horizon
+    if not 1 <= replan_every <= horizon:
+        raise ValueError(f"{where}.replan_every must be in [1, {horizon}] (the policy's action horizon), "
+                         f"got {replan_every}")
+
+
 def policy_fns(bundle, tempofit: TempoFitConfig, num_steps: int):
     """(policy, policy_fn, reset_fn) for ``envs.rollout``. ``tempofit`` may also be a
     :class:`~tempofit_jax.eval.variants.FrameStacking` (the frame-stacking baseline).
