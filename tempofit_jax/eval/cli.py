@@ -136,8 +136,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     pack = args.pack and args.devices is None  # packed evaluation is single-device
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, replan_every=args.replan_every,
-                     devices=args.devices,
-                     fsdp=args.fsdp, per_episode_seeds=pack)
+                     devices=args.devices, fsdp=args.fsdp, per_episode_seeds=pack)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     limits = step_limits(args)
