@@ -65,6 +65,12 @@ class TempoFitConfig:
         ``[S, C·S]`` weight map per KV head, ``"online"`` an online softmax over the C slots
         that holds one slot's logits at a time (same result up to float32 rounding; less
         memory at large B and C, see ``memory/retrieval.py``).
+      write_every: the memory's frame rate: every policy call retrieves, but only calls
+        ``t = 0, k, 2k, ...`` (per episode) are written, so the C slots span the last ``C·k``
+        calls instead of ``C``. A robot that re-plans often (or an evaluation at a short
+        re-planning period) keeps the same horizon of memory at the same memory and retrieval
+        cost. τ stays the call index, so FGTB's gap ``|t − τ|`` is counted in calls (time), not
+        in stored frames. 1 = every call (the paper).
     """
 
     enabled: bool = True
@@ -78,10 +84,13 @@ class TempoFitConfig:
     epsilon: float = 1e-6
     store: Store = "raw"
     retrieval_impl: RetrievalImpl = "dense"
+    write_every: int = 1
 
     def __post_init__(self):
         if self.capacity < 1:
             raise ValueError(f"TempoFitConfig.capacity must be >= 1, got {self.capacity}")
+        if not isinstance(self.write_every, int) or isinstance(self.write_every, bool) or self.write_every < 1:
+            raise ValueError(f"TempoFitConfig.write_every must be an int >= 1, got {self.write_every!r}")
         if self.retrieval not in ("kk", "qk"):
             raise ValueError(f"TempoFitConfig.retrieval must be 'kk' or 'qk', got {self.retrieval!r}")
         if self.injection not in ("residual_norm", "residual", "concat"):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -12,7 +13,7 @@ from tempofit_jax.config import TempoFitConfig, default_memory_layers
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 from tempofit_jax.eval.cli import control_summary
 from tempofit_jax.eval.results import TaskResult, paired_subgoals, pooled, results_from_json
-from tempofit_jax.eval.variants import paper_variants, select
+from tempofit_jax.eval.variants import describe, paper_variants, select
 from tempofit_jax.eval.wilson import intervals_overlap, sign_test, wilson_interval
 
 
@@ -143,6 +144,8 @@ def test_paper_variants_rows():
     assert v["beta_0.5"].beta == 0.5
     from tempofit_jax.eval.variants import FrameStacking, all_variants
     assert all_variants(depth)["framestack_4"] == FrameStacking(4) and set(v) < set(all_variants(depth))
+    w4 = all_variants(depth)["write_every_4"]
+    assert w4 == dataclasses.replace(v["tempofit"], write_every=4) and "write every 4" in describe(w4, depth)
     # every row resolves against the model depth
     for cfg in v.values():
         if cfg.enabled:

@@ -133,3 +133,42 @@ def test_knobs_refuse_what_the_superset_cannot_represent():
     with pytest.raises(ValueError, match="enabled TempoFitConfig"):
         make_policy(CFG, MEMORYLESS).init_state(2, jax.random.key(0), knobs=k)
     assert isinstance(k, MemoryKnobs) and k.batch_size == 2 and not bool(k.layer_on[1].any())
+
+
+STRIDED = dataclasses.replace(BASE, write_every=2, capacity=2)
+STRIDE_ROWS = {  # a write stride of 2: C slots span 2·C calls; the knobs' capacity window scales with it
+    "W2": STRIDED,
+    "W2_C1": dataclasses.replace(STRIDED, capacity=1),
+    "W2_layer1_no_norm": dataclasses.replace(STRIDED, layers=(1,), injection="residual"),
+    "memoryless": MEMORYLESS,
+    "W2_no_fgtb": dataclasses.replace(STRIDED, fgtb=False),
+}
+
+
+@pytest.fixture(scope="module")
+def packed_strided(params, observations):
+    sup = superset_config(STRIDE_ROWS.values(), DEPTH)
+    assert sup.write_every == 2 and sup.capacity == 2
+    return run(make_policy(CFG, sup, num_steps=2), params, observations,
+               knobs=knobs_for(sup, list(STRIDE_ROWS.values()), DEPTH))
+
+
+@pytest.mark.parametrize("name", ["W2", "W2_C1"])
+def test_strided_rows_act_as_their_own_variant(name, packed_strided, params, observations):
+    static = run(make_policy(CFG, STRIDE_ROWS[name], num_steps=2), params, observations)
+    b = list(STRIDE_ROWS).index(name)
+    np.testing.assert_allclose(packed_strided[b], static[b], rtol=1e-5, atol=1e-5)
+
+
+def test_write_stride_changes_what_is_retrieved(packed, packed_strided):
+    w2, w2c1 = (packed_strided[list(STRIDE_ROWS).index(n)] for n in ("W2", "W2_C1"))
+    base = packed[list(VARIANTS).index("base")]  # stride 1, C = 3
+    # calls 0 and 1 see only frame 0 under stride 2 or 1 alike (call 1 stride 1 sees frame 0 too)
+    np.testing.assert_allclose(w2[:2], base[:2], rtol=1e-5, atol=1e-6)
+    assert np.abs(w2[2] - base[2]).max() > 1e-4  # call 2: frame 0 only vs frames 0 and 1
+    np.testing.assert_allclose(w2c1[:3], w2[:3], rtol=1e-5, atol=1e-6)  # <= 1 stored frame so far
+    assert np.abs(w2c1[3] - w2[3]).max() > 1e-4  # call 3: frame 2 only vs frames 0 and 2
+    with pytest.raises(ValueError, match="write_every must match"):
+        superset_config([BASE, STRIDED], DEPTH)
+    with pytest.raises(ValueError, match=r"TempoFitConfig.write_every must be an int >= 1, got 0"):
+        TempoFitConfig(write_every=0)

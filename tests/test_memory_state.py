@@ -72,6 +72,42 @@ def test_fifo_keeps_newest_C_frames_in_order(jit_write, n_frames, lens):
         np.testing.assert_array_equal(mem.token_mask()[b, ~valid], False)
 
 
+@settings(max_examples=12, deadline=None)
+@given(every=st.integers(2, 4), n_frames=st.integers(0, 4 * C + 3), reset_at=st.integers(0, 4 * C + 3))
+def test_write_stride_keeps_the_newest_C_stored_frames(every, n_frames, reset_at):
+    """Reference: the frames t ≡ 0 (mod k) of each episode, newest C of them, at slot (t//k) % C;
+    a non-storing call leaves K/V, τ and validity bit for bit. Episode 1 restarts at
+    ``reset_at``, so episodes store at different calls."""
+    write = jax.jit(lambda mem, k, v, m: mstate.write(mem, k, v, m, every=every))
+    mem = mstate.init(M, B, C, S, K, H)
+    t_ep = np.zeros(B, int)
+    for n in range(n_frames):
+        if n == reset_at:
+            mem = mstate.reset(mem, jnp.array([False, True, False]))
+            t_ep[1] = 0
+        k, v, m = frame(t_ep, [(t + b) % (S + 1) for b, t in enumerate(t_ep)])
+        new = write(mem, k, v, m)
+        for b in np.nonzero(t_ep % every)[0]:  # not a storing call: only t moves
+            for name in ("k", "v"):
+                np.testing.assert_array_equal(getattr(new, name)[:, b], getattr(mem, name)[:, b])
+            for name in ("tau", "slot_valid", "token_valid"):
+                np.testing.assert_array_equal(getattr(new, name)[b], getattr(mem, name)[b])
+        mem, t_ep = new, t_ep + 1
+    np.testing.assert_array_equal(mem.t, t_ep)
+    for b in range(B):
+        held = [t for t in range(t_ep[b]) if t % every == 0][-C:]
+        valid = np.asarray(mem.slot_valid[b])
+        assert sorted(np.asarray(mem.tau[b])[valid].tolist()) == held
+        for t in held:
+            slot = (t // every) % C
+            assert bool(valid[slot]) and int(mem.tau[b, slot]) == t
+            np.testing.assert_array_equal(mem.k[:, b, slot], np.full((M, S, K, H), 100.0 * b + t))
+            np.testing.assert_array_equal(mem.v[:, b, slot], np.full((M, S, K, H), -(100.0 * b + t)))
+            np.testing.assert_array_equal(mem.token_valid[b, slot], np.arange(S) < (t + b) % (S + 1))
+        # the stored frames are exactly those within C·k calls of now (what the knobs mask by)
+        assert held == [t for t in range(t_ep[b]) if t % every == 0 and t_ep[b] - t <= C * every]
+
+
 def test_write_never_retraces(jit_write):
     write, n_traces = jit_write
     mem = mstate.init(M, B, C, S, K, H)
@@ -133,6 +169,8 @@ def test_bad_input_errors_name_the_field():
         mstate.write(mem, k, v, m.astype(jnp.int32))
     with pytest.raises(ValueError, match=r"memory.reset: done_mask: expected shape \(3,\), got \(2,\)"):
         mstate.reset(mem, jnp.zeros((2,), bool))
+    with pytest.raises(ValueError, match=r"memory.write: every: expected a positive int, got 0"):
+        mstate.write(mem, k, v, m, every=0)
     with pytest.raises(ValueError, match=r"memory.init: capacity: expected a positive int, got 0"):
         mstate.init(M, B, 0, S, K, H)
     with pytest.raises(ValueError, match=r"memory.init: dtype must be a float dtype"):

@@ -8,6 +8,7 @@ from tempofit_jax.config import MEMORYLESS, TempoFitConfig, default_memory_layer
 
 BETAS = (0.0, 0.05, 0.1, 0.25, 0.5, 1.0)
 FRAME_STACKS = (2, 4)
+WRITE_STRIDES = (2, 4)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,9 +64,14 @@ def paper_variants(depth: int, base: TempoFitConfig | None = None, *, betas=BETA
     return out
 
 
-def all_variants(depth: int, base: TempoFitConfig | None = None, *, frame_stacks=FRAME_STACKS) -> dict:
-    """:func:`paper_variants` plus the frame-stacking baselines ``framestack_<k>``."""
-    return {**paper_variants(depth, base), **{f"framestack_{k}": FrameStacking(k) for k in frame_stacks}}
+def all_variants(depth: int, base: TempoFitConfig | None = None, *, frame_stacks=FRAME_STACKS,
+                 write_strides=WRITE_STRIDES) -> dict:
+    """:func:`paper_variants`, the frame-stacking baselines ``framestack_<k>`` and, beyond the
+    paper, ``write_every_<k>``: TempoFit full storing every k-th frame (C slots span C·k calls)."""
+    base = TempoFitConfig() if base is None else base
+    strides = {f"write_every_{k}": dataclasses.replace(base, write_every=k) for k in write_strides}
+    return {**paper_variants(depth, base), **{f"framestack_{k}": FrameStacking(k) for k in frame_stacks},
+            **strides}
 
 
 def select(variants: dict[str, TempoFitConfig], names) -> dict[str, TempoFitConfig]:
@@ -86,4 +92,5 @@ def describe(cfg, depth: int) -> str:
     layers = cfg.resolved_layers(depth)
     lay = f"{layers[0]}-{layers[-1]}" if layers == tuple(range(layers[0], layers[-1] + 1)) else ",".join(map(str, layers))
     return (f"L={lay} C={cfg.capacity} β={cfg.beta:g} {cfg.retrieval} "
-            f"{cfg.injection}{'' if cfg.fgtb else ' no-FGTB'}")
+            f"{cfg.injection}{'' if cfg.fgtb else ' no-FGTB'}"
+            f"{'' if cfg.write_every == 1 else f' write every {cfg.write_every}'}")

@@ -89,8 +89,9 @@ class TempoFitHook:
             beta = cfg.beta if kn is None else kn.beta
             bias = retrieval.fgtb_bias(mem.t, mem.tau, slopes, beta, cfg.resolved_alpha_s(s))
         hist_mask = mem.token_mask()
-        if kn is not None:  # each episode retrieves only its newest `capacity` frames
-            hist_mask = hist_mask & ((mem.t[:, None] - mem.tau) <= kn.capacity[:, None])[:, :, None]
+        if kn is not None:  # each episode retrieves only its newest `capacity` stored frames
+            span = kn.capacity[:, None] * cfg.write_every
+            hist_mask = hist_mask & ((mem.t[:, None] - mem.tau) <= span)[:, :, None]
         retrieve = retrieval.kk_retrieve if cfg.retrieval == "kk" else retrieval.qk_retrieve
         probes = k if cfg.retrieval == "kk" else q
         k_ctx, v_ctx, has_history = retrieve(probes, mem.k[i], mem.v[i], hist_mask, bias, impl=cfg.retrieval_impl)

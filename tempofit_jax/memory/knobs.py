@@ -13,16 +13,16 @@ row behaves exactly like its own variant:
   ``layer_on``       bool [B, M]              ``layers`` = the superset layers ``i`` with
                                               ``layer_on[b, i]`` (others pass K/V through)
   ``beta``           float32 [B]              ``beta`` (0 = no FGTB: the bias is exactly 0)
-  ``capacity``       int32 [B]                ``capacity``: only frames ``t - τ <= capacity``
-                                              are retrieved (a FIFO of that size holds
-                                              exactly those frames)
+  ``capacity``       int32 [B]                ``capacity``: only frames ``t - τ <= capacity·k``
+                                              are retrieved (k = ``write_every``; a FIFO of
+                                              that size holds exactly those frames)
   ``preserve_norm``  bool [B]                 ``injection`` = residual_norm (True) / residual
   =================  =======================  ==============================================
 
 A row with no layer on is the memoryless policy (the prefix pass is bit-identical to it: the
 hook returns K/V unchanged). What must stay static -- and so is shared by every row of one
 compiled policy -- is the retrieval (KK / QK), the injection family (residual / concat),
-``store``, ``alpha_s`` and ``epsilon``; :func:`superset_config` groups accordingly.
+``store``, ``alpha_s``, ``epsilon`` and ``write_every``; :func:`superset_config` groups accordingly.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ class MemoryKnobs:
 def _static_key(cfg: TempoFitConfig) -> tuple:
     """What one compiled superset shares: everything the knobs cannot vary."""
     family = "concat" if cfg.injection == "concat" else "residual"
-    return (cfg.retrieval, family, cfg.store, cfg.alpha_s, cfg.epsilon, cfg.retrieval_impl)
+    return (cfg.retrieval, family, cfg.store, cfg.alpha_s, cfg.epsilon, cfg.retrieval_impl, cfg.write_every)
 
 
 def can_share(a: TempoFitConfig, b: TempoFitConfig) -> bool:
@@ -82,7 +82,7 @@ def superset_config(configs, depth: int) -> TempoFitConfig:
         if not can_share(on[0], c):
             raise ValueError(
                 f"superset_config: {c} cannot share a compiled policy with {on[0]} (retrieval, "
-                f"injection family, store, alpha_s, epsilon and retrieval_impl must match)"
+                f"injection family, store, alpha_s, epsilon, retrieval_impl and write_every must match)"
             )
     layers = sorted({l for c in on for l in c.resolved_layers(depth)})
     injection = "concat" if on[0].injection == "concat" else "residual_norm"

@@ -25,6 +25,10 @@ history tokens without a transpose.
 The ring buffer: frame t goes to slot ``t % C``; once t >= C this overwrites the oldest frame
 (FIFO eviction). The newest C frames are therefore always held, and their order is recoverable
 from ``tau`` (nothing in retrieval depends on slot order).
+
+With a write stride k (``TempoFitConfig.write_every``) only frames ``t ≡ 0 (mod k)`` are
+stored, frame t going to slot ``(t // k) % C``; ``t`` still counts every frame seen. The
+memory then holds the newest C *stored* frames, i.e. exactly the frames ``t_now − τ <= C·k``.
 """
 
 from __future__ import annotations
@@ -113,7 +117,7 @@ def init(
     )
 
 
-def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array) -> KVMemory:
+def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array, *, every: int = 1) -> KVMemory:
     """Appends frame ``t`` of every episode (FIFO ring: slot ``t % C``), then ``t += 1``.
 
     Args:
@@ -121,23 +125,47 @@ def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array) -> KVMem
       k_new, v_new: [M, B, S, K, H] this frame's keys / values at the memory layers (pre-RoPE);
         cast to the memory dtype.
       token_mask: [B, S] bool, this frame's prefix mask.
+      every: static write stride k (``TempoFitConfig.write_every``): the frame is stored only
+        in episodes whose ``t`` is a multiple of k, in slot ``(t // k) % C``; the others keep
+        their memory bit for bit and only count the frame.
 
     Returns:
-      The memory with slot ``t % C`` of each episode overwritten (evicting the oldest frame
-      once C frames are held), ``tau`` of that slot set to t, the slot valid, t incremented.
+      The memory with slot ``t % C`` (``(t // k) % C``) of each storing episode overwritten
+      (evicting the oldest frame once C frames are held), ``tau`` of that slot set to t, the
+      slot valid; t incremented in every episode.
     """
     m, b, c, s, kh, h = mem.k.shape
     check_array("memory.write: k_new", k_new, (m, b, s, kh, h), kind="float")
     check_array("memory.write: v_new", v_new, (m, b, s, kh, h), kind="float")
     check_array("memory.write: token_mask", token_mask, (b, s), jnp.bool_)
-    slot = mem.t % c  # [B]
+    every = check_positive_int("memory.write: every", every)
     rows = jnp.arange(b)
+    if every == 1:
+        slot = mem.t % c  # [B]
+        return mem.replace(
+            k=mem.k.at[:, rows, slot].set(k_new.astype(mem.k.dtype)),
+            v=mem.v.at[:, rows, slot].set(v_new.astype(mem.v.dtype)),
+            tau=mem.tau.at[rows, slot].set(mem.t),
+            slot_valid=mem.slot_valid.at[rows, slot].set(True),
+            token_valid=mem.token_valid.at[rows, slot].set(token_mask),
+            t=mem.t + 1,
+        )
+    slot = (mem.t // every) % c  # [B]
+    store = mem.t % every == 0  # [B]
+
+    def put(buf, new, sel):
+        return buf.at[rows, slot].set(jnp.where(sel, new, buf[rows, slot]))
+
+    def put_kv(buf, new):  # [M, B, C, S, K, H]: the layer axis leads
+        old = buf[:, rows, slot]
+        return buf.at[:, rows, slot].set(jnp.where(store[None, :, None, None, None], new.astype(buf.dtype), old))
+
     return mem.replace(
-        k=mem.k.at[:, rows, slot].set(k_new.astype(mem.k.dtype)),
-        v=mem.v.at[:, rows, slot].set(v_new.astype(mem.v.dtype)),
-        tau=mem.tau.at[rows, slot].set(mem.t),
-        slot_valid=mem.slot_valid.at[rows, slot].set(True),
-        token_valid=mem.token_valid.at[rows, slot].set(token_mask),
+        k=put_kv(mem.k, k_new),
+        v=put_kv(mem.v, v_new),
+        tau=put(mem.tau, mem.t, store),
+        slot_valid=put(mem.slot_valid, jnp.ones((b,), jnp.bool_), store),
+        token_valid=put(mem.token_valid, token_mask, store[:, None]),
         t=mem.t + 1,
     )
 
