@@ -18,10 +18,13 @@ Writes ``table.md`` (printed too), ``results.json`` and ``success.png`` to ``--o
 
 import tyro
 
+from tempofit_jax.compile_cache import enable_compile_cache
 from tempofit_jax.eval.cli import EvaluateArgs, run
 from tempofit_jax.sharding import initialize_distributed
 
 if __name__ == "__main__":
     args = tyro.cli(EvaluateArgs)
+    if args.compile_cache is not None:
+        enable_compile_cache(args.compile_cache, field="EvaluateArgs.compile_cache")
     initialize_distributed()  # before any JAX computation; a no-op on one host
     run(args)

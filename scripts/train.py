@@ -13,7 +13,11 @@ flag (steps, batch, learning rate, EMA, episodes per task, ...).
 
 import tyro
 
+from tempofit_jax.compile_cache import enable_compile_cache
 from tempofit_jax.train.job import TrainArgs, run
 
 if __name__ == "__main__":
-    run(tyro.cli(TrainArgs))
+    args = tyro.cli(TrainArgs)
+    if args.compile_cache is not None:
+        enable_compile_cache(args.compile_cache, field="TrainArgs.compile_cache")
+    run(args)

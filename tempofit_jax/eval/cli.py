@@ -61,6 +61,9 @@ class EvaluateArgs:
         superset rollout per task (``MemoryKnobs``); episodes are then seeded per episode.
         ``--no-pack``: one compiled rollout per (variant, task), per-batch seeds. Packing is
         single-device: with ``devices`` it is off.
+      compile_cache: a directory for JAX's persistent compilation cache (None: off; enabled by
+        ``scripts/evaluate.py`` before anything compiles): a repeated sweep loads its compiled
+        rollouts instead of compiling them again.
     """
 
     policy: Path = BUNDLED_POLICY
@@ -85,6 +88,7 @@ class EvaluateArgs:
     compile_workers: int = 1
     compile_per_task: bool = False
     pack: bool = True
+    compile_cache: Path | None = None
 
 
 def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: str = CONTROL_TASK) -> str | None:

@@ -40,6 +40,8 @@ class DemoArgs:
       gif: write the comparison GIF.
       progress: show a progress bar.
       compile_workers: threads compiling the per-task rollouts up front (0 = one per CPU core).
+      compile_cache: a directory for JAX's persistent compilation cache (None: off); a repeated
+        run loads the compiled rollouts from it instead of compiling them again.
     """
 
     policy: Path = BUNDLED_POLICY
@@ -52,6 +54,7 @@ class DemoArgs:
     gif: bool = True
     progress: bool = True
     compile_workers: int = 0
+    compile_cache: Path | None = None
 
 
 def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, envs=None, echo=print,
@@ -128,6 +131,10 @@ def main(argv=None):
     from tempofit_jax.eval.bundle import load_bundle
 
     args = tyro.cli(DemoArgs, args=sys.argv[1:] if argv is None else argv)
+    if args.compile_cache is not None:
+        from tempofit_jax.compile_cache import enable_compile_cache
+
+        enable_compile_cache(args.compile_cache, field="DemoArgs.compile_cache")
     if not (Path(args.policy) / "params").exists():
         raise SystemExit(f"no trained policy at {args.policy}: train one with scripts/train.py "
                          f"and copy its output there (see docs/RESULTS.md)")

@@ -41,6 +41,9 @@ class TrainArgs:
       precompile_train_step: compile the train step in a background thread while the demos
         are simulated (needs the run's norm stats up front: a resumed run or an ``init_from``
         bundle; otherwise the step compiles at the first step as before).
+      compile_cache: a directory for JAX's persistent compilation cache (None: off; enabled by
+        ``scripts/train.py``): a rerun or a resumed run loads the demo recorders and the train
+        step instead of compiling them again.
     """
 
     train: TrainConfig = TrainConfig()
@@ -53,6 +56,7 @@ class TrainArgs:
     precompile_train_step: bool = True
     job_budget_s: float | None = None
     export_reserve_s: float = 30.0
+    compile_cache: Path | None = None
 
 
 _FIELDS = ("state", "actions", "tokens", "token_mask", "episode_end", "task")
