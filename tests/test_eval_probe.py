@@ -13,7 +13,7 @@ from tempofit_jax.config import TempoFitConfig
 from tempofit_jax.eval.memory_probe import _window_stats, probe_windows
 
 
-def _numpy_stats(k, v, mask, beta, norm):
+def _numpy_stats(k, v, mask, beta, norm, every=1):
     """The module docstring's definitions, written out in float64."""
     k, v = np.float64(k), np.float64(v)
     w_, c1, s, kh, h = k.shape
@@ -33,7 +33,7 @@ def _numpy_stats(k, v, mask, beta, norm):
                     acc["dv_frame"].append(np.linalg.norm(v[w, 1, i, hd] - v[w, 0, i, hd]) / np.linalg.norm(v[w, 0, i, hd]))
                 if not mask[w, 0, i]:
                     continue
-                gaps = 1 + np.arange(c)  # slot j holds the frame 1 + j calls back
+                gaps = every * (1 + np.arange(c))  # slot j holds the frame k·(1 + j) calls back
                 logits = k[w, 1:, :, hd] @ q / np.sqrt(h) - beta * slopes[hd] * gaps[:, None] * s
                 logits = np.where(hm, logits, -np.inf)
                 p = np.exp(logits - logits.max())
@@ -55,8 +55,8 @@ def _numpy_stats(k, v, mask, beta, norm):
     return {n: float(np.mean(a)) for n, a in acc.items()}
 
 
-@pytest.mark.parametrize("injection", ["residual_norm", "residual"])
-def test_window_stats_match_numpy(injection):
+@pytest.mark.parametrize("injection,every", [("residual_norm", 1), ("residual", 1), ("residual_norm", 3)])
+def test_window_stats_match_numpy(injection, every):
     rng = np.random.default_rng(0)
     w_, c, s, kh, h = 3, 4, 7, 2, 8
     k = rng.normal(size=(w_, c + 1, s, kh, h)).astype(np.float32)
@@ -64,9 +64,9 @@ def test_window_stats_match_numpy(injection):
     mask = rng.uniform(size=(w_, c + 1, s)) > 0.25
     mask[:, :, 0] = True
     mask[2, 1:] = False  # a window without any valid history: nothing injected, nothing counted
-    tf = TempoFitConfig(capacity=c, beta=0.1, injection=injection)
+    tf = TempoFitConfig(capacity=c, beta=0.1, injection=injection, write_every=every)
     got = _window_stats(jnp.asarray(k), jnp.asarray(v), jnp.asarray(mask), tf)
-    want = _numpy_stats(k, v, mask, 0.1, injection == "residual_norm")
+    want = _numpy_stats(k, v, mask, 0.1, injection == "residual_norm", every)
     for name, val in want.items():
         assert abs(float(got[name]) - val) <= 1e-5 * max(1.0, abs(val)), (name, float(got[name]), val)
 

@@ -90,9 +90,11 @@ def _window_stats(k, v, mask, tf: TempoFitConfig):
     c = c1 - 1
     cur_k, cur_v, cur_m = k[:, 0], v[:, 0], mask[:, 0]
     hist_k, hist_v, hist_m = k[:, 1:], v[:, 1:], mask[:, 1:]
-    # times in policy calls, as the memory counts them: now t = C, history slot j holds t - 1 - j
-    t = jnp.full((w_,), c, jnp.int32)
-    tau = jnp.broadcast_to(jnp.arange(c - 1, -1, -1, dtype=jnp.int32)[None], (w_, c))
+    # times in policy calls, as the memory counts them: now t = C·k, history slot j holds the
+    # stored frame t - k·(1 + j) (k = write_every; the current call is a storing one)
+    kw = tf.write_every
+    t = jnp.full((w_,), c * kw, jnp.int32)
+    tau = jnp.broadcast_to(kw * jnp.arange(c - 1, -1, -1, dtype=jnp.int32)[None], (w_, c))
     bias = None
     if tf.fgtb:
         bias = retrieval.fgtb_bias(t, tau, retrieval.alibi_slopes(kh), tf.beta, tf.resolved_alpha_s(s))
@@ -141,7 +143,9 @@ def memory_probe(bundle, data: FrameData, task_names, *, tempofit: TempoFitConfi
                  stride: int = 5, windows: int = 8, params=None) -> dict:
     """{task: {"windows": n, "layers": {layer: {metric: value}}}} (see the module docstring).
 
-    ``stride``: control steps between two policy calls (the rollout's ``replan_every``);
+    ``stride``: control steps between two policy calls (the rollout's ``replan_every``; with
+    ``tempofit.write_every = k`` the history frames are ``k·stride`` steps apart, and
+    ``dk_frame`` / ``dv_frame`` compare the current frame with the newest stored one);
     ``windows``: probed current frames per task; ``tempofit``: the retrieval / injection
     settings (default: the paper's, ``TempoFitConfig()``; its ``layers`` are ignored: every
     layer is probed)."""
@@ -155,7 +159,7 @@ def memory_probe(bundle, data: FrameData, task_names, *, tempofit: TempoFitConfi
     dev = jax.tree.map(jnp.asarray, data)
     out = {}
     for ti, name in enumerate(task_names):
-        win = probe_windows(data, ti, tf.capacity, stride, windows)
+        win = probe_windows(data, ti, tf.capacity, stride * tf.write_every, windows)
         if win.shape[0] == 0:
             continue
         fr = gather_frames(dev, jnp.asarray(win.reshape(-1)), bundle.model.action_horizon)
