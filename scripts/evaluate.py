@@ -24,7 +24,6 @@ from tempofit_jax.sharding import initialize_distributed
 
 if __name__ == "__main__":
     args = tyro.cli(EvaluateArgs)
-    if args.compile_cache is not None:
-        enable_compile_cache(args.compile_cache, field="EvaluateArgs.compile_cache")
+    enable_compile_cache(args.compile_cache, field="EvaluateArgs.compile_cache")
     initialize_distributed()  # before any JAX computation; a no-op on one host
     run(args)

@@ -18,6 +18,5 @@ from tempofit_jax.train.job import TrainArgs, run
 
 if __name__ == "__main__":
     args = tyro.cli(TrainArgs)
-    if args.compile_cache is not None:
-        enable_compile_cache(args.compile_cache, field="TrainArgs.compile_cache")
+    enable_compile_cache(args.compile_cache, field="TrainArgs.compile_cache")
     run(args)

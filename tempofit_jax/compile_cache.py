@@ -16,11 +16,14 @@ import os
 from pathlib import Path
 
 
-def enable_compile_cache(path, *, field: str = "compile_cache") -> Path:
+def enable_compile_cache(path, *, field: str = "compile_cache") -> Path | None:
     """Points JAX's persistent compilation cache at ``path`` (created if missing); returns it.
+    ``path=None`` (the flag's default: off) changes nothing and returns None.
 
     Raises ValueError naming ``field`` if ``path`` exists and is not a directory, or cannot be
     written."""
+    if path is None:
+        return None
     import jax
 
     p = Path(os.path.expanduser(str(path)))

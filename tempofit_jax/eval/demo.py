@@ -128,13 +128,11 @@ def main(argv=None):
     """CLI entry point (tyro)."""
     import tyro
 
+    from tempofit_jax.compile_cache import enable_compile_cache
     from tempofit_jax.eval.bundle import load_bundle
 
     args = tyro.cli(DemoArgs, args=sys.argv[1:] if argv is None else argv)
-    if args.compile_cache is not None:
-        from tempofit_jax.compile_cache import enable_compile_cache
-
-        enable_compile_cache(args.compile_cache, field="DemoArgs.compile_cache")
+    enable_compile_cache(args.compile_cache, field="DemoArgs.compile_cache")
     if not (Path(args.policy) / "params").exists():
         raise SystemExit(f"no trained policy at {args.policy}: train one with scripts/train.py "
                          f"and copy its output there (see docs/RESULTS.md)")

@@ -140,32 +140,24 @@ def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array, *, every
     check_array("memory.write: token_mask", token_mask, (b, s), jnp.bool_)
     every = check_positive_int("memory.write: every", every)
     rows = jnp.arange(b)
-    if every == 1:
-        slot = mem.t % c  # [B]
-        return mem.replace(
-            k=mem.k.at[:, rows, slot].set(k_new.astype(mem.k.dtype)),
-            v=mem.v.at[:, rows, slot].set(v_new.astype(mem.v.dtype)),
-            tau=mem.tau.at[rows, slot].set(mem.t),
-            slot_valid=mem.slot_valid.at[rows, slot].set(True),
-            token_valid=mem.token_valid.at[rows, slot].set(token_mask),
-            t=mem.t + 1,
-        )
     slot = (mem.t // every) % c  # [B]
-    store = mem.t % every == 0  # [B]
+    store = None if every == 1 else mem.t % every == 0  # [B]; None: every episode stores
 
-    def put(buf, new, sel):
-        return buf.at[rows, slot].set(jnp.where(sel, new, buf[rows, slot]))
-
-    def put_kv(buf, new):  # [M, B, C, S, K, H]: the layer axis leads
-        old = buf[:, rows, slot]
-        return buf.at[:, rows, slot].set(jnp.where(store[None, :, None, None, None], new.astype(buf.dtype), old))
+    def put(buf, new, ep_axis=0):
+        """``buf[..., rows, slot]`` (episode axis ``ep_axis``) := new, where the episode stores."""
+        idx = (slice(None),) * ep_axis + (rows, slot)
+        new = new.astype(buf.dtype)
+        if store is not None:
+            sel = store.reshape((1,) * ep_axis + (b,) + (1,) * (new.ndim - ep_axis - 1))
+            new = jnp.where(sel, new, buf[idx])
+        return buf.at[idx].set(new)
 
     return mem.replace(
-        k=put_kv(mem.k, k_new),
-        v=put_kv(mem.v, v_new),
-        tau=put(mem.tau, mem.t, store),
-        slot_valid=put(mem.slot_valid, jnp.ones((b,), jnp.bool_), store),
-        token_valid=put(mem.token_valid, token_mask, store[:, None]),
+        k=put(mem.k, k_new, ep_axis=1),  # [M, B, C, S, K, H]: the layer axis leads
+        v=put(mem.v, v_new, ep_axis=1),
+        tau=put(mem.tau, mem.t),
+        slot_valid=put(mem.slot_valid, jnp.ones((b,), jnp.bool_)),
+        token_valid=put(mem.token_valid, token_mask),
         t=mem.t + 1,
     )
 
