@@ -37,6 +37,17 @@ Array = jax.Array
 Observation = pi0.Observation
 
 
+def check_noise_scale(field: str, value) -> float:
+    """``value`` as a float in [0, 1e3], or a ValueError naming ``field``."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{field}: expected a float >= 0, got {value!r}") from None
+    if isinstance(value, bool) or not (0.0 <= x <= 1e3):
+        raise ValueError(f"{field}: expected a finite float in [0, 1000], got {value!r}")
+    return x
+
+
 @flax.struct.dataclass
 class FrameStack:
     """Past frames of the frame-stacking baseline; index j along axis 1 is frame t-1-j.
@@ -99,6 +110,9 @@ class Policy:
       model_config: the config of the observations (the un-stacked cameras).
       tempofit: the TempoFit switches.
       num_steps: Euler steps of the flow sampler.
+      noise_scale: the sampler starts from ``noise_scale · N(0, I)`` (1 = openpi's sampler; 0 = a
+        deterministic policy, the flow integrated from the origin; values in between are the
+        "temperature" of the sampled chunk).
       frame_stack: k (1 = no frame stacking).
       sampler_unroll: unroll factor of the flow sampler's scan (``True``: all steps inlined).
       prefix_config: the config the model runs with (``frame_stack_config`` when k > 1).
@@ -112,6 +126,7 @@ class Policy:
     frame_stack: int
     memory_dtype: Any
     sampler_unroll: int | bool = 1
+    noise_scale: float = 1.0
     prefix_config: Pi0Config = dataclasses.field(init=False)
     layers: tuple[int, ...] = dataclasses.field(init=False)
     trace_count: int = dataclasses.field(init=False, default=0)
@@ -119,6 +134,7 @@ class Policy:
     def __post_init__(self):
         self.num_steps = check_positive_int("make_policy: num_steps", self.num_steps)
         self.frame_stack = check_positive_int("make_policy: frame_stack", self.frame_stack)
+        self.noise_scale = check_noise_scale("make_policy: noise_scale", self.noise_scale)
         self.prefix_config = (
             frame_stack_config(self.model_config, self.frame_stack) if self.frame_stack > 1 else self.model_config
         )
@@ -203,6 +219,8 @@ class Policy:
             check_array("policy_step: PolicyState.episode_id", state.episode_id, (b,), jnp.int32)
             noise = jax.vmap(lambda e: jax.random.normal(jax.random.fold_in(noise_rng, e), shape, jnp.float32))(
                 state.episode_id)
+        if self.noise_scale != 1.0:
+            noise = noise * jnp.float32(self.noise_scale)
         actions = pi0.sample_from_cache(params, self.prefix_config, cache, noise, num_steps=self.num_steps,
                                        unroll=self.sampler_unroll)
         memory = state.memory
@@ -245,12 +263,14 @@ def make_policy(
     frame_stack: int = 1,
     memory_dtype=None,
     sampler_unroll: int | bool = 1,
+    noise_scale: float = 1.0,
 ) -> Policy:
     """A :class:`Policy`. ``memory_dtype`` defaults to the model's compute dtype."""
     if memory_dtype is None:
         memory_dtype = jnp.bfloat16 if model_config.dtype == "bfloat16" else jnp.float32
     return Policy(model_config=model_config, tempofit=tempofit_config, num_steps=num_steps,
-                  frame_stack=frame_stack, memory_dtype=memory_dtype, sampler_unroll=sampler_unroll)
+                  frame_stack=frame_stack, memory_dtype=memory_dtype, sampler_unroll=sampler_unroll,
+                  noise_scale=noise_scale)
 
 
 def make_policy_step(model_config: Pi0Config, tempofit_config: TempoFitConfig, **kwargs):

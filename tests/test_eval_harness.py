@@ -75,6 +75,10 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
         with pytest.raises(ValueError, match=rf"replan_every must be in \[1, {horizon}\].*got {bad}"):
             cli_run(dataclasses.replace(cli_args, out_dir=tmp_path / "bad", replan_every=bad), bundle=bundle,
                     envs={TASK: env}, echo=printed.append, runners=cache)
+    with pytest.raises(ValueError, match=r"EvalConfig.noise_scale: expected a finite float in \[0, 1000\], got -1"):
+        cli_run(dataclasses.replace(cli_args, out_dir=tmp_path / "bad", noise_scale=-1.0), bundle=bundle,
+                envs={TASK: env}, echo=printed.append, runners=cache)
+    assert not (tmp_path / "bad").exists()
     with pytest.raises(ValueError, match=rf"DemoArgs.replan_every must be in \[1, {horizon}\]"):
         run_demo(bundle, dataclasses.replace(args, out_dir=tmp_path / "bad", replan_every=horizon + 1),
                  envs={TASK: env}, echo=printed.append, runners=cache)

@@ -121,6 +121,30 @@ def test_memoryless_matches_model_sampler_with_state_noise(policies, params):
     assert not np.allclose(a, a2)
 
 
+@pytest.mark.parametrize("scale", [0.0, 0.5])
+def test_noise_scale_scales_the_sampler_start(params, scale):
+    """noise_scale s: the sampler starts from s times the step's noise; s = 0 is deterministic
+    (two keys give the same actions, the flow integrated from the origin)."""
+    o = make_obs(21)
+    pol = make_policy(CFG, MEMORYLESS, num_steps=NUM_STEPS, noise_scale=scale)
+    key = jax.random.key(6)
+    a, _ = pol.step(params, pol.init_state(B, key), o)
+    noise = jax.random.normal(jax.random.split(key)[1], (B, CFG.action_horizon, CFG.action_dim), jnp.float32)
+    cache, _, _ = jax.jit(lambda p, o: pi0.prefix_pass(p, CFG, o))(params, o)
+    ref = pi0.sample_from_cache(params, CFG, cache, scale * noise, num_steps=NUM_STEPS)
+    np.testing.assert_allclose(a, ref, rtol=1e-5, atol=1e-5)
+    full = pi0.sample_from_cache(params, CFG, cache, noise, num_steps=NUM_STEPS)
+    assert not np.allclose(a, full, atol=1e-3)  # the scale is really applied
+    a_other, _ = pol.step(params, pol.init_state(B, jax.random.key(7)), o)
+    assert np.allclose(a, a_other, atol=1e-6) == (scale == 0.0)
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), True, "x"])
+def test_bad_noise_scale_is_refused_by_name(bad):
+    with pytest.raises(ValueError, match="make_policy: noise_scale: expected a"):
+        make_policy(CFG, MEMORYLESS, noise_scale=bad)
+
+
 def test_C_plus_5_steps_one_compile_and_fifo(policies, params):
     pol = policies["tempofit"]
     state = pol.init_state(B, jax.random.key(2))

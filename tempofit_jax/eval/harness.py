@@ -30,7 +30,7 @@ from tempofit_jax.envs.rollout import make_rollout
 from tempofit_jax.eval.results import Results, TaskResult
 from tempofit_jax.eval.variants import FrameStacking, is_memoryless
 from tempofit_jax.memory.knobs import can_share, knobs_for, superset_config
-from tempofit_jax.policy import make_policy
+from tempofit_jax.policy import check_noise_scale, make_policy
 
 TEST_SEED = 10_000
 VAL_SEED = 20_000
@@ -49,6 +49,7 @@ class EvalConfig:
         default ``envs.config.EVAL_REPLAN_EVERY``, the suite's protocol.
       max_steps: control-step budget per episode (None = the task's default).
       num_flow_steps: Euler steps of the flow sampler.
+      noise_scale: the flow sampler's initial-noise scale (1 = openpi's; 0 = deterministic).
       devices: None = one device (unsharded); n = split each batch's episodes over the first n
         of ``jax.devices()`` (``tempofit_jax.sharding``; ``batch`` must be a multiple of n).
         The same seeds give the same episodes on any n.
@@ -66,6 +67,7 @@ class EvalConfig:
     replan_every: int = EVAL_REPLAN_EVERY
     max_steps: int | None = None
     num_flow_steps: int = 10
+    noise_scale: float = 1.0
     devices: int | None = None
     fsdp: int = 1
     per_episode_seeds: bool = False
@@ -77,6 +79,7 @@ class EvalConfig:
         if self.episodes < 1 or self.batch < 1 or self.replan_every < 1:
             raise ValueError(f"EvalConfig: episodes, batch, replan_every must be >= 1, got "
                              f"{self.episodes}, {self.batch}, {self.replan_every}")
+        check_noise_scale("EvalConfig.noise_scale", self.noise_scale)
 
 
 def check_replan_every(replan_every: int, bundle, where: str) -> None:
@@ -87,7 +90,7 @@ def check_replan_every(replan_every: int, bundle, where: str) -> None:
                          f"got {replan_every}")
 
 
-def policy_fns(bundle, tempofit: TempoFitConfig, num_steps: int):
+def policy_fns(bundle, tempofit: TempoFitConfig, num_steps: int, noise_scale: float = 1.0):
     """(policy, policy_fn, reset_fn) for ``envs.rollout``. ``tempofit`` may also be a
     :class:`~tempofit_jax.eval.variants.FrameStacking` (the frame-stacking baseline).
 
@@ -96,9 +99,10 @@ def policy_fns(bundle, tempofit: TempoFitConfig, num_steps: int):
     after every chunk, i.e. they run memoryless.
     """
     if isinstance(tempofit, FrameStacking):
-        policy = make_policy(bundle.model, MEMORYLESS, num_steps=num_steps, frame_stack=tempofit.k)
+        policy = make_policy(bundle.model, MEMORYLESS, num_steps=num_steps, frame_stack=tempofit.k,
+                             noise_scale=noise_scale)
     else:
-        policy = make_policy(bundle.model, tempofit, num_steps=num_steps)
+        policy = make_policy(bundle.model, tempofit, num_steps=num_steps, noise_scale=noise_scale)
     adapter = bundle.adapter
 
     def policy_fn(ps, obs_batch):
@@ -134,7 +138,7 @@ class TaskRunner:
         self.bundle, self.env, self.tempofit, self.cfg = bundle, env, tempofit, cfg
         self.b = min(cfg.batch, cfg.episodes)
         self.n_batches = math.ceil(cfg.episodes / self.b)
-        self.policy, self.policy_fn, self.reset_fn = policy_fns(bundle, tempofit, cfg.num_flow_steps)
+        self.policy, self.policy_fn, self.reset_fn = policy_fns(bundle, tempofit, cfg.num_flow_steps, cfg.noise_scale)
         self._runs = {}
         self.mesh = None if cfg.devices is None else sharding.make_mesh(cfg.devices, fsdp=cfg.fsdp)
         if self.mesh is not None:
@@ -234,7 +238,7 @@ class PackedTaskRunner:
             raise ValueError("PackedTaskRunner: needs EvalConfig.per_episode_seeds=True")
         self.bundle, self.env, self.superset, self.cfg = bundle, env, superset, cfg
         self.b = cfg.batch
-        self.policy, self.policy_fn, self.reset_fn = policy_fns(bundle, superset, cfg.num_flow_steps)
+        self.policy, self.policy_fn, self.reset_fn = policy_fns(bundle, superset, cfg.num_flow_steps, cfg.noise_scale)
         self.depth = bundle.model.depth
         self._run = make_rollout(env, self.policy_fn, self.b, replan_every=cfg.replan_every,
                                  reset_fn=self.reset_fn, max_steps=cfg.max_steps)

@@ -54,6 +54,8 @@ class ServeArgs:
     actions, one SigLIP pass and its tokens less per step (serving.loading.skip_absent_cameras)."""
     num_steps: int = 10
     """Flow-matching Euler steps."""
+    noise_scale: float = 1.0
+    """Scale of the sampler's initial noise (1: openpi's sampler; 0: deterministic actions)."""
     max_sessions: int = 4
     """Batch rows = most concurrent clients; each holds one memory row."""
     window_ms: float = 5.0
@@ -75,7 +77,8 @@ def make_server(args: ServeArgs) -> PolicyServer:
     from tempofit_jax.policy import make_policy
 
     norm = None
-    meta: dict = {"tempofit": dataclasses.asdict(args.tempofit), "num_steps": args.num_steps}
+    meta: dict = {"tempofit": dataclasses.asdict(args.tempofit), "num_steps": args.num_steps,
+                  "noise_scale": args.noise_scale}
     if explicit:
         cfg = resolve_config(args.config)
         if args.dtype == "bfloat16":
@@ -107,7 +110,7 @@ def make_server(args: ServeArgs) -> PolicyServer:
         cfg, robot, tempofit = skip_absent_cameras(cfg, robot, tempofit)
         meta.update(skipped_cameras=[c for c in full if c not in cfg.camera_names],
                     tempofit=dataclasses.asdict(tempofit))
-    policy = make_policy(cfg, tempofit, num_steps=args.num_steps)
+    policy = make_policy(cfg, tempofit, num_steps=args.num_steps, noise_scale=args.noise_scale)
     return build_server(
         policy, params, cfg, robot, encode, max_sessions=args.max_sessions, seed=args.seed, norm=norm,
         metadata=meta,
