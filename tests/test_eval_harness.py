@@ -21,7 +21,7 @@ from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.eval.cli import EvaluateArgs
 from tempofit_jax.eval.cli import run as cli_run
 from tempofit_jax.eval.demo import DemoArgs, run_demo
-from tempofit_jax.eval.harness import RunnerCache, evaluate
+from tempofit_jax.eval.harness import EvalConfig, RunnerCache, evaluate
 
 
 def test_wiped_memory_is_the_memoryless_policy(bundle, env, cache):
@@ -78,7 +78,12 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
     with pytest.raises(ValueError, match=r"EvalConfig.noise_scale: expected a finite float in \[0, 1000\], got -1"):
         cli_run(dataclasses.replace(cli_args, out_dir=tmp_path / "bad", noise_scale=-1.0), bundle=bundle,
                 envs={TASK: env}, echo=printed.append, runners=cache)
+    with pytest.raises(ValueError, match="EvalConfig.temporal_ensemble=0.1 needs replan_every=1.*got replan_every=2"):
+        cli_run(dataclasses.replace(cli_args, out_dir=tmp_path / "bad", temporal_ensemble=0.1, replan_every=2),
+                bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
     assert not (tmp_path / "bad").exists()
+    ens = EvalConfig(replan_every=1, temporal_ensemble=0.1).rollout_kwargs()["ensemble"]
+    assert ens is not None and ens.coeff == 0.1 and EvalConfig().rollout_kwargs()["ensemble"] is None
     with pytest.raises(ValueError, match=rf"DemoArgs.replan_every must be in \[1, {horizon}\]"):
         run_demo(bundle, dataclasses.replace(args, out_dir=tmp_path / "bad", replan_every=horizon + 1),
                  envs={TASK: env}, echo=printed.append, runners=cache)

@@ -10,7 +10,7 @@ import pytest
 
 from tempofit_jax.envs import EnvConfig, make_env
 from tempofit_jax.envs import scene as S
-from tempofit_jax.envs.rollout import ActionPerturbation, make_rollout
+from tempofit_jax.envs.rollout import ActionPerturbation, TemporalEnsemble, make_rollout
 
 B, K, AH, MAX = 4, 3, 5, 14
 
@@ -288,3 +288,56 @@ def test_bad_takeover_raises(env):
                       (Takeover(None), "policy_fn")):
         with pytest.raises(ValueError, match=f"Takeover.{what}"):
             make_rollout(env, _policy, B, replan_every=1, takeover=bad)
+
+
+def _chunky(state, obs):
+    """A chunk that differs per call, row, step and action dim (small: no workspace clipping
+    matters for the recorded actions)."""
+    c = state["calls"].astype(jnp.float32)
+    b = jnp.arange(obs["proprio"].shape[0], dtype=jnp.float32)
+    j = jnp.arange(AH, dtype=jnp.float32)
+    d = jnp.arange(4, dtype=jnp.float32)
+    chunk = 0.3 * jnp.sin(1.7 * c[:, None, None] + 0.9 * j[None, :, None] + 0.5 * b[:, None, None]
+                          + 1.3 * d[None, None, :])
+    return chunk, dict(state, calls=state["calls"] + 1)
+
+
+def _ensembled_reference(coeff, steps):
+    """float64 NumPy: at step t the chunks of calls s in (t - AH, t] predict step t at offset
+    t - s; the i-th oldest of them weighs exp(-coeff * i)."""
+    out = np.zeros((steps, B, 4))
+    for t in range(steps):
+        calls = list(range(max(0, t - AH + 1), t + 1))
+        num, den = 0.0, 0.0
+        for i, s in enumerate(calls):
+            c = np.full(B, s, np.float64)
+            b = np.arange(B, dtype=np.float64)
+            pred = 0.3 * np.sin(1.7 * c[:, None] + 0.9 * (t - s) + 0.5 * b[:, None] + 1.3 * np.arange(4.0)[None])
+            w = np.exp(-coeff * i)
+            num, den = num + w * pred, den + w
+        out[t] = num / den
+    return out
+
+
+@pytest.mark.parametrize("coeff", [0.0, 0.5])
+def test_temporal_ensemble_matches_float64_reference(env, coeff):
+    run = make_rollout(env, _chunky, B, replan_every=1, record=True, ensemble=TemporalEnsemble(coeff))
+    res = jax.device_get(run({"calls": jnp.zeros(B, jnp.int32)}, jax.random.key(3)))
+    want = _ensembled_reference(coeff, MAX)
+    live = ~res.done[:MAX]
+    assert live[:MAX - 1].all()
+    np.testing.assert_allclose(res.actions[:MAX][live], want[live], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(res.executed[:MAX][live], want[live], rtol=1e-5, atol=1e-6)
+    # without ensembling the executed action is the newest chunk's first: not the same
+    plain = jax.device_get(make_rollout(env, _chunky, B, replan_every=1, record=True)(
+        {"calls": jnp.zeros(B, jnp.int32)}, jax.random.key(3)))
+    assert not np.allclose(plain.actions[1:MAX - 1], res.actions[1:MAX - 1], atol=1e-3)
+    np.testing.assert_allclose(plain.actions[0], res.actions[0], rtol=1e-6)  # one prediction only
+
+
+def test_bad_temporal_ensemble_raises(env):
+    with pytest.raises(ValueError, match="temporal ensembling needs replan_every=1"):
+        make_rollout(env, _chunky, B, replan_every=2, ensemble=TemporalEnsemble(0.1))
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ValueError, match=r"TemporalEnsemble.coeff must be a finite float in \[0, 1000\]"):
+            make_rollout(env, _chunky, B, replan_every=1, ensemble=TemporalEnsemble(bad))

@@ -19,6 +19,11 @@ first steps while the rollout's policy (the expert) is still asked every step: t
 switch step on the expert acts itself. Kept only where the expert then succeeds, such episodes
 are demonstrations of recovering from the learner's own mistakes (DAgger-style data, Ross et
 al., 2011, with the expert's takeover deciding which labels are trusted).
+
+``ensemble`` (a :class:`TemporalEnsemble`) is ACT's temporal ensembling (Zhao et al., 2023): the
+policy is called every step and the executed action is a weighted mean of every chunk's
+prediction for that step, the oldest weighted most. It is a training-free use of the policy's
+own past in action space, a baseline beside TempoFit's memory of K/V.
 """
 
 from __future__ import annotations
@@ -88,6 +93,43 @@ class Takeover(NamedTuple):
             raise ValueError(f"Takeover.max_switch must be >= 0, got {self.max_switch}")
 
 
+class TemporalEnsemble(NamedTuple):
+    """ACT's temporal ensembling of overlapping action chunks (needs ``replan_every=1``).
+
+    At control step t every chunk predicted at a step s with t - AH < s <= t holds an action for
+    t; the executed action is their mean with weights ``exp(-coeff * i)``, i = 0 for the oldest
+    prediction (ACT's and LeRobot's convention; coeff 0 = the plain mean, a large coeff = the
+    oldest prediction alone). The buffer starts empty with the rollout, i.e. at every episode's
+    first step; finished episodes execute nothing, as without ensembling.
+    """
+
+    coeff: float = 0.01
+
+    def check(self) -> None:
+        c = self.coeff
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0.0 <= float(c) <= 1e3:
+            raise ValueError(f"TemporalEnsemble.coeff must be a finite float in [0, 1000], got {c!r}")
+
+
+def ensemble_init(n_episodes: int, horizon: int, adim: int):
+    """An empty ensemble buffer: (weighted sums [B, AH, A], weight sums [B, AH], counts [B, AH])
+    for the next AH steps (index 0 = the step about to be executed)."""
+    return (jnp.zeros((n_episodes, horizon, adim), jnp.float32), jnp.zeros((n_episodes, horizon), jnp.float32),
+            jnp.zeros((n_episodes, horizon), jnp.int32))
+
+
+def ensemble_step(coeff: float, buf, chunk):
+    """Adds ``chunk`` [B, AH, A] (predicted now for the next AH steps) to ``buf``; returns
+    (the action to execute now [B, A], the buffer shifted by one step)."""
+    acc, wsum, count = buf
+    w = jnp.exp(-jnp.float32(coeff) * count.astype(jnp.float32))
+    acc = acc + w[..., None] * chunk.astype(jnp.float32)
+    wsum = wsum + w
+    action = acc[:, 0] / wsum[:, :1]
+    shift = lambda x: jnp.concatenate([x[:, 1:], jnp.zeros_like(x[:, :1])], axis=1)
+    return action, (shift(acc), shift(wsum), shift(count + 1))
+
+
 def switch_steps(keys, max_switch: int):
     """The per-episode switch steps of a :class:`Takeover` from the episodes' reset keys [B]."""
     return jax.vmap(lambda k: jax.random.randint(jax.random.fold_in(k, _TAKEOVER_SALT), (), 0,
@@ -155,7 +197,8 @@ class RolloutResult(NamedTuple):
 def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int = 5,
                  reset_fn: Callable | None = None, max_steps: int | None = None,
                  privileged: bool = False, record: bool = False, jit: bool = True,
-                 perturb: ActionPerturbation | None = None, takeover: Takeover | None = None):
+                 perturb: ActionPerturbation | None = None, takeover: Takeover | None = None,
+                 ensemble: TemporalEnsemble | None = None):
     """Build ``run(policy_state, rng) -> RolloutResult`` (jitted once; call it many times).
 
     ``rng``: one key (split into the B episodes' reset keys) or a [B] array of reset keys.
@@ -173,6 +216,8 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
       takeover: optional :class:`Takeover`: its learner drives each episode up to the episode's
         switch step while ``policy_fn`` (called every step: needs ``replan_every=1``) gives the
         recorded actions; ``policy_state`` is then the pair ``(policy_state, driver_state)``.
+      ensemble: optional :class:`TemporalEnsemble` (needs ``replan_every=1``; not with
+        ``takeover``): execute the weighted mean of the overlapping chunks' predictions.
     """
     if replan_every < 1:
         raise ValueError(f"rollout: replan_every must be >= 1, got {replan_every}")
@@ -185,6 +230,12 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         if replan_every != 1:
             raise ValueError(f"rollout: a takeover needs replan_every=1 (got {replan_every}): the "
                              "recorded actions must answer every state the learner reaches")
+    if ensemble is not None:
+        ensemble.check()
+        if replan_every != 1 or takeover is not None:
+            raise ValueError(f"rollout: temporal ensembling needs replan_every=1 and no takeover (got "
+                             f"replan_every={replan_every}, takeover={takeover is not None}): it "
+                             "executes one ensembled action per policy call")
     max_steps = env.max_steps if max_steps is None else int(max_steps)
     if not 1 <= max_steps <= env.max_steps:
         raise ValueError(
@@ -222,7 +273,7 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         return (i + 1, buf, switch), ds, base, driven
 
     def call(carry, _):
-        states, ps, pz, dz = carry
+        states, ps, pz, dz, ez = carry
         if takeover is not None:
             ps, ds = ps
         obs = observe(states)
@@ -238,6 +289,9 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
             )
 
         labels = chunk[:, :replan_every].astype(jnp.float32)
+        if ensemble is not None:
+            action, ez = ensemble_step(ensemble.coeff, ez, chunk)
+            labels = action[:, None]
         base, driven = labels, jnp.zeros((n_episodes,), bool)
         if takeover is not None:
             dz, ds, base, driven = drive(dz, ds, obs, states.done, labels)
@@ -266,7 +320,7 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
                 ps = (reset_fn(ps[0], states.done), ps[1])
             else:
                 ps = reset_fn(ps, states.done)
-        return (states, ps, pz, dz), out
+        return (states, ps, pz, dz, ez), out
 
     def run(policy_state, rng):
         # one key (split into the episodes' reset keys) or the B reset keys themselves
@@ -284,7 +338,11 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         if takeover is not None:
             buf = jnp.zeros((n_episodes, takeover.replan_every, adim), jnp.float32)
             dz = (jnp.zeros((), jnp.int32), buf, switch_steps(keys, takeover.max_switch))
-        (states, ps, _, _), out = jax.lax.scan(call, (states, policy_state, pz, dz), None, length=n_calls)
+        ez = None
+        if ensemble is not None:  # the chunk horizon, from the policy's output shape
+            horizon = jax.eval_shape(policy_fn, policy_state, observe(states))[0].shape[1]
+            ez = ensemble_init(n_episodes, horizon, adim)
+        (states, ps, _, _, _), out = jax.lax.scan(call, (states, policy_state, pz, dz, ez), None, length=n_calls)
         frames = actions = dones = proprio = info = executed = driven = None
         if record:
             imgs, prop, acts, dn, inf, ex, dr = out
@@ -301,10 +359,10 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
 
 def rollout(policy_fn, policy_state, env, rng, n_episodes, *, replan_every: int = 5,
             reset_fn=None, max_steps=None, privileged=False, record=False,
-            perturb=None, takeover=None) -> RolloutResult:
+            perturb=None, takeover=None, ensemble=None) -> RolloutResult:
     """One-shot ``make_rollout(...)(policy_state, rng)`` (compiles each call: prefer
     ``make_rollout`` in loops)."""
     run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
                        max_steps=max_steps, privileged=privileged, record=record, perturb=perturb,
-                       takeover=takeover)
+                       takeover=takeover, ensemble=ensemble)
     return run(policy_state, rng)

@@ -40,6 +40,9 @@ class EvaluateArgs:
       num_flow_steps: flow-sampler Euler steps.
       noise_scale: scale of the flow sampler's initial noise (1 = openpi's sampler, the default;
         0 = deterministic actions; in between, a lower sampling temperature).
+      temporal_ensemble: ACT's temporal-ensembling coefficient (None: off): the executed action
+        is the mean of every overlapping chunk's prediction for the step, the i-th oldest
+        weighted exp(-coeff * i). Needs ``--replan-every 1``.
       replan_every: control steps executed from each action chunk before the policy is called
         again (openpi's ``replan_steps``; 1 ≤ it ≤ the policy's action horizon). One policy call
         is one frame of TempoFit memory, so it also sets the frame gap in control steps.
@@ -79,6 +82,7 @@ class EvaluateArgs:
     max_steps_scale: float | None = None
     num_flow_steps: int = 10
     noise_scale: float = 1.0
+    temporal_ensemble: float | None = None
     replan_every: int = EVAL_REPLAN_EVERY
     search: bool = False
     search_widths: tuple[int, ...] = (2, 3, 4)
@@ -143,7 +147,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     pack = args.pack and args.devices is None  # packed evaluation is single-device
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, replan_every=args.replan_every,
-                     noise_scale=args.noise_scale,
+                     noise_scale=args.noise_scale, temporal_ensemble=args.temporal_ensemble,
                      devices=args.devices, fsdp=args.fsdp, per_episode_seeds=pack)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)

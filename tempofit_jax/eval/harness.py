@@ -26,7 +26,7 @@ import numpy as np
 from tempofit_jax import sharding
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
-from tempofit_jax.envs.rollout import make_rollout
+from tempofit_jax.envs.rollout import TemporalEnsemble, make_rollout
 from tempofit_jax.eval.results import Results, TaskResult
 from tempofit_jax.eval.variants import FrameStacking, is_memoryless
 from tempofit_jax.memory.knobs import can_share, knobs_for, superset_config
@@ -50,6 +50,9 @@ class EvalConfig:
       max_steps: control-step budget per episode (None = the task's default).
       num_flow_steps: Euler steps of the flow sampler.
       noise_scale: the flow sampler's initial-noise scale (1 = openpi's; 0 = deterministic).
+      temporal_ensemble: None, or ACT's temporal-ensembling coefficient (``envs.rollout.
+        TemporalEnsemble``): execute the weighted mean of the overlapping chunks' predictions
+        for each step (needs ``replan_every=1``).
       devices: None = one device (unsharded); n = split each batch's episodes over the first n
         of ``jax.devices()`` (``tempofit_jax.sharding``; ``batch`` must be a multiple of n).
         The same seeds give the same episodes on any n.
@@ -68,6 +71,7 @@ class EvalConfig:
     max_steps: int | None = None
     num_flow_steps: int = 10
     noise_scale: float = 1.0
+    temporal_ensemble: float | None = None
     devices: int | None = None
     fsdp: int = 1
     per_episode_seeds: bool = False
@@ -80,6 +84,16 @@ class EvalConfig:
             raise ValueError(f"EvalConfig: episodes, batch, replan_every must be >= 1, got "
                              f"{self.episodes}, {self.batch}, {self.replan_every}")
         check_noise_scale("EvalConfig.noise_scale", self.noise_scale)
+        if self.temporal_ensemble is not None:
+            TemporalEnsemble(self.temporal_ensemble).check()
+            if self.replan_every != 1:
+                raise ValueError(f"EvalConfig.temporal_ensemble={self.temporal_ensemble} needs replan_every=1 "
+                                 f"(one ensembled action per policy call), got replan_every={self.replan_every}")
+
+    def rollout_kwargs(self) -> dict:
+        """The ``make_rollout`` keywords of this config (re-planning, step budget, ensembling)."""
+        ens = None if self.temporal_ensemble is None else TemporalEnsemble(self.temporal_ensemble)
+        return dict(replan_every=self.replan_every, max_steps=self.max_steps, ensemble=ens)
 
 
 def check_replan_every(replan_every: int, bundle, where: str) -> None:
@@ -149,8 +163,7 @@ class TaskRunner:
 
     def _run_fn(self, record: bool):
         if record not in self._runs:
-            kw = dict(replan_every=self.cfg.replan_every, reset_fn=self.reset_fn, max_steps=self.cfg.max_steps,
-                      record=record)
+            kw = dict(self.cfg.rollout_kwargs(), reset_fn=self.reset_fn, record=record)
             if self.mesh is None:
                 self._runs[record] = make_rollout(self.env, self.policy_fn, self.b, **kw)
             else:
@@ -240,8 +253,7 @@ class PackedTaskRunner:
         self.b = cfg.batch
         self.policy, self.policy_fn, self.reset_fn = policy_fns(bundle, superset, cfg.num_flow_steps, cfg.noise_scale)
         self.depth = bundle.model.depth
-        self._run = make_rollout(env, self.policy_fn, self.b, replan_every=cfg.replan_every,
-                                 reset_fn=self.reset_fn, max_steps=cfg.max_steps)
+        self._run = make_rollout(env, self.policy_fn, self.b, reset_fn=self.reset_fn, **cfg.rollout_kwargs())
 
     def _args(self, rows, env_keys, k_pol):
         """Rollout arguments of one batch of (config, episode) rows (padded to ``b``)."""
