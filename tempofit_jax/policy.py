@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 from tempofit_jax.config import Pi0Config, TempoFitConfig
 from tempofit_jax.memory import state as mstate
-from tempofit_jax.memory.checks import check_array, check_positive_int
+from tempofit_jax.memory.checks import check_array, check_float_in, check_positive_int
 from tempofit_jax.memory.hook import TempoFitHook
 from tempofit_jax.memory.knobs import MemoryKnobs
 from tempofit_jax.models import pi0
@@ -38,14 +38,8 @@ Observation = pi0.Observation
 
 
 def check_noise_scale(field: str, value) -> float:
-    """``value`` as a float in [0, 1e3], or a ValueError naming ``field``."""
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{field}: expected a float >= 0, got {value!r}") from None
-    if isinstance(value, bool) or not (0.0 <= x <= 1e3):
-        raise ValueError(f"{field}: expected a finite float in [0, 1000], got {value!r}")
-    return x
+    """``value`` as a float in [0, 1000] (the flow sampler's noise scale), or a ValueError naming ``field``."""
+    return check_float_in(field, value, 0.0, 1e3)
 
 
 @flax.struct.dataclass

@@ -339,5 +339,5 @@ def test_bad_temporal_ensemble_raises(env):
     with pytest.raises(ValueError, match="temporal ensembling needs replan_every=1"):
         make_rollout(env, _chunky, B, replan_every=2, ensemble=TemporalEnsemble(0.1))
     for bad in (-1.0, float("nan"), True):
-        with pytest.raises(ValueError, match=r"TemporalEnsemble.coeff must be a finite float in \[0, 1000\]"):
+        with pytest.raises(ValueError, match=r"TemporalEnsemble.coeff: expected a finite float in \[0, 1000\]"):
             make_rollout(env, _chunky, B, replan_every=1, ensemble=TemporalEnsemble(bad))

@@ -34,6 +34,8 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from tempofit_jax.memory.checks import check_float_in
+
 
 class ActionPerturbation(NamedTuple):
     """Bursts of random translation injected into the executed actions.
@@ -106,9 +108,7 @@ class TemporalEnsemble(NamedTuple):
     coeff: float = 0.01
 
     def check(self) -> None:
-        c = self.coeff
-        if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0.0 <= float(c) <= 1e3:
-            raise ValueError(f"TemporalEnsemble.coeff must be a finite float in [0, 1000], got {c!r}")
+        check_float_in("TemporalEnsemble.coeff", self.coeff, 0.0, 1e3)
 
 
 def ensemble_init(n_episodes: int, horizon: int, adim: int):

@@ -50,3 +50,12 @@ def check_positive_int(name: str, value) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < 1:
         raise ValueError(f"{name}: expected a positive int, got {value!r}")
     return int(value)
+
+
+def check_float_in(name: str, value, lo: float, hi: float) -> float:
+    """Returns ``value`` as float, or raises if it is not a real number in [lo, hi] (NaN and
+    bools are refused)."""
+    ok = not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer, np.floating))
+    if not ok or not lo <= float(value) <= hi:
+        raise ValueError(f"{name}: expected a finite float in [{lo:g}, {hi:g}], got {value!r}")
+    return float(value)
