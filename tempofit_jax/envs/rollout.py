@@ -111,6 +111,17 @@ class TemporalEnsemble(NamedTuple):
         check_float_in("TemporalEnsemble.coeff", self.coeff, 0.0, 1e3)
 
 
+def check_ensemble(ensemble: TemporalEnsemble | None, replan_every: int, where: str) -> None:
+    """An ensemble's coefficient, and its one executed action per policy call (``replan_every=1``);
+    raises ValueError naming ``where`` otherwise (the rollout, or a config that builds one)."""
+    if ensemble is None:
+        return
+    ensemble.check()
+    if replan_every != 1:
+        raise ValueError(f"{where} needs replan_every=1 (temporal ensembling executes one ensembled "
+                         f"action per policy call), got replan_every={replan_every}")
+
+
 def ensemble_init(n_episodes: int, horizon: int, adim: int):
     """An empty ensemble buffer: (weighted sums [B, AH, A], weight sums [B, AH], counts [B, AH])
     for the next AH steps (index 0 = the step about to be executed)."""
@@ -230,12 +241,10 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         if replan_every != 1:
             raise ValueError(f"rollout: a takeover needs replan_every=1 (got {replan_every}): the "
                              "recorded actions must answer every state the learner reaches")
-    if ensemble is not None:
-        ensemble.check()
-        if replan_every != 1 or takeover is not None:
-            raise ValueError(f"rollout: temporal ensembling needs replan_every=1 and no takeover (got "
-                             f"replan_every={replan_every}, takeover={takeover is not None}): it "
-                             "executes one ensembled action per policy call")
+    check_ensemble(ensemble, replan_every, "rollout: temporal ensembling")
+    if ensemble is not None and takeover is not None:
+        raise ValueError("rollout: temporal ensembling does not combine with a takeover (the learner "
+                         "drives its own chunks)")
     max_steps = env.max_steps if max_steps is None else int(max_steps)
     if not 1 <= max_steps <= env.max_steps:
         raise ValueError(

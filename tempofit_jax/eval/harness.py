@@ -26,7 +26,7 @@ import numpy as np
 from tempofit_jax import sharding
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
-from tempofit_jax.envs.rollout import TemporalEnsemble, make_rollout
+from tempofit_jax.envs.rollout import TemporalEnsemble, check_ensemble, make_rollout
 from tempofit_jax.eval.results import Results, TaskResult
 from tempofit_jax.eval.variants import FrameStacking, is_memoryless
 from tempofit_jax.memory.knobs import can_share, knobs_for, superset_config
@@ -84,16 +84,14 @@ class EvalConfig:
             raise ValueError(f"EvalConfig: episodes, batch, replan_every must be >= 1, got "
                              f"{self.episodes}, {self.batch}, {self.replan_every}")
         check_noise_scale("EvalConfig.noise_scale", self.noise_scale)
-        if self.temporal_ensemble is not None:
-            TemporalEnsemble(self.temporal_ensemble).check()
-            if self.replan_every != 1:
-                raise ValueError(f"EvalConfig.temporal_ensemble={self.temporal_ensemble} needs replan_every=1 "
-                                 f"(one ensembled action per policy call), got replan_every={self.replan_every}")
+        check_ensemble(self.ensemble(), self.replan_every, f"EvalConfig.temporal_ensemble={self.temporal_ensemble}")
+
+    def ensemble(self) -> TemporalEnsemble | None:
+        return None if self.temporal_ensemble is None else TemporalEnsemble(self.temporal_ensemble)
 
     def rollout_kwargs(self) -> dict:
         """The ``make_rollout`` keywords of this config (re-planning, step budget, ensembling)."""
-        ens = None if self.temporal_ensemble is None else TemporalEnsemble(self.temporal_ensemble)
-        return dict(replan_every=self.replan_every, max_steps=self.max_steps, ensemble=ens)
+        return dict(replan_every=self.replan_every, max_steps=self.max_steps, ensemble=self.ensemble())
 
 
 def check_replan_every(replan_every: int, bundle, where: str) -> None:
