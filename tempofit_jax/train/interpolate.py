@@ -1,0 +1,124 @@
+"""Weight-space interpolation of two policies of one architecture (WiSE-FT, Wortsman et al. 2022).
+
+A fine-tune can gain on one task and lose on another. Averaging the weights of the base policy
+``a`` and of its fine-tune ``b``, ``(1 - alpha) * a + alpha * b``, often keeps most of the gain
+and loses less, at no training cost. The two must share an architecture, the normalisation
+statistics and the tokenizer. A fine-tune made with ``TrainConfig.init_from`` shares all three.
+
+:func:`interpolate_params` does the arithmetic on flat param dicts, in float64. It checks that
+the two trees have the same keys and that each leaf has the same shape.
+:func:`interpolate_bundles` reads two policy bundles (what ``train.loop.train`` writes),
+checks that they are compatible, and writes the mixed bundle atomically. Its
+``interpolate_info.json`` names the sources and ``alpha``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from tempofit_jax.convert.atomic import atomic_path, check_destination
+from tempofit_jax.convert.tree import as_flat, unflatten
+from tempofit_jax.train import checkpoint as ckpt
+from tempofit_jax.train.runinfo import git_commit, write_json
+
+# files that must be identical in both bundles (byte for byte, or as JSON where noted)
+SHARED_JSON = ("model_config.json", "norm_stats.json")
+SHARED_BYTES = ("tokenizer.model",)
+# the data section of train_config.json that decides how evaluation renders (bundle.env_defaults)
+SHARED_DATA_FIELDS = ("supersample",)
+
+
+def check_alpha(alpha: float, *, field: str = "alpha") -> float:
+    """``alpha`` as a float in [0, 1]; anything else is a ValueError naming ``field``."""
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not math.isfinite(alpha) \
+            or not 0.0 <= float(alpha) <= 1.0:
+        raise ValueError(f"{field} must be a finite number in [0, 1] (0 = the first policy, 1 = the second), "
+                         f"got {alpha!r}")
+    return float(alpha)
+
+
+def interpolate_params(a: dict, b: dict, alpha: float) -> dict:
+    """``(1 - alpha) * a + alpha * b`` leaf by leaf, computed in float64 and returned as float32
+    in ``a``'s nesting. ``a`` and ``b`` must hold the same keys with the same shapes."""
+    alpha = check_alpha(alpha)
+    fa, fb = as_flat(a), as_flat(b)
+    only_a, only_b = sorted(set(fa) - set(fb)), sorted(set(fb) - set(fa))
+    if only_a or only_b:
+        raise ValueError(f"the two param trees differ: only in the first {only_a[:5]}"
+                         f"{' ...' if len(only_a) > 5 else ''}, only in the second {only_b[:5]}"
+                         f"{' ...' if len(only_b) > 5 else ''}")
+    out = {}
+    for k in fa:
+        x, y = np.asarray(fa[k]), np.asarray(fb[k])
+        if x.shape != y.shape:
+            raise ValueError(f"param {k!r}: shape {x.shape} in the first tree, {y.shape} in the second")
+        for name, v in (("first", x), ("second", y)):
+            if not np.issubdtype(v.dtype, np.floating) and v.dtype.name != "bfloat16":
+                raise ValueError(f"param {k!r}: expected a floating dtype in the {name} tree, got {v.dtype}")
+        mixed = (1.0 - alpha) * x.astype(np.float64) + alpha * y.astype(np.float64)
+        out[k] = mixed.astype(np.float32)
+    nested = any(isinstance(v, Mapping) for v in a.values())
+    return unflatten(out) if nested else out
+
+
+def _check_compatible(a: Path, b: Path) -> None:
+    for name in SHARED_JSON + SHARED_BYTES + ("params",):
+        for p in (a, b):
+            if not (p / name).exists():
+                raise FileNotFoundError(f"policy bundle {p}: missing {name}")
+    for name in SHARED_JSON:
+        ja, jb = (json.loads((p / name).read_text()) for p in (a, b))
+        if ja != jb:
+            diff = sorted(k for k in set(ja) | set(jb) if ja.get(k) != jb.get(k))
+            raise ValueError(f"{name} differs between {a} and {b} (fields {diff}); interpolation needs one "
+                             "architecture and one normalisation (a fine-tune made with TrainConfig.init_from)")
+    for name in SHARED_BYTES:
+        if (a / name).read_bytes() != (b / name).read_bytes():
+            raise ValueError(f"{name} differs between {a} and {b}: the two policies tokenize prompts differently")
+    data = []
+    for p in (a, b):
+        tc = p / "train_config.json"
+        d = json.loads(tc.read_text()).get("data", {}) if tc.exists() else {}
+        data.append({k: d.get(k, 1 if k == "supersample" else None) for k in SHARED_DATA_FIELDS})
+    if data[0] != data[1]:
+        raise ValueError(f"train_config.json: the two policies were trained on images rendered differently "
+                         f"({data[0]} in {a}, {data[1]} in {b})")
+
+
+def interpolate_bundles(a: str | os.PathLike, b: str | os.PathLike, alpha: float, dst: str | os.PathLike,
+                        *, dtype: str = "bfloat16", force: bool = False) -> Path:
+    """Write the bundle ``(1 - alpha) * a + alpha * b`` to ``dst`` (params exported in ``dtype``).
+
+    ``model_config.json``, ``norm_stats.json`` and ``tokenizer.model`` must be identical in ``a``
+    and ``b``, and so must the rendering settings in their ``train_config.json``. ``dst`` gets
+    these files, ``b``'s ``train_config.json``, and ``interpolate_info.json``. An existing
+    ``dst`` is an error unless ``force``; a failure leaves no partial ``dst``.
+    """
+    alpha = check_alpha(alpha)
+    if dtype not in ("bfloat16", "float32"):
+        raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {dtype!r}")
+    a, b, dst = Path(a), Path(b), Path(dst)
+    check_destination(dst, force)
+    _check_compatible(a, b)
+    mixed = interpolate_params(ckpt.load_params(a / "params", dtype="float32"),
+                               ckpt.load_params(b / "params", dtype="float32"), alpha)
+    with atomic_path(dst, force=force) as tmp:
+        tmp.mkdir()
+        ckpt.export_params(mixed, tmp / "params", dtype=jnp.bfloat16 if dtype == "bfloat16" else jnp.float32)
+        for name in SHARED_JSON + SHARED_BYTES:
+            shutil.copyfile(a / name, tmp / name)
+        if (b / "train_config.json").exists():
+            shutil.copyfile(b / "train_config.json", tmp / "train_config.json")
+        write_json({"first": str(a), "second": str(b), "alpha": alpha,
+                    "formula": "(1 - alpha) * first + alpha * second", "export_dtype": dtype,
+                    "params_bytes": ckpt.dir_size_bytes(tmp / "params"), **git_commit()},
+                   tmp / "interpolate_info.json")
+    return dst
