@@ -15,7 +15,6 @@ checks that they are compatible, and writes the mixed bundle atomically. Its
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 from collections.abc import Mapping
@@ -26,6 +25,7 @@ import numpy as np
 
 from tempofit_jax.convert.atomic import atomic_path, check_destination
 from tempofit_jax.convert.tree import as_flat, unflatten
+from tempofit_jax.memory.checks import check_float_in
 from tempofit_jax.train import checkpoint as ckpt
 from tempofit_jax.train.runinfo import git_commit, write_json
 
@@ -38,11 +38,11 @@ SHARED_DATA_FIELDS = ("supersample",)
 
 def check_alpha(alpha: float, *, field: str = "alpha") -> float:
     """``alpha`` as a float in [0, 1]; anything else is a ValueError naming ``field``."""
-    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not math.isfinite(alpha) \
-            or not 0.0 <= float(alpha) <= 1.0:
+    try:
+        return check_float_in(field, alpha, 0.0, 1.0)
+    except ValueError as e:
         raise ValueError(f"{field} must be a finite number in [0, 1] (0 = the first policy, 1 = the second), "
-                         f"got {alpha!r}")
-    return float(alpha)
+                         f"got {alpha!r}") from e
 
 
 def interpolate_params(a: dict, b: dict, alpha: float) -> dict:
