@@ -8,7 +8,7 @@ import pytest
 
 from tempofit_jax.serving.normalize import load_norm_stats as serving_load
 from tempofit_jax.serving.normalize import normalize as serving_normalize
-from tempofit_jax.train.data import gather_frames, make_frame_data, sample_frames
+from tempofit_jax.train.data import concat_frames, gather_frames, make_frame_data, sample_frames
 from tempofit_jax.train.normalize import (compute_norm_stats, load_norm_stats, normalize, save_norm_stats,
                                           unnormalize)
 
@@ -59,6 +59,39 @@ def test_frame_data_rejects_bad_input():
         make_frame_data(**{**good, "images": {"base": np.zeros((n, 4, 4, 3), np.float32)}})
     with pytest.raises(ValueError, match="not contiguous"):
         make_frame_data(**{**good, "episode_id": np.array([0, 1, 0, 1])})
+
+
+def test_concat_frames_keeps_episodes_whole():
+    """Two parts concatenated equal the frames built from the raw arrays at once (episode ids made
+    distinct), and a chunk at the end of part 0 never reads into part 1."""
+    rng = np.random.default_rng(0)
+
+    def raw(n, ep):
+        return dict(images={"base": rng.integers(0, 255, (n, 4, 4, 3), dtype=np.uint8),
+                            "wrist": rng.integers(0, 255, (n, 4, 4, 3), dtype=np.uint8)},
+                    state=rng.normal(size=(n, 3)).astype(np.float32), actions=rng.normal(size=(n, 2)).astype(np.float32),
+                    tokens=rng.integers(0, 9, (n, 5)).astype(np.int32), token_mask=rng.random((n, 5)) < 0.5,
+                    episode_id=np.asarray(ep), task=rng.integers(0, 3, n))
+
+    a, b = raw(5, [0, 0, 0, 1, 1]), raw(4, [0, 0, 1, 1])  # both parts number their episodes from 0
+    got = concat_frames([make_frame_data(**a), make_frame_data(**b)])
+    both = {k: ({c: np.concatenate([a[k][c], b[k][c]]) for c in a[k]} if k == "images" else np.concatenate([a[k], b[k]]))
+            for k in a}
+    both["episode_id"] = np.concatenate([a["episode_id"], b["episode_id"] + 10])
+    want = make_frame_data(**both)
+    for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        assert np.asarray(x).dtype == np.asarray(y).dtype
+    np.testing.assert_array_equal(np.asarray(got.episode_end), [3, 3, 3, 5, 5, 7, 7, 9, 9])
+    chunk = gather_frames(got, np.array([4]), horizon=4)["actions"][0]
+    np.testing.assert_array_equal(np.asarray(chunk), np.repeat(a["actions"][4:5], 4, 0))
+
+    with pytest.raises(ValueError, match="part 1 holds"):
+        concat_frames([make_frame_data(**a), make_frame_data(**{**b, "state": np.zeros((4, 2), np.float32)})])
+    with pytest.raises(ValueError, match="part 1 holds"):
+        concat_frames([make_frame_data(**a), make_frame_data(**{**b, "images": {"base": b["images"]["base"]}})])
+    with pytest.raises(ValueError, match="no FrameData"):
+        concat_frames([])
 
 
 @pytest.mark.parametrize("mode", ["quantile", "zscore"])

@@ -332,3 +332,46 @@ def test_train_step_compiled_during_the_demos(first_run):
     assert info["train_step_precompiled"] is False and "no compiler today" in info["precompile_error"]
     with pytest.raises(ValueError, match="no norm stats before the demos"):
         prepare_training(dataclasses.replace(base, out_dir=str(tmp / "fresh")), tokenizer, spec)
+
+
+def test_extra_demos_aggregate_earlier_rounds(first_run, tmp_path):
+    """``TrainArgs.extra_demos`` trains on this run's demos plus earlier caches (DAgger's dataset
+    aggregation): the frames add up, the run records its sources, the own cache keeps only this
+    run's demos; a cache of another layout, task list or tokenizer is refused by name."""
+    from tempofit_jax.train.configs import get_config
+    from tempofit_jax.train.job import load_extra_demos, make_envs, save_frames
+    from tempofit_jax.train.loop import FrameSpec
+    from tempofit_jax.train.text import SuiteTokenizer
+
+    tmp, _ = first_run
+    cache = tmp / "demos.npz"
+    own = load_frames(cache)
+    args = _args(tmp, 3)
+    job = run(dataclasses.replace(args, train=dataclasses.replace(args.train, out_dir=str(tmp_path / "agg")),
+                                  extra_demos=(cache, cache)), echo=lambda s: None)
+    info = json.loads((job / "run_info.json").read_text())
+    assert info["frames"] == 3 * own.n_frames and info["own_frames"] == own.n_frames
+    assert info["episodes"] == 3 * int(np.unique(np.asarray(own.episode_end)).size)
+    assert [r["frames"] for r in info["extra_demos"]] == [own.n_frames] * 2
+    assert info["extra_demos"][0]["path"] == str(cache)
+    assert load_frames(cache).n_frames == own.n_frames  # the run's own cache is not rewritten with the extras
+
+    tokenizer = SuiteTokenizer.load(TrainArgs().tokenizer)
+    envs = make_envs(tokenizer, get_config("pi05_small_test"), (TASK,), max_steps=15)
+    spec = FrameSpec.of(own)
+    assert load_extra_demos([cache], envs, spec)[0].n_frames == own.n_frames
+
+    def bad(name, **change):
+        d = dataclasses.replace(own, **change)
+        save_frames(d, tmp_path / name)
+        return tmp_path / name
+
+    with pytest.raises(ValueError, match="extra_demos.*tokens.npz.*not instructions of 'stove_toggle'"):
+        load_extra_demos([bad("tokens.npz", tokens=np.asarray(own.tokens) + 1)], envs, spec)
+    with pytest.raises(ValueError, match="extra_demos.*task indices 1..1.*1 tasks"):
+        load_extra_demos([bad("task.npz", task=np.ones_like(np.asarray(own.task)))], envs, spec)
+    small = {c: np.asarray(im)[:, :16, :16] for c, im in own.images.items()}
+    with pytest.raises(ValueError, match="extra_demos.*small.npz holds frames.*image_size=16"):
+        load_extra_demos([bad("small.npz", images=small)], envs, spec)
+    with pytest.raises(FileNotFoundError, match="extra_demos.*nowhere.npz"):
+        load_extra_demos([tmp_path / "nowhere.npz"], envs, spec)

@@ -97,6 +97,35 @@ def make_frame_data(images: dict, state, actions, tokens, token_mask, episode_id
     )
 
 
+def concat_frames(parts) -> FrameData:
+    """Concatenate ``FrameData`` sets into one (numpy-backed), e.g. the demos of several DAgger
+    rounds (dataset aggregation). Every part must hold the same cameras at the same image size,
+    and the same state, action and token sizes; each part's ``episode_end`` is shifted by the
+    frames before it, so episodes stay whole and never run into the next part."""
+    parts = list(parts)
+    if not parts:
+        raise ValueError("concat_frames: no FrameData given")
+
+    def sig(d):
+        return (tuple((c, tuple(np.shape(im)[1:])) for c, im in d.images.items()), np.shape(d.state)[1:],
+                np.shape(d.actions)[1:], np.shape(d.tokens)[1:])
+
+    want = sig(parts[0])
+    for i, d in enumerate(parts[1:], 1):
+        if sig(d) != want:
+            raise ValueError(f"concat_frames: part {i} holds (cameras+image shapes, state, actions, tokens) "
+                             f"{sig(d)}; part 0 holds {want}")
+    offsets = np.cumsum([0] + [d.n_frames for d in parts[:-1]])
+    cat = lambda f: np.concatenate([np.asarray(getattr(d, f)) for d in parts])
+    return FrameData(
+        images={c: np.concatenate([np.asarray(d.images[c]) for d in parts]) for c in parts[0].images},
+        state=cat("state"), actions=cat("actions"), tokens=cat("tokens"), token_mask=cat("token_mask"),
+        episode_end=np.concatenate([np.asarray(d.episode_end, np.int64) + o for d, o in zip(parts, offsets)]
+                                   ).astype(np.int32),
+        task=cat("task"),
+    )
+
+
 def chunk_indices(idx: Array, episode_end: Array, horizon: int) -> Array:
     """idx [B] frame indices -> [B, horizon] indices of the chunk, clamped to the episode's last frame."""
     steps = idx[:, None] + jnp.arange(horizon)[None, :]

@@ -14,7 +14,7 @@ from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.envs import EnvConfig, make_env
 from tempofit_jax.eval.adapter import task_tokenizer
 from tempofit_jax.train.configs import TrainConfig, get_config
-from tempofit_jax.train.data import FrameData, make_frame_data
+from tempofit_jax.train.data import FrameData, concat_frames, make_frame_data
 from tempofit_jax.train.demos import LearnerTakeover, generate_demos
 from tempofit_jax.train.loop import FrameSpec, prepare_training, resolve_norm_stats, train
 from tempofit_jax.train.text import SUITE_TOKENIZER, SuiteTokenizer, train_suite_tokenizer
@@ -29,7 +29,12 @@ class TrainArgs:
       tokenizer: SentencePiece model for the prompts.
       make_tokenizer: (re)train the suite tokenizer into ``tokenizer`` first.
       demo_cache: an ``.npz`` of demo frames: read if it exists, else written after generation
-        (lets a resumed run skip the simulation).
+        (lets a resumed run skip the simulation). It holds this run's own demos only.
+      extra_demos: further demo caches (``.npz`` files that ``demo_cache`` wrote, e.g. an earlier
+        DAgger round's) trained on together with this run's demos: DAgger's dataset aggregation,
+        which keeps what earlier rounds' data taught. Each must hold the run's frame layout
+        (cameras, image size, state, action and token sizes), and each frame's instruction tokens
+        must be ones that the run's env gives that frame's task (so task order and tokenizer match).
       max_steps: cap on each demo episode's control steps (None = the task's default; tests).
       progress: show progress bars.
       job_budget_s: wall-clock cap (seconds) on the whole job: the optimizer loop gets what is
@@ -50,6 +55,7 @@ class TrainArgs:
     tokenizer: Path = SUITE_TOKENIZER
     make_tokenizer: bool = False
     demo_cache: Path | None = None
+    extra_demos: tuple[Path, ...] = ()
     max_steps: int | None = None
     progress: bool = True
     compile_workers: int = 0
@@ -139,6 +145,36 @@ def learner_takeover(cfg, envs: dict, echo=print):
                            d.takeover_max_frac)
 
 
+def load_extra_demos(paths, envs: dict, spec: "FrameSpec") -> list[FrameData]:
+    """The ``TrainArgs.extra_demos`` caches, each checked against the run: the frame layout
+    ``spec``, and every frame's task index and instruction tokens against ``envs`` (task name ->
+    Env, in ``DataConfig.tasks`` order)."""
+    names = list(envs)
+    out = []
+    for p in paths:
+        p = Path(p)
+        if not p.is_file():
+            raise FileNotFoundError(f"TrainArgs.extra_demos: {p} is not a file (expected a demo cache .npz)")
+        d = load_frames(p)
+        if (got := FrameSpec.of(d)) != spec:
+            raise ValueError(f"TrainArgs.extra_demos: {p} holds frames {got}; this run's are {spec}")
+        task = np.asarray(d.task)
+        if task.min() < 0 or task.max() >= len(names):
+            raise ValueError(f"TrainArgs.extra_demos: {p} has task indices {task.min()}..{task.max()}; "
+                             f"DataConfig.tasks has {len(names)} tasks {names}")
+        tokens = np.asarray(d.tokens)
+        for t in np.unique(task):
+            table = np.asarray(envs[names[t]].token_table)
+            rows = np.unique(tokens[task == t], axis=0)
+            known = (rows[:, None, :] == table[None, :, :]).all(-1).any(-1)
+            if not known.all():
+                raise ValueError(f"TrainArgs.extra_demos: {p}: {int((~known).sum())} of the instruction token rows "
+                                 f"of task index {t} are not instructions of {names[t]!r} under this run's "
+                                 "tokenizer (another task order, or another tokenizer)")
+        out.append(d)
+    return out
+
+
 def run(args: TrainArgs, echo=print) -> Path:
     """The whole job; returns the run directory."""
     from tqdm.auto import tqdm
@@ -185,6 +221,17 @@ def run(args: TrainArgs, echo=print) -> Path:
     echo(f"demos: {data.n_frames} frames in {demo_s:.1f} s")
     info = {"data_config": dataclasses.asdict(cfg.data), "demo_seconds": demo_s, "demo_max_steps": args.max_steps,
             "demo_stats": [s.to_json() for s in demo_stats] if demo_stats else "from cache"}
+    if args.extra_demos:
+        envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps, supersample=cfg.data.supersample)
+        extra = load_extra_demos(args.extra_demos, envs, FrameSpec.of(data))
+        info["own_frames"] = data.n_frames
+        info["extra_demos"] = [{"path": str(p), "frames": d.n_frames,
+                                "episodes": int(np.unique(np.asarray(d.episode_end)).size)}
+                               for p, d in zip(args.extra_demos, extra)]
+        for r in info["extra_demos"]:
+            echo(f"  + {r['frames']} frames ({r['episodes']} episodes) from {r['path']}")
+        data = concat_frames([data, *extra])
+        echo(f"demos with the extra caches: {data.n_frames} frames")
     if args.job_budget_s is not None:
         left = args.job_budget_s - (time.time() - t_job) - args.export_reserve_s
         if left <= 0:
