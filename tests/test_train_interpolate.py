@@ -54,6 +54,14 @@ def test_interpolate_params_matches_float64():
     got = as_flat(interp.interpolate_params(a16, b, 0.25))
     want = 0.75 * as_flat(a16)["enc/w"].astype(np.float64) + 0.25 * as_flat(b)["enc/w"]
     np.testing.assert_allclose(got["enc/w"], want, rtol=1e-6, atol=1e-7)
+    # a bfloat16 result is the float32 mix rounded once more, leaf for leaf
+    f32 = as_flat(interp.interpolate_params(a16, b, 0.25))
+    bf = as_flat(interp.interpolate_params(a16, b, 0.25, dtype="bfloat16"))
+    for k in f32:
+        assert bf[k].dtype == ml_dtypes.bfloat16
+        np.testing.assert_array_equal(bf[k].view(np.uint16), f32[k].astype(ml_dtypes.bfloat16).view(np.uint16))
+    with pytest.raises(ValueError, match="dtype must be 'bfloat16' or 'float32', got 'float16'"):
+        interp.interpolate_params(a, b, 0.5, dtype="float16")
 
 
 @pytest.mark.parametrize("alpha", [-0.1, 1.5, float("nan"), float("inf"), True, "0.5", None])

@@ -5,8 +5,8 @@ A fine-tune can gain on one task and lose on another. Averaging the weights of t
 and loses less, at no training cost. The two must share an architecture, the normalisation
 statistics and the tokenizer. A fine-tune made with ``TrainConfig.init_from`` shares all three.
 
-:func:`interpolate_params` does the arithmetic on flat param dicts, in float64. It checks that
-the two trees have the same keys and that each leaf has the same shape.
+:func:`interpolate_params` does the arithmetic on flat param dicts, in float64, one leaf at a
+time. It checks that the two trees have the same keys and that each leaf has the same shape.
 :func:`interpolate_bundles` reads two policy bundles (what ``train.loop.train`` writes),
 checks that they are compatible, and writes the mixed bundle atomically. Its
 ``interpolate_info.json`` names the sources and ``alpha``.
@@ -45,10 +45,16 @@ def check_alpha(alpha: float, *, field: str = "alpha") -> float:
                          f"got {alpha!r}") from e
 
 
-def interpolate_params(a: dict, b: dict, alpha: float) -> dict:
-    """``(1 - alpha) * a + alpha * b`` leaf by leaf, computed in float64 and returned as float32
-    in ``a``'s nesting. ``a`` and ``b`` must hold the same keys with the same shapes."""
+def interpolate_params(a: dict, b: dict, alpha: float, *, dtype="float32") -> dict:
+    """``(1 - alpha) * a + alpha * b`` leaf by leaf, computed in float64, rounded to float32 and
+    returned in ``dtype`` ("float32" or "bfloat16") in ``a``'s nesting. ``a`` and ``b`` must hold
+    the same keys with the same shapes. Only one leaf is held in float64 at a time, so the peak
+    host memory is the two inputs plus the output in ``dtype`` (a full-size π0.5 in bfloat16:
+    ≈ 3 × 6 GB, where float32 copies of all three would need ≈ 3 × 12 GB)."""
     alpha = check_alpha(alpha)
+    if dtype not in ("bfloat16", "float32"):
+        raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {dtype!r}")
+    out_dtype = jnp.bfloat16 if dtype == "bfloat16" else np.float32
     fa, fb = as_flat(a), as_flat(b)
     only_a, only_b = sorted(set(fa) - set(fb)), sorted(set(fb) - set(fa))
     if only_a or only_b:
@@ -64,7 +70,8 @@ def interpolate_params(a: dict, b: dict, alpha: float) -> dict:
             if not np.issubdtype(v.dtype, np.floating) and v.dtype.name != "bfloat16":
                 raise ValueError(f"param {k!r}: expected a floating dtype in the {name} tree, got {v.dtype}")
         mixed = (1.0 - alpha) * x.astype(np.float64) + alpha * y.astype(np.float64)
-        out[k] = mixed.astype(np.float32)
+        out[k] = mixed.astype(np.float32).astype(out_dtype)
+        del mixed
     nested = any(isinstance(v, Mapping) for v in a.values())
     return unflatten(out) if nested else out
 
@@ -108,8 +115,9 @@ def interpolate_bundles(a: str | os.PathLike, b: str | os.PathLike, alpha: float
     a, b, dst = Path(a), Path(b), Path(dst)
     check_destination(dst, force)
     _check_compatible(a, b)
-    mixed = interpolate_params(ckpt.load_params(a / "params", dtype="float32"),
-                               ckpt.load_params(b / "params", dtype="float32"), alpha)
+    # the params in their stored dtype (bfloat16 for an exported bundle): no float32 copies
+    mixed = interpolate_params(ckpt.load_params(a / "params", dtype=None),
+                               ckpt.load_params(b / "params", dtype=None), alpha, dtype=dtype)
     with atomic_path(dst, force=force) as tmp:
         tmp.mkdir()
         ckpt.export_params(mixed, tmp / "params", dtype=jnp.bfloat16 if dtype == "bfloat16" else jnp.float32)
