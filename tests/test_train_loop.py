@@ -375,3 +375,9 @@ def test_extra_demos_aggregate_earlier_rounds(first_run, tmp_path):
         load_extra_demos([bad("small.npz", images=small)], envs, spec)
     with pytest.raises(FileNotFoundError, match="extra_demos.*nowhere.npz"):
         load_extra_demos([tmp_path / "nowhere.npz"], envs, spec)
+    # the job checks the extra caches before it simulates anything: no demo cache, no run dir
+    never = dataclasses.replace(args, train=dataclasses.replace(args.train, out_dir=str(tmp_path / "never")),
+                                demo_cache=tmp_path / "never.npz", extra_demos=(cache, tmp_path / "tokens.npz"))
+    with pytest.raises(ValueError, match="extra_demos.*tokens.npz"):
+        run(never, echo=lambda s: None)
+    assert not (tmp_path / "never.npz").exists() and not (tmp_path / "never").exists()
