@@ -45,6 +45,13 @@ def check_alpha(alpha: float, *, field: str = "alpha") -> float:
                          f"got {alpha!r}") from e
 
 
+def _export_dtype(dtype: str):
+    """The numpy dtype of an export ``dtype`` name ("bfloat16" or "float32")."""
+    if dtype not in ("bfloat16", "float32"):
+        raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {dtype!r}")
+    return jnp.bfloat16 if dtype == "bfloat16" else np.float32
+
+
 def interpolate_params(a: dict, b: dict, alpha: float, *, dtype="float32") -> dict:
     """``(1 - alpha) * a + alpha * b`` leaf by leaf, computed in float64, rounded to float32 and
     returned in ``dtype`` ("float32" or "bfloat16") in ``a``'s nesting. ``a`` and ``b`` must hold
@@ -52,9 +59,7 @@ def interpolate_params(a: dict, b: dict, alpha: float, *, dtype="float32") -> di
     host memory is the two inputs plus the output in ``dtype`` (a full-size π0.5 in bfloat16:
     ≈ 3 × 6 GB, where float32 copies of all three would need ≈ 3 × 12 GB)."""
     alpha = check_alpha(alpha)
-    if dtype not in ("bfloat16", "float32"):
-        raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {dtype!r}")
-    out_dtype = jnp.bfloat16 if dtype == "bfloat16" else np.float32
+    out_dtype = _export_dtype(dtype)
     fa, fb = as_flat(a), as_flat(b)
     only_a, only_b = sorted(set(fa) - set(fb)), sorted(set(fb) - set(fa))
     if only_a or only_b:
@@ -110,8 +115,7 @@ def interpolate_bundles(a: str | os.PathLike, b: str | os.PathLike, alpha: float
     ``dst`` is an error unless ``force``; a failure leaves no partial ``dst``.
     """
     alpha = check_alpha(alpha)
-    if dtype not in ("bfloat16", "float32"):
-        raise ValueError(f"dtype must be 'bfloat16' or 'float32', got {dtype!r}")
+    out_dtype = _export_dtype(dtype)  # refused before anything is read
     a, b, dst = Path(a), Path(b), Path(dst)
     check_destination(dst, force)
     _check_compatible(a, b)
@@ -120,7 +124,7 @@ def interpolate_bundles(a: str | os.PathLike, b: str | os.PathLike, alpha: float
                                ckpt.load_params(b / "params", dtype=None), alpha, dtype=dtype)
     with atomic_path(dst, force=force) as tmp:
         tmp.mkdir()
-        ckpt.export_params(mixed, tmp / "params", dtype=jnp.bfloat16 if dtype == "bfloat16" else jnp.float32)
+        ckpt.export_params(mixed, tmp / "params", dtype=out_dtype)
         for name in SHARED_JSON + SHARED_BYTES:
             shutil.copyfile(a / name, tmp / name)
         if (b / "train_config.json").exists():

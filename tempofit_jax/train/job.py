@@ -189,20 +189,24 @@ def run(args: TrainArgs, echo=print) -> Path:
     if cfg.data.image_size != model_cfg.siglip.image_size:
         raise ValueError(f"TrainConfig.data.image_size={cfg.data.image_size} but model {cfg.model!r} "
                          f"takes {model_cfg.siglip.image_size} px images")
-    t0 = time.time()
-    demo_stats, prep, envs, extra = None, None, None, []
+    cached = args.demo_cache is not None and Path(args.demo_cache).exists()
+    envs = None
+    if args.extra_demos or not cached:
+        envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps, supersample=cfg.data.supersample)
+    extra, extra_info = [], []
     if args.extra_demos:
         # checked before any simulation, so that a wrong cache costs seconds, not the demos' minutes
-        envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps, supersample=cfg.data.supersample)
         extra = load_extra_demos(args.extra_demos, envs, FrameSpec.of_env(next(iter(envs.values()))))
-        for p, d in zip(args.extra_demos, extra):
-            echo(f"extra demos: {d.n_frames} frames ({np.unique(np.asarray(d.episode_end)).size} episodes) from {p}")
-    if args.demo_cache is not None and Path(args.demo_cache).exists():
+        extra_info = [{"path": str(p), "frames": d.n_frames, "episodes": int(np.unique(np.asarray(d.episode_end)).size)}
+                      for p, d in zip(args.extra_demos, extra)]
+        for r in extra_info:
+            echo(f"extra demos: {r['frames']} frames ({r['episodes']} episodes) from {r['path']}")
+    t0 = time.time()
+    demo_stats, prep = None, None
+    if cached:
         data = load_frames(Path(args.demo_cache))
         echo(f"read {data.n_frames} demo frames from {args.demo_cache}")
     else:
-        if envs is None:
-            envs = make_envs(tokenizer, model_cfg, cfg.data.tasks, args.max_steps, supersample=cfg.data.supersample)
         workers = args.compile_workers or min(len(envs), os.cpu_count() or 1)
         norm = resolve_norm_stats(cfg) if args.precompile_train_step else None
         if norm is not None:
@@ -229,10 +233,7 @@ def run(args: TrainArgs, echo=print) -> Path:
     info = {"data_config": dataclasses.asdict(cfg.data), "demo_seconds": demo_s, "demo_max_steps": args.max_steps,
             "demo_stats": [s.to_json() for s in demo_stats] if demo_stats else "from cache"}
     if extra:
-        info["own_frames"] = data.n_frames
-        info["extra_demos"] = [{"path": str(p), "frames": d.n_frames,
-                                "episodes": int(np.unique(np.asarray(d.episode_end)).size)}
-                               for p, d in zip(args.extra_demos, extra)]
+        info["own_frames"], info["extra_demos"] = data.n_frames, extra_info
         data = concat_frames([data, *extra])
         echo(f"demos with the extra caches: {data.n_frames} frames")
     if args.job_budget_s is not None:
