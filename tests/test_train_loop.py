@@ -373,6 +373,16 @@ def test_extra_demos_aggregate_earlier_rounds(first_run, tmp_path):
     small = {c: np.asarray(im)[:, :16, :16] for c, im in own.images.items()}
     with pytest.raises(ValueError, match="extra_demos.*small.npz holds frames.*image_size=16"):
         load_extra_demos([bad("small.npz", images=small)], envs, spec)
+    # the rendering setting is recorded; the image shape alone cannot tell it
+    save_frames(own, tmp_path / "ss2.npz", supersample=2)
+    with pytest.raises(ValueError, match="extra_demos.*ss2.npz.*supersample=2.*supersample=1"):
+        load_extra_demos([tmp_path / "ss2.npz"], envs, spec)
+    assert load_frames(tmp_path / "ss2.npz", supersample=2).n_frames == own.n_frames
+    with np.load(tmp_path / "ss2.npz") as z:  # a cache from before the setting was recorded reads as 1
+        np.savez(tmp_path / "legacy.npz", **{k: z[k] for k in z.files if not k.startswith("meta/")})
+    assert load_frames(tmp_path / "legacy.npz", supersample=1).n_frames == own.n_frames
+    with pytest.raises(ValueError, match="legacy.npz.*supersample=1.*supersample=2"):
+        load_frames(tmp_path / "legacy.npz", supersample=2)
     with pytest.raises(FileNotFoundError, match="extra_demos.*nowhere.npz"):
         load_extra_demos([tmp_path / "nowhere.npz"], envs, spec)
     # the job checks the extra caches before it simulates anything: no demo cache, no run dir
@@ -381,3 +391,9 @@ def test_extra_demos_aggregate_earlier_rounds(first_run, tmp_path):
     with pytest.raises(ValueError, match="extra_demos.*tokens.npz"):
         run(never, echo=lambda s: None)
     assert not (tmp_path / "never.npz").exists() and not (tmp_path / "never").exists()
+    # nor does it train on its own cache if that was rendered with another setting
+    other = dataclasses.replace(args, train=dataclasses.replace(args.train, out_dir=str(tmp_path / "other")),
+                                demo_cache=tmp_path / "ss2.npz")
+    with pytest.raises(ValueError, match="ss2.npz.*supersample=2.*DataConfig.supersample"):
+        run(other, echo=lambda s: None)
+    assert not (tmp_path / "other").exists()

@@ -68,20 +68,38 @@ class TrainArgs:
 _FIELDS = ("state", "actions", "tokens", "token_mask", "episode_end", "task")
 
 
-def save_frames(data: FrameData, path: Path) -> None:
-    """Uncompressed npz of the frames, written atomically."""
+def save_frames(data: FrameData, path: Path, *, supersample: int = 1) -> None:
+    """Uncompressed npz of the frames, written atomically, with the rendering setting the images
+    were made with (``EnvConfig.supersample``: the image shape cannot tell it)."""
     arrays = {f: np.asarray(getattr(data, f)) for f in _FIELDS}
     arrays.update({f"images/{c}": np.asarray(v) for c, v in data.images.items()})
+    arrays["meta/supersample"] = np.asarray(supersample, np.int32)
     with atomic_path(path, force=True) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
 
 
-def load_frames(path: Path) -> FrameData:
+def cache_supersample(z, path) -> int:
+    """The ``EnvConfig.supersample`` a demo cache's images were rendered with. Caches written
+    before it was recorded hold no ``meta/supersample``; every one of them was rendered at 1."""
+    if "meta/supersample" not in z.files:
+        return 1
+    k = z["meta/supersample"]
+    if k.shape != () or not np.issubdtype(k.dtype, np.integer):
+        raise ValueError(f"demo cache {path}: meta/supersample must be an integer scalar, got {k.dtype}{list(k.shape)}")
+    return int(k)
+
+
+def load_frames(path: Path, *, supersample: int | None = None) -> FrameData:
+    """The frames of a ``save_frames`` cache. ``supersample``: the rendering setting the caller's
+    envs use; a cache rendered otherwise is refused (None: not checked)."""
     with np.load(path) as z:
         missing = [f for f in _FIELDS if f not in z]
         if missing:
             raise ValueError(f"demo cache {path}: missing arrays {missing}")
+        if supersample is not None and (got := cache_supersample(z, path)) != supersample:
+            raise ValueError(f"demo cache {path}: its images were rendered with supersample={got}; this run "
+                             f"renders with supersample={supersample} (DataConfig.supersample)")
         # episode ids from the stored episode ends (one id per distinct end)
         _, episode_id = np.unique(z["episode_end"], return_inverse=True)
         return make_frame_data({k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("images/")},
@@ -147,15 +165,19 @@ def learner_takeover(cfg, envs: dict, echo=print):
 
 def load_extra_demos(paths, envs: dict, spec: "FrameSpec") -> list[FrameData]:
     """The ``TrainArgs.extra_demos`` caches, each checked against the run: the frame layout
-    ``spec``, and every frame's task index and instruction tokens against ``envs`` (task name ->
-    Env, in ``DataConfig.tasks`` order)."""
+    ``spec``, the rendering setting (``EnvConfig.supersample``) of ``envs``, and every frame's
+    task index and instruction tokens against ``envs`` (task name -> Env, in ``DataConfig.tasks``
+    order)."""
     names = list(envs)
     out = []
     for p in paths:
         p = Path(p)
         if not p.is_file():
             raise FileNotFoundError(f"TrainArgs.extra_demos: {p} is not a file (expected a demo cache .npz)")
-        d = load_frames(p)
+        try:
+            d = load_frames(p, supersample=next(iter(envs.values())).config.supersample)
+        except ValueError as e:
+            raise ValueError(f"TrainArgs.extra_demos: {e}") from None
         if (got := FrameSpec.of(d)) != spec:
             raise ValueError(f"TrainArgs.extra_demos: {p} holds frames {got}; this run's are {spec}")
         task = np.asarray(d.task)
@@ -204,7 +226,7 @@ def run(args: TrainArgs, echo=print) -> Path:
     t0 = time.time()
     demo_stats, prep = None, None
     if cached:
-        data = load_frames(Path(args.demo_cache))
+        data = load_frames(Path(args.demo_cache), supersample=cfg.data.supersample)
         echo(f"read {data.n_frames} demo frames from {args.demo_cache}")
     else:
         workers = args.compile_workers or min(len(envs), os.cpu_count() or 1)
@@ -227,7 +249,7 @@ def run(args: TrainArgs, echo=print) -> Path:
             echo(f"  {s.task} [{s.kind}]: expert solved {s.solved}/{s.simulated}, kept {s.kept} episodes, "
                  f"{s.frames} frames{drove}")
         if args.demo_cache is not None:
-            save_frames(data, Path(args.demo_cache))
+            save_frames(data, Path(args.demo_cache), supersample=cfg.data.supersample)
     demo_s = time.time() - t0
     echo(f"demos: {data.n_frames} frames in {demo_s:.1f} s")
     info = {"data_config": dataclasses.asdict(cfg.data), "demo_seconds": demo_s, "demo_max_steps": args.max_steps,
