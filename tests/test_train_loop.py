@@ -363,7 +363,7 @@ def test_extra_demos_aggregate_earlier_rounds(first_run, tmp_path):
 
     def bad(name, **change):
         d = dataclasses.replace(own, **change)
-        save_frames(d, tmp_path / name)
+        save_frames(d, tmp_path / name, supersample=1)
         return tmp_path / name
 
     with pytest.raises(ValueError, match="extra_demos.*tokens.npz.*not instructions of 'stove_toggle'"):

@@ -68,7 +68,7 @@ class TrainArgs:
 _FIELDS = ("state", "actions", "tokens", "token_mask", "episode_end", "task")
 
 
-def save_frames(data: FrameData, path: Path, *, supersample: int = 1) -> None:
+def save_frames(data: FrameData, path: Path, *, supersample: int) -> None:
     """Uncompressed npz of the frames, written atomically, with the rendering setting the images
     were made with (``EnvConfig.supersample``: the image shape cannot tell it)."""
     arrays = {f: np.asarray(getattr(data, f)) for f in _FIELDS}
@@ -79,7 +79,7 @@ def save_frames(data: FrameData, path: Path, *, supersample: int = 1) -> None:
             np.savez(f, **arrays)
 
 
-def cache_supersample(z, path) -> int:
+def _cache_supersample(z, path) -> int:
     """The ``EnvConfig.supersample`` a demo cache's images were rendered with. Caches written
     before it was recorded hold no ``meta/supersample``; every one of them was rendered at 1."""
     if "meta/supersample" not in z.files:
@@ -97,7 +97,7 @@ def load_frames(path: Path, *, supersample: int | None = None) -> FrameData:
         missing = [f for f in _FIELDS if f not in z]
         if missing:
             raise ValueError(f"demo cache {path}: missing arrays {missing}")
-        if supersample is not None and (got := cache_supersample(z, path)) != supersample:
+        if supersample is not None and (got := _cache_supersample(z, path)) != supersample:
             raise ValueError(f"demo cache {path}: its images were rendered with supersample={got}; this run "
                              f"renders with supersample={supersample} (DataConfig.supersample)")
         # episode ids from the stored episode ends (one id per distinct end)
