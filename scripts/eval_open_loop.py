@@ -49,12 +49,12 @@ def main(a: Args) -> None:
 
     b = load_bundle(a.policy)
     if a.demo_cache is not None and a.demo_cache.exists():
-        data = load_frames(a.demo_cache, supersample=b.env_defaults.get("supersample", 1))
+        data = load_frames(a.demo_cache, supersample=b.supersample)
     else:
         envs = make_envs(b.tokenizer, b.model, a.tasks, **b.env_defaults)
         data, _ = generate_demos(envs, a.episodes, a.episodes, a.seed)
         if a.demo_cache is not None:
-            save_frames(data, a.demo_cache, supersample=b.env_defaults.get("supersample", 1))
+            save_frames(data, a.demo_cache, supersample=b.supersample)
     rep = open_loop_report(b, data, a.tasks, frames_per_task=a.frames_per_task)
     a.out_dir.mkdir(parents=True, exist_ok=True)
     write_json({"policy": str(a.policy), "seed": a.seed, "episodes": a.episodes, "tasks": rep},

@@ -35,6 +35,11 @@ class Bundle:
     path: Path | None = None
     env_defaults: dict = dataclasses.field(default_factory=dict)
 
+    @property
+    def supersample(self) -> int:
+        """The ``EnvConfig.supersample`` the policy's training images were rendered with."""
+        return int(self.env_defaults.get("supersample", EnvConfig.supersample))
+
     def env_config(self, task: str, **overrides) -> EnvConfig:
         """The EnvConfig of ``task`` at the policy's image size, with task segments of up to
         ``max_token_len`` tokens and the env settings it was trained with (``env_defaults``)."""

@@ -46,6 +46,11 @@ class FrameData:
     def n_frames(self) -> int:
         return int(self.state.shape[0])
 
+    @property
+    def n_episodes(self) -> int:
+        """Distinct episodes (one per distinct ``episode_end``)."""
+        return int(np.unique(np.asarray(self.episode_end)).size)
+
 
 def _expect(name, x, ndim, dtype_kind, n=None):
     x = np.asarray(x)

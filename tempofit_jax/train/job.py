@@ -141,7 +141,7 @@ def learner_takeover(cfg, envs: dict, echo=print):
         if env.config.image_size != bundle.model.siglip.image_size:
             raise ValueError(f"DataConfig.takeover_policy {path}: takes {bundle.model.siglip.image_size} px "
                              f"images, the {name} env renders {env.config.image_size} px")
-        k = bundle.env_defaults.get("supersample", 1)
+        k = bundle.supersample
         if env.config.supersample != k:
             raise ValueError(f"DataConfig.takeover_policy {path}: trained on supersample={k} images, the "
                              f"{name} env renders with supersample={env.config.supersample} (DataConfig.supersample)")
@@ -219,7 +219,7 @@ def run(args: TrainArgs, echo=print) -> Path:
     if args.extra_demos:
         # checked before any simulation, so that a wrong cache costs seconds, not the demos' minutes
         extra = load_extra_demos(args.extra_demos, envs, FrameSpec.of_env(next(iter(envs.values()))))
-        extra_info = [{"path": str(p), "frames": d.n_frames, "episodes": int(np.unique(np.asarray(d.episode_end)).size)}
+        extra_info = [{"path": str(p), "frames": d.n_frames, "episodes": d.n_episodes}
                       for p, d in zip(args.extra_demos, extra)]
         for r in extra_info:
             echo(f"extra demos: {r['frames']} frames ({r['episodes']} episodes) from {r['path']}")

@@ -317,7 +317,7 @@ def train(cfg: TrainConfig, data: FrameData, tokenizer, *, data_info: dict | Non
     info = {
         "model": cfg.model, "param_count": param_count(state.params),
         "params_bytes": ckpt.dir_size_bytes(out / "params"), "export_dtype": cfg.param_dtype_export,
-        "frames": data.n_frames, "episodes": int(len(np.unique(np.asarray(data.episode_end)))),
+        "frames": data.n_frames, "episodes": data.n_episodes,
         "steps": int(state.step), "steps_planned": cfg.steps, "stopped_at_time_budget": stopped_at_budget,
         "resumed_from": start, "train_seconds_this_session": train_s,
         "first_step_seconds": first_step_s, "train_step_precompiled": precompiled,
