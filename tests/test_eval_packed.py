@@ -66,3 +66,53 @@ def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
     res = evaluate(bundle, variants, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, runners=cache)
     direct = pr.run(variants)
     assert len(cache) == n_compiled and {n: r[TASK] for n, r in res.items()} == direct
+
+
+
+def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choice(bundle, env, cache, tmp_path):
+    """``--search`` through the CLI: every candidate and the test-seed rows run on one compiled
+    superset; each trial is its config's result on the validation seeds; the choice is the best
+    trial of each stage by the graded score (recomputed here from ``search.json``)."""
+    import dataclasses as dc
+    import json
+
+    from tempofit_jax.eval.cli import EvaluateArgs
+    from tempofit_jax.eval.cli import run as cli_run
+    from tempofit_jax.eval.harness import VAL_SEED
+    from tempofit_jax.eval.results import pooled_subgoal_frac
+    from tempofit_jax.eval.search import search_superset
+
+    args = EvaluateArgs(out_dir=tmp_path / "s", variants=("memoryless", "tempofit"), tasks=(TASK,), episodes=2,
+                        batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every, progress=False,
+                        search=True, search_widths=(2,), search_betas=(0.0,), search_capacities=(4,))
+    n_before = len(cache)
+    printed = []
+    res, sr = cli_run(args, bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
+    assert len(cache) == n_before + 1  # one superset rollout for the search and the test rows
+    assert list(res) == ["memoryless", "tempofit", "searched"] and "score: subgoals" in printed[0]
+    js = json.loads((tmp_path / "s" / "search.json").read_text())
+    assert js["score"] == "subgoals" and len(js["trials"]) == len(sr.trials) == 5  # 3 windows, 1 β, 1 C
+    key = lambda t: (t["subgoal_frac"], t["rate"], -t["mean_length"])
+    chosen = None
+    for stage in ("layers", "beta", "capacity"):
+        cands = [t for t in js["trials"] if t["stage"] == stage]
+        if chosen is not None:  # the previous choice competes too (it was evaluated in an earlier stage)
+            cands = [t for t in js["trials"] if t["config"] == chosen] + cands
+        best = max(key(t) for t in cands)
+        chosen = next(t for t in cands if key(t) == best)["config"]  # the first of equals
+    assert json.loads(json.dumps(dc.asdict(sr.chosen))) == chosen
+    # each trial is its config evaluated on the validation seeds (same superset: nothing compiles)
+    sup = search_superset(TempoFitConfig(), bundle.model.depth, (4, 8))
+    val_cfg = dc.replace(CFG, seed=VAL_SEED, per_episode_seeds=True, batch=2)
+    val = evaluate(bundle, {f"t{i}": t.config for i, t in enumerate(sr.trials)}, val_cfg, envs={TASK: env},
+                   pack=True, superset=sup, runners=cache)
+    assert len(cache) == n_before + 1
+    for i, t in enumerate(sr.trials):
+        r = val[f"t{i}"][TASK]
+        assert (r.rate, r.mean_length, pooled_subgoal_frac({TASK: r})) == (t.rate, t.mean_length, t.subgoal_frac)
+    # the score is the CLI's to choose; the other one reruns the search on the same compile
+    printed.clear()
+    _, sr2 = cli_run(dc.replace(args, out_dir=tmp_path / "s2", search_score="success"), bundle=bundle,
+                     envs={TASK: env}, echo=printed.append, runners=cache)
+    assert sr2.score == "success" and "score: success" in printed[0] and len(cache) == n_before + 1
+    assert json.loads((tmp_path / "s2" / "search.json").read_text())["score"] == "success"

@@ -9,7 +9,9 @@ import numpy as np
 
 from tempofit_jax.config import TempoFitConfig, default_memory_layers
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig
-from tempofit_jax.eval.results import TaskResult
+import pytest
+
+from tempofit_jax.eval.results import TaskResult, pooled_subgoal_frac
 from tempofit_jax.eval.search import layer_windows, search
 
 DEPTH = 12
@@ -25,13 +27,17 @@ def _score(c: TempoFitConfig) -> float:
     return float(np.clip(s, 0, 1))
 
 
-def _fake_evaluate(seen):
+def _fake_evaluate(seen, graded=None):
+    """k of 100 episodes succeed (k from ``_score``); each success meets all 3 subgoals and each
+    failure ``graded(c)`` of them (default 0: the subgoal score then ranks as success does)."""
     def evaluate_fn(bundle, variants, cfg, *, envs=None, runners=None):
         seen.append(cfg.seed)
         out = {}
         for name, c in variants.items():
             k = int(round(100 * _score(c)))
-            out[name] = {t: TaskResult(t, tuple([True] * k + [False] * (100 - k)), tuple([50] * 100))
+            g = 0 if graded is None else graded(c)
+            out[name] = {t: TaskResult(t, tuple([True] * k + [False] * (100 - k)), tuple([50] * 100),
+                                       tuple([3] * k + [g] * (100 - k)), 3)
                          for t in cfg.tasks}
         return out
     return evaluate_fn
@@ -44,12 +50,14 @@ def test_layer_windows():
     assert len(w) == len(set(w)) and all(0 <= l < DEPTH for c in w for l in c)
 
 
-def test_search_finds_the_optimum_on_validation_seeds_only():
+@pytest.mark.parametrize("score", ["subgoals", "success"])
+def test_search_finds_the_optimum_on_validation_seeds_only(score):
     seen = []
     bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
     cfg = EvalConfig(tasks=("stove_toggle", "two_in_bin_open"), episodes=4, seed=TEST_SEED)
     res = search(bundle, cfg, envs={}, evaluate_fn=_fake_evaluate(seen), betas=(0.1, 0.25, 0.5, 1.0),
-                 capacities=(4, 8, 16, 32))
+                 capacities=(4, 8, 16, 32), score=score)
+    assert res.score == score
     assert (res.chosen.layers, res.chosen.beta, res.chosen.capacity) == BEST
     assert set(seen) == {VAL_SEED}  # the test seeds are never evaluated by the search
     # every config is evaluated once; stages in order
@@ -58,13 +66,16 @@ def test_search_finds_the_optimum_on_validation_seeds_only():
                                                    key=["layers", "beta", "capacity"].index)
     js = res.to_json()
     assert js["chosen"]["layers"] == [4, 5] or js["chosen"]["layers"] == (4, 5)
+    assert js["score"] == score
+    # a success meets all 3 subgoals, a failure none here: the graded score is the success rate
+    assert all(t["subgoal_frac"] == pytest.approx(t["rate"]) for t in js["trials"])
 
 
 def test_ties_keep_the_default():
     bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
 
     def flat(bundle, variants, cfg, *, envs=None, runners=None):
-        return {n: {t: TaskResult(t, (True, False), (10, 10)) for t in cfg.tasks} for n in variants}
+        return {n: {t: TaskResult(t, (True, False), (10, 10), (3, 1), 3) for t in cfg.tasks} for n in variants}
 
     base = TempoFitConfig()
     res = search(bundle, EvalConfig(tasks=("stove_toggle",), episodes=2), envs={}, evaluate_fn=flat)
@@ -88,3 +99,84 @@ def test_packed_search_evaluates_each_stage_once_on_one_superset():
     sup = sups.pop()
     assert sup.layers == tuple(range(DEPTH)) and sup.capacity == 32
     assert sum(n for n, _, _ in calls) == len(res.trials)  # every candidate once
+
+
+def _far_layers(c: TempoFitConfig) -> int:
+    """Subgoals a failed episode meets: 2 where memory starts at layer 8, else 0."""
+    return 2 if min(c.resolved_layers(DEPTH)) == 8 else 0
+
+
+def _rare_successes(c: TempoFitConfig) -> int:
+    """Successes of 100 episodes: at most 40, peaked at BEST as ``_score`` is."""
+    return int(round(40 * _score(c)))
+
+
+def test_the_two_scores_choose_differently_where_their_landscapes_differ():
+    """Rare successes peak at layers (4, 5); failures get furthest with memory from layer 8 on."""
+    def evaluate_fn(bundle, variants, cfg, *, envs=None, runners=None):
+        out = {}
+        for name, c in variants.items():
+            k = _rare_successes(c)
+            out[name] = {t: TaskResult(t, tuple([True] * k + [False] * (100 - k)), tuple([50] * 100),
+                                       tuple([3] * k + [_far_layers(c)] * (100 - k)), 3) for t in cfg.tasks}
+        return out
+
+    def graded(c):  # the graded score recomputed from the landscape, independently of the search
+        k = _rare_successes(c)
+        return (3 * k + _far_layers(c) * (100 - k)) / 300
+
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    cfg = EvalConfig(tasks=("stove_toggle",), episodes=4)
+    kw = dict(envs={}, evaluate_fn=evaluate_fn, betas=(0.5,), capacities=(16,),
+              base=TempoFitConfig(beta=0.5, capacity=16))
+    by_success = search(bundle, cfg, score="success", **kw)
+    by_subgoals = search(bundle, cfg, score="subgoals", **kw)
+    assert by_success.chosen.layers == (4, 5)
+    layer_trials = [t for t in by_subgoals.trials if t.stage == "layers"]
+    for t in layer_trials:
+        assert t.subgoal_frac == pytest.approx(graded(t.config))
+        assert t.rate == pytest.approx(_rare_successes(t.config) / 100)
+    assert graded(by_subgoals.chosen) == pytest.approx(max(graded(t.config) for t in layer_trials))
+    assert min(by_subgoals.chosen.layers) == 8 and graded(by_subgoals.chosen) > graded(by_success.chosen)
+
+
+def test_subgoal_ties_go_to_success_then_shorter_episodes():
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    cands = [(3, 4, 5), (0, 1), (6, 7)]
+
+    def evaluate_fn(bundle, variants, cfg, *, envs=None, runners=None):
+        out = {}
+        for name, c in variants.items():
+            # each meets 4 of 8 subgoals; (0, 1) and (6, 7) have a success, (6, 7) shorter episodes
+            ok = c.layers != (3, 4, 5)
+            n = 30 if c.layers == (6, 7) else 40
+            out[name] = {t: TaskResult(t, (ok, False), (n, n), (4, 0) if ok else (1, 3), 4) for t in cfg.tasks}
+        return out
+
+    res = search(bundle, EvalConfig(tasks=("stove_toggle",), episodes=2), envs={}, evaluate_fn=evaluate_fn,
+                 layer_candidates=cands, betas=(), capacities=())
+    assert res.chosen.layers == (6, 7)
+    assert {t.subgoal_frac for t in res.trials} == {0.5}
+
+
+def test_subgoal_score_needs_recorded_subgoals():
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+
+    def ungraded(bundle, variants, cfg, *, envs=None, runners=None):
+        return {n: {t: TaskResult(t, (True, False), (10, 10)) for t in cfg.tasks} for n in variants}
+
+    cfg = EvalConfig(tasks=("stove_toggle",), episodes=2)
+    with pytest.raises(ValueError, match=r"stove_toggle.*score='success'"):
+        search(bundle, cfg, envs={}, evaluate_fn=ungraded)
+    with pytest.raises(ValueError, match="score must be one of"):
+        search(bundle, cfg, envs={}, evaluate_fn=ungraded, score="return")
+    assert search(bundle, cfg, envs={}, evaluate_fn=ungraded, score="success").trials[0].subgoal_frac is None
+
+
+def test_pooled_subgoal_frac_weighs_each_episode_alike():
+    a = TaskResult("stove_toggle", (False, True, False), (5, 5, 5), (1, 3, 0), 3)
+    b = TaskResult("two_drawers", (False,) * 5, (9,) * 5, (1, 2, 0, 4, 3), 4)
+    fr = np.concatenate([np.array([1, 3, 0], np.float64) / 3, np.array([1, 2, 0, 4, 3], np.float64) / 4])
+    assert pooled_subgoal_frac({"a": a, "b": b}) == pytest.approx(fr.mean(), abs=1e-12)
+    assert pooled_subgoal_frac({"a": a, "b": b}, tasks=["b"]) == pytest.approx(10 / 20)
+    assert pooled_subgoal_frac({"a": a, "c": TaskResult("x", (True,), (1,))}) is None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
+from typing import Literal
 
 from tempofit_jax.config import TempoFitConfig
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
@@ -50,6 +51,8 @@ class EvaluateArgs:
         choice on the test seeds as the variant ``searched``.
       search_widths: layer-window widths the search tries.
       search_betas / search_capacities: β and C values the search tries.
+      search_score: what the search maximises on the validation episodes: ``subgoals`` (the
+        mean fraction of ordered subgoals met; ties to success) or ``success`` (pooled success).
       devices: split each batch's episodes over this many devices (None: one device); ``batch``
         must be a multiple of it. Multi-host: ``jax.distributed`` is initialized from the standard
         env vars (``tempofit_jax.sharding.initialize_distributed``).
@@ -88,6 +91,7 @@ class EvaluateArgs:
     search_widths: tuple[int, ...] = (2, 3, 4)
     search_betas: tuple[float, ...] = BETAS
     search_capacities: tuple[int, ...] = CAPACITIES
+    search_score: Literal["subgoals", "success"] = "subgoals"
     gif: bool = False
     devices: int | None = None
     fsdp: int = 1
@@ -172,7 +176,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         sbar = tqdm(desc="search (validation seeds)", disable=not args.progress)
         sr = search(bundle, cfg, layer_candidates=layer_windows(depth, args.search_widths),
                     betas=args.search_betas, capacities=args.search_capacities, envs=envs, runners=runners,
-                    progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup)
+                    progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
+                    score=args.search_score)
         sbar.close()
         write_plain_json(sr.to_json(), out / "search.json")
         variants = {**variants, "searched": sr.chosen}
@@ -195,7 +200,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     if ctrl:
         lines += ["", ctrl]
     if sr is not None:
-        lines += ["", f"Search (validation seed base {VAL_SEED}, {len(sr.trials)} configs tried) chose "
+        lines += ["", f"Search (validation seed base {VAL_SEED}, {len(sr.trials)} configs tried, "
+                  f"score: {sr.score}) chose "
                   f"{describe(sr.chosen, depth)}; test-seed results are the `searched` column."]
     text = "\n".join(lines) + "\n"
     echo(text)

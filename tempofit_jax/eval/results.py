@@ -101,6 +101,17 @@ def pooled(results: dict[str, TaskResult], tasks=None) -> TaskResult:
     return TaskResult("mean", succ, length)
 
 
+def pooled_subgoal_frac(results: dict[str, TaskResult], tasks=None) -> float | None:
+    """Mean over all episodes of the given tasks (default: all) of the fraction of the episode's
+    task's ordered subgoals it met; tasks with different subgoal counts weigh each episode alike.
+    None when a task has no per-episode subgoals recorded."""
+    tasks = list(results) if tasks is None else list(tasks)
+    if not tasks or any(not results[t].subgoals for t in tasks):
+        return None
+    fracs = [g / results[t].n_subgoals for t in tasks for g in results[t].subgoals]
+    return float(np.mean(fracs))
+
+
 def results_to_json(results: Results) -> dict:
     return {v: {t: r.to_json() for t, r in per.items()} for v, per in results.items()}
 

@@ -2,10 +2,21 @@
 
 Coordinate search on *validation* episodes (``EvalConfig.seed = VAL_SEED``): first the layer
 subset (contiguous windows of the decoder, plus the halves and the default) with the base β
-and C, then β with the chosen layers, then C. The score of a config is its pooled success over
-the validation tasks (ties: shorter mean episode, then the earlier candidate, so the default
-wins a tie). The choice is then reported on the disjoint *test* episodes next to memoryless and
-the hand-picked default -- the search never sees a test episode.
+and C, then β with the chosen layers, then C. The choice is then reported on the disjoint *test*
+episodes next to memoryless and the hand-picked default -- the search never sees a test episode.
+
+The score of a config (``score``):
+
+* ``"subgoals"`` (the default): the mean fraction of the ordered subgoals met, over every
+  validation episode of every task; ties go to the higher pooled success, then the shorter mean
+  episode. A success meets every subgoal, so this ranks full successes first as well, but it also
+  counts how far failed episodes got: a base policy that succeeds in a few percent of episodes
+  gives the success score a handful of events to choose on, and the graded score one per
+  episode and subgoal.
+* ``"success"``: pooled success over the validation episodes; ties go to the shorter mean
+  episode.
+
+Remaining ties go to the earlier candidate, so the default wins a tie.
 """
 
 from __future__ import annotations
@@ -14,7 +25,7 @@ import dataclasses
 
 from tempofit_jax.config import TempoFitConfig, default_memory_layers
 from tempofit_jax.eval.harness import EvalConfig, VAL_SEED, evaluate
-from tempofit_jax.eval.results import pooled
+from tempofit_jax.eval.results import pooled, pooled_subgoal_frac
 from tempofit_jax.eval.variants import BETAS, CAPACITIES
 from tempofit_jax.memory.knobs import superset_config
 
@@ -41,22 +52,34 @@ class Trial:
     rate: float
     mean_length: float
     n: int
+    subgoal_frac: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
 class SearchResult:
     chosen: TempoFitConfig
     trials: tuple[Trial, ...]
+    score: str = "subgoals"
 
     def to_json(self) -> dict:
-        return {"chosen": dataclasses.asdict(self.chosen),
+        return {"chosen": dataclasses.asdict(self.chosen), "score": self.score,
                 "trials": [{"stage": t.stage, "config": dataclasses.asdict(t.config), "rate": t.rate,
-                            "mean_length": t.mean_length, "episodes": t.n} for t in self.trials]}
+                            "subgoal_frac": t.subgoal_frac, "mean_length": t.mean_length, "episodes": t.n}
+                           for t in self.trials]}
 
 
-def _best(trials: list[Trial]) -> Trial:
-    # max rate, then min length; stable -> earliest candidate wins exact ties
-    return sorted(trials, key=lambda t: (-t.rate, t.mean_length))[0]
+SCORES = ("subgoals", "success")
+
+
+def _rank_key(score: str):
+    if score == "success":
+        return lambda t: (-t.rate, t.mean_length)
+    return lambda t: (-t.subgoal_frac, -t.rate, t.mean_length)
+
+
+def _best(trials: list[Trial], score: str = "success") -> Trial:
+    # sorted() is stable -> the earliest candidate wins exact ties
+    return sorted(trials, key=_rank_key(score))[0]
 
 
 def search_superset(base: TempoFitConfig, depth: int, capacities=CAPACITIES) -> TempoFitConfig:
@@ -69,7 +92,7 @@ def search_superset(base: TempoFitConfig, depth: int, capacities=CAPACITIES) -> 
 def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer_candidates=None,
            betas=BETAS, capacities=CAPACITIES, envs: dict | None = None, progress=None,
            evaluate_fn=evaluate, runners=None, pack: bool = False,
-           superset: TempoFitConfig | None = None) -> SearchResult:
+           superset: TempoFitConfig | None = None, score: str = "subgoals") -> SearchResult:
     """Coordinate search on validation episodes; see the module docstring.
 
     ``cfg.seed`` is replaced by ``VAL_SEED`` (validation episodes), so the test set is never
@@ -77,7 +100,10 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     for the search's own tests); ``runners`` (a ``RunnerCache``) is passed on to it.
     ``pack``: evaluate each stage's candidates together as rows of one superset rollout per task
     (``superset``, default :func:`search_superset`): no compile per candidate.
+    ``score``: ``"subgoals"`` or ``"success"`` (module docstring).
     """
+    if score not in SCORES:
+        raise ValueError(f"search: score must be one of {SCORES}, got {score!r}")
     if cfg.seed != VAL_SEED:
         cfg = dataclasses.replace(cfg, seed=VAL_SEED)
     base = TempoFitConfig() if base is None else base
@@ -91,10 +117,16 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
 
     def record(stage, c, res):
         p = pooled(res)
-        cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n)
+        frac = pooled_subgoal_frac(res)
+        if score == "subgoals" and frac is None:
+            missing = [t for t, r in res.items() if not r.subgoals]
+            raise ValueError(f"search(score='subgoals'): the evaluation of {c} recorded no per-episode "
+                             f"subgoals for task(s) {missing}; use score='success'")
+        cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n, frac)
         trials.append(cache[c])
         if progress is not None:
-            progress(f"{stage}: {c.layers} β={c.beta:g} C={c.capacity} -> {100 * p.rate:.1f}%")
+            graded = "" if frac is None else f", subgoals {frac:.3f}"
+            progress(f"{stage}: {c.layers} β={c.beta:g} C={c.capacity} -> {100 * p.rate:.1f}%{graded}")
 
     def run_stage(stage, configs):
         new = list(dict.fromkeys(c for c in configs if c not in cache))
@@ -106,10 +138,10 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
         else:
             for c in new:
                 record(stage, c, evaluate_fn(bundle, {"cand": c}, cfg, envs=envs, runners=runners)["cand"])
-        return _best([cache[c] for c in configs]).config
+        return _best([cache[c] for c in configs], score).config
 
     cur = dataclasses.replace(base, layers=base.resolved_layers(depth))
     cur = run_stage("layers", [dataclasses.replace(cur, layers=l) for l in layer_candidates])
     cur = run_stage("beta", [dataclasses.replace(cur, beta=b) for b in (cur.beta, *betas)])
     cur = run_stage("capacity", [dataclasses.replace(cur, capacity=c) for c in (cur.capacity, *capacities)])
-    return SearchResult(cur, tuple(trials))
+    return SearchResult(cur, tuple(trials), score)
