@@ -59,7 +59,7 @@ class Trial:
 class SearchResult:
     chosen: TempoFitConfig
     trials: tuple[Trial, ...]
-    score: str = "subgoals"
+    score: str  # "subgoals" or "success": what chose it (SCORES)
 
     def to_json(self) -> dict:
         return {"chosen": dataclasses.asdict(self.chosen), "score": self.score,
@@ -77,7 +77,7 @@ def _rank_key(score: str):
     return lambda t: (-t.subgoal_frac, -t.rate, t.mean_length)
 
 
-def _best(trials: list[Trial], score: str = "success") -> Trial:
+def _best(trials: list[Trial], score: str) -> Trial:
     # sorted() is stable -> the earliest candidate wins exact ties
     return sorted(trials, key=_rank_key(score))[0]
 
