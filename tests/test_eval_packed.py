@@ -84,12 +84,22 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
 
     args = EvaluateArgs(out_dir=tmp_path / "s", variants=("memoryless", "tempofit"), tasks=(TASK,), episodes=2,
                         batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every, progress=False,
-                        search=True, search_widths=(2,), search_betas=(0.0,), search_capacities=(4,))
+                        search=True, search_widths=(2,), search_betas=(0.0,), search_capacities=(4,),
+                        custom=("c4b0:capacity=4,beta=0",))
+    for bad, match in ((("tempofit:capacity=4",), "the name 'tempofit' .* is already a row"),
+                       (("deep:layers=2-9",), r"indices \[4, 5, 6, 7, 8, 9\] outside \[0, 4\)")):
+        with pytest.raises(ValueError, match=match):  # refused before anything compiles or is written
+            cli_run(dc.replace(args, out_dir=tmp_path / "bad", custom=bad), bundle=bundle, envs={TASK: env},
+                    echo=print, runners=cache)
+    assert not (tmp_path / "bad").exists()
     n_before = len(cache)
     printed = []
     res, sr = cli_run(args, bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
     assert len(cache) == n_before + 1  # one superset rollout for the search and the test rows
-    assert list(res) == ["memoryless", "tempofit", "searched"] and "score: subgoals" in printed[0]
+    assert list(res) == ["memoryless", "tempofit", "c4b0", "searched"] and "score: subgoals" in printed[0]
+    meta = json.loads((tmp_path / "s" / "results.json").read_text())["meta"]["variants"]["c4b0"]
+    assert (meta["capacity"], meta["beta"], meta["layers"]) == (4, 0.0, None)
+    assert "- `c4b0`: L=1 C=4 β=0 kk residual_norm" in printed[0]
     js = json.loads((tmp_path / "s" / "search.json").read_text())
     assert js["score"] == "subgoals" and len(js["trials"]) == len(sr.trials) == 5  # 3 windows, 1 β, 1 C
     key = lambda t: (t["subgoal_frac"], t["rate"], -t["mean_length"])

@@ -15,7 +15,7 @@ from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 from tempofit_jax.eval.search import layer_windows, search, search_superset
-from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, select
+from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, parse_variant_spec, select
 from tempofit_jax.eval.results import paired_subgoals
 from tempofit_jax.eval.wilson import intervals_overlap, sign_test
 from tempofit_jax.train.runinfo import write_json as write_plain_json
@@ -30,6 +30,10 @@ class EvaluateArgs:
       out_dir: output directory.
       variants: names from the paper's Table IV rows (see ``eval.variants.paper_variants``) and
         the frame-stacking baselines ``framestack_2`` / ``framestack_4``, or ``all``.
+      custom: extra TempoFit rows beyond the named ones, each ``NAME:field=value,...`` over the
+        fields of ``TempoFitConfig`` on top of TempoFit full (``eval.variants.parse_variant_spec``),
+        e.g. ``span64:capacity=32,write_every=2`` or ``mid:layers=4-7,beta=0.5``. They pack with
+        the other KK / residual rows.
       tasks: suite tasks.
       episodes: seeded episodes per task and variant (the same seeds for every variant).
       batch: episodes simulated in parallel.
@@ -77,6 +81,7 @@ class EvaluateArgs:
     policy: Path = BUNDLED_POLICY
     out_dir: Path = Path("eval_out")
     variants: tuple[str, ...] = ("memoryless", "tempofit")
+    custom: tuple[str, ...] = ()
     tasks: tuple[str, ...] = TASK_NAMES
     episodes: int = 20
     batch: int = 20
@@ -147,6 +152,12 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     table4 = all_variants(depth)
     names = list(table4) if tuple(args.variants) == ("all",) else list(args.variants)
     variants = select(table4, names)
+    for spec in args.custom:
+        name, c = parse_variant_spec(spec)
+        if name in variants:
+            raise ValueError(f"EvaluateArgs.custom: the name {name!r} of {spec!r} is already a row of this run")
+        c.resolved_layers(depth)  # layers outside the decoder are refused before anything compiles
+        variants[name] = c
     check_replan_every(args.replan_every, bundle, "EvaluateArgs")
     pack = args.pack and args.devices is None  # packed evaluation is single-device
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,

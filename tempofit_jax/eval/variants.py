@@ -90,7 +90,69 @@ def describe(cfg, depth: int) -> str:
     if not cfg.enabled:
         return "memoryless"
     layers = cfg.resolved_layers(depth)
-    lay = f"{layers[0]}-{layers[-1]}" if layers == tuple(range(layers[0], layers[-1] + 1)) else ",".join(map(str, layers))
+    contiguous = len(layers) > 1 and layers == tuple(range(layers[0], layers[-1] + 1))
+    lay = f"{layers[0]}-{layers[-1]}" if contiguous else ",".join(map(str, layers))
     return (f"L={lay} C={cfg.capacity} β={cfg.beta:g} {cfg.retrieval} "
             f"{cfg.injection}{'' if cfg.fgtb else ' no-FGTB'}"
             f"{'' if cfg.write_every == 1 else f' write every {cfg.write_every}'}")
+
+
+_SPEC_KINDS = {"enabled": "bool", "layers": "layers", "capacity": "int", "beta": "float", "alpha_s": "float|none",
+               "retrieval": "str", "fgtb": "bool", "injection": "str", "epsilon": "float", "store": "str",
+               "retrieval_impl": "str", "write_every": "int"}
+
+
+def _spec_value(spec: str, key: str, raw: str):
+    kind = _SPEC_KINDS[key]
+    want = {"bool": "true or false", "layers": "layer indices like 3-5 or 0+4+8", "int": "an integer",
+            "float": "a number", "float|none": "a number or none", "str": "a word"}[kind]
+    try:
+        if kind == "bool":
+            if raw.lower() not in ("true", "false"):
+                raise ValueError
+            return raw.lower() == "true"
+        if kind == "layers":
+            if "-" in raw:
+                lo, hi = raw.split("-")
+                return tuple(range(int(lo), int(hi) + 1))
+            return tuple(int(x) for x in raw.split("+"))
+        if kind == "int":
+            return int(raw)
+        if kind == "float|none":
+            return None if raw.lower() == "none" else float(raw)
+        if kind == "float":
+            return float(raw)
+        if not raw.isidentifier():
+            raise ValueError
+        return raw
+    except ValueError:
+        raise ValueError(f"variant spec {spec!r}: {key} expects {want}, got {raw!r}") from None
+
+
+def parse_variant_spec(spec: str, base: TempoFitConfig | None = None) -> tuple[str, TempoFitConfig]:
+    """``"NAME:field=value,field=value"`` -> (NAME, ``base`` with those ``TempoFitConfig`` fields
+    replaced); ``base`` defaults to TempoFit full. E.g. ``span64:capacity=32,write_every=2`` or
+    ``mid:layers=4-7,beta=0.5``. Layers are ``a-b`` (inclusive) or ``a+b+c``. Every part is
+    checked: an unknown field, a repeated one or a malformed value is an error naming it."""
+    base = TempoFitConfig() if base is None else base
+    name, sep, body = spec.partition(":")
+    if not sep or not name.strip() or not body.strip():
+        raise ValueError(f"variant spec {spec!r}: expected NAME:field=value[,field=value...]")
+    name = name.strip()
+    if not all(ch.isalnum() or ch in "_.-" for ch in name):
+        raise ValueError(f"variant spec {spec!r}: the name may hold letters, digits, '_', '.', '-'; got {name!r}")
+    changes = {}
+    for part in body.split(","):
+        key, eq, raw = part.partition("=")
+        key, raw = key.strip(), raw.strip()
+        if not eq or not raw:
+            raise ValueError(f"variant spec {spec!r}: expected field=value, got {part!r}")
+        if key not in _SPEC_KINDS:
+            raise ValueError(f"variant spec {spec!r}: unknown field {key!r}; TempoFitConfig fields: {list(_SPEC_KINDS)}")
+        if key in changes:
+            raise ValueError(f"variant spec {spec!r}: field {key!r} given twice")
+        changes[key] = _spec_value(spec, key, raw)
+    try:
+        return name, dataclasses.replace(base, **changes)
+    except ValueError as e:
+        raise ValueError(f"variant spec {spec!r}: {e}") from None
