@@ -6,6 +6,7 @@ POLICY=${POLICY:-.devrun/pi05_small}
 EPISODES=${EPISODES:-32}
 SEARCH_S=${SEARCH_S:-200}   # seconds kept for the search
 TOTAL=${TOTAL:-570}
+EVAL_ARGS=${EVAL_ARGS:-}    # passed to both evaluate.py calls, e.g. "--max-steps-scale 2"
 PY=${PY:-python3}
 if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
@@ -17,12 +18,12 @@ mkdir -p /tmp/eval
 LEFT=$(( TOTAL - 15 - SEARCH_S - ($(date +%s) - T0) ))
 echo "table budget $LEFT s"
 timeout $LEFT $PY scripts/evaluate.py --policy $POLICY --out-dir /tmp/eval/table4 --variants all \
-  --episodes $EPISODES --batch 128 --compile-workers 16 --gif --no-progress 2>&1 | grep -v "^W0000\|warp" \
+  --episodes $EPISODES --batch 128 --compile-workers 16 --gif --no-progress $EVAL_ARGS 2>&1 | grep -v "^W0000\|warp" \
   | tee /tmp/eval/table4.log
 LEFT=$(( TOTAL - 15 - ($(date +%s) - T0) ))
 echo "search budget $LEFT s"
 [ $LEFT -gt 60 ] && timeout $LEFT $PY scripts/evaluate.py --policy $POLICY --out-dir /tmp/eval/search \
-  --variants memoryless tempofit --search --episodes $EPISODES --batch 128 --compile-workers 16 --no-progress \
+  --variants memoryless tempofit --search --episodes $EPISODES --batch 128 --compile-workers 16 --no-progress $EVAL_ARGS \
   2>&1 | grep -v "^W0000\|warp" | tee /tmp/eval/search.log
 ( cd /tmp && tar -cf $OUT/eval.tar eval )
 echo "done after $(( $(date +%s) - T0 )) s"
