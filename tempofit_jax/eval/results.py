@@ -105,11 +105,10 @@ def pooled_subgoal_frac(results: dict[str, TaskResult], tasks=None) -> float | N
     """Mean over all episodes of the given tasks (default: all) of the fraction of the episode's
     task's ordered subgoals it met; tasks with different subgoal counts weigh each episode alike.
     None when a task has no per-episode subgoals recorded."""
-    tasks = list(results) if tasks is None else list(tasks)
-    if not tasks or any(not results[t].subgoals for t in tasks):
+    rs = [results[t] for t in (results if tasks is None else tasks)]
+    if not rs or any(r.subgoal_frac is None for r in rs):
         return None
-    fracs = [g / results[t].n_subgoals for t in tasks for g in results[t].subgoals]
-    return float(np.mean(fracs))
+    return float(np.average([r.subgoal_frac for r in rs], weights=[r.n for r in rs]))
 
 
 def results_to_json(results: Results) -> dict:
