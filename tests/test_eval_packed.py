@@ -68,7 +68,6 @@ def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
     assert len(cache) == n_compiled and {n: r[TASK] for n, r in res.items()} == direct
 
 
-
 def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choice(bundle, env, cache, tmp_path):
     """``--search`` through the CLI: every candidate and the test-seed rows run on one compiled
     superset; each trial is its config's result on the validation seeds; the choice is the best
