@@ -220,7 +220,8 @@ class Policy:
         memory = state.memory
         if hook is not None:
             k_new, v_new = hook.collect_writes(hook_aux)
-            memory = mstate.write(memory, k_new, v_new, cache.mask, every=self.tempofit.write_every)
+            every = self.tempofit.write_every if state.knobs is None else state.knobs.write_every
+            memory = mstate.write(memory, k_new, v_new, cache.mask, every=every)
         return actions, state.replace(memory=memory, frames=frames, rng=rng)
 
     def _traced_step(self, params, state, obs):

@@ -84,7 +84,7 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
     args = EvaluateArgs(out_dir=tmp_path / "s", variants=("memoryless", "tempofit"), tasks=(TASK,), episodes=2,
                         batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every, progress=False,
                         search=True, search_widths=(2,), search_betas=(0.0,), search_capacities=(4,),
-                        custom=("c4b0:capacity=4,beta=0",))
+                        search_write_every=(1, 2), custom=("c4b0:capacity=4,beta=0", "w2:capacity=4,write_every=2"))
     for bad, match in ((("tempofit:capacity=4",), "the name 'tempofit' .* is already a row"),
                        (("deep:layers=2-9",), r"indices \[4, 5, 6, 7, 8, 9\] outside \[0, 4\)")):
         with pytest.raises(ValueError, match=match):  # refused before anything compiles or is written
@@ -94,16 +94,18 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
     n_before = len(cache)
     printed = []
     res, sr = cli_run(args, bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
-    assert len(cache) == n_before + 1  # one superset rollout for the search and the test rows
-    assert list(res) == ["memoryless", "tempofit", "c4b0", "searched"] and "score: subgoals" in printed[0]
+    assert len(cache) == n_before + 1  # one superset rollout for the search and the test rows (strides too)
+    assert list(res) == ["memoryless", "tempofit", "c4b0", "w2", "searched"] and "score: subgoals" in printed[0]
     meta = json.loads((tmp_path / "s" / "results.json").read_text())["meta"]["variants"]["c4b0"]
     assert (meta["capacity"], meta["beta"], meta["layers"]) == (4, 0.0, None)
     assert "- `c4b0`: L=1 C=4 β=0 kk residual_norm" in printed[0]
     js = json.loads((tmp_path / "s" / "search.json").read_text())
-    assert js["score"] == "subgoals" and len(js["trials"]) == len(sr.trials) == 5  # 3 windows, 1 β, 1 C
+    assert js["score"] == "subgoals" and len(js["trials"]) == len(sr.trials) == 6  # 3 windows, 1 β, 2 spans
+    assert [(t["config"]["capacity"], t["config"]["write_every"]) for t in js["trials"] if t["stage"] == "span"] \
+        == [(4, 1), (4, 2)]
     key = lambda t: (t["subgoal_frac"], t["rate"], -t["mean_length"])
     chosen = None
-    for stage in ("layers", "beta", "capacity"):
+    for stage in ("layers", "beta", "span"):
         cands = [t for t in js["trials"] if t["stage"] == stage]
         if chosen is not None:  # the previous choice competes too (it was evaluated in an earlier stage)
             cands = [t for t in js["trials"] if t["config"] == chosen] + cands

@@ -63,7 +63,7 @@ def test_search_finds_the_optimum_on_validation_seeds_only(score):
     # every config is evaluated once; stages in order
     assert len({t.config for t in res.trials}) == len(res.trials) == len(seen)
     assert [t.stage for t in res.trials] == sorted((t.stage for t in res.trials),
-                                                   key=["layers", "beta", "capacity"].index)
+                                                   key=["layers", "beta", "span"].index)
     js = res.to_json()
     assert js["chosen"]["layers"] == [4, 5] or js["chosen"]["layers"] == (4, 5)
     assert js["score"] == score
@@ -93,11 +93,17 @@ def test_packed_search_evaluates_each_stage_once_on_one_superset():
     res = search(bundle, EvalConfig(tasks=("stove_toggle",), episodes=2), envs={}, evaluate_fn=evaluate_fn,
                  betas=(0.1, 0.25, 0.5, 1.0), capacities=(4, 8, 16, 32), pack=True)
     assert (res.chosen.layers, res.chosen.beta, res.chosen.capacity) == BEST
-    assert len(calls) == 3 and all(p for _, p, _ in calls)  # layers, beta, capacity
+    assert len(calls) == 3 and all(p for _, p, _ in calls)  # layers, beta, span
     sups = {s for _, _, s in calls}
     assert len(sups) == 1
     sup = sups.pop()
-    assert sup.layers == tuple(range(DEPTH)) and sup.capacity == 32
+    assert sup.layers == tuple(range(DEPTH)) and sup.capacity == 32 and sup.write_every == 1
+    # the span stage: every (C, k) of 4 capacities x the default strides (1, 2, 4) in one call,
+    # but the default C = 8, k = 1 (already evaluated by the β stage)
+    span = [t for t in res.trials if t.stage == "span"]
+    assert {(t.config.capacity, t.config.write_every) for t in span} == {(c, k) for c in (4, 8, 16, 32)
+                                                                         for k in (1, 2, 4)} - {(8, 1)}
+    assert calls[-1][0] == len(span)
     assert sum(n for n, _, _ in calls) == len(res.trials)  # every candidate once
 
 
@@ -180,3 +186,28 @@ def test_pooled_subgoal_frac_weighs_each_episode_alike():
     assert pooled_subgoal_frac({"a": a, "b": b}) == pytest.approx(fr.mean(), abs=1e-12)
     assert pooled_subgoal_frac({"a": a, "b": b}, tasks=["b"]) == pytest.approx(10 / 20)
     assert pooled_subgoal_frac({"a": a, "c": TaskResult("x", (True,), (1,))}) is None
+
+
+def test_the_span_stage_finds_a_span_that_needs_a_stride():
+    """A landscape that peaks at a span C·k = 128 calls: only C = 32 with k = 4 reaches it."""
+    def spanned(c):
+        return int(round(100 * np.clip(_score(dataclasses.replace(c, capacity=16))
+                                       - 0.05 * abs(np.log2(c.capacity * c.write_every) - 7), 0, 1)))
+
+    def evaluate_fn(bundle, variants, cfg, *, envs=None, runners=None):
+        return {n: {t: TaskResult(t, tuple([True] * spanned(c) + [False] * (100 - spanned(c))), (50,) * 100,
+                                  tuple([3] * spanned(c) + [0] * (100 - spanned(c))), 3) for t in cfg.tasks}
+                for n, c in variants.items()}
+
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    cfg = EvalConfig(tasks=("two_in_bin",), episodes=2)
+    res = search(bundle, cfg, envs={}, evaluate_fn=evaluate_fn, betas=(0.5,))
+    assert (res.chosen.layers, res.chosen.beta, res.chosen.capacity, res.chosen.write_every) == ((4, 5), 0.5, 32, 4)
+    assert res.to_json()["chosen"]["write_every"] == 4
+    # the paper's C sweep alone (k = 1) gets only as far as C = 32 spans
+    alone = search(bundle, cfg, envs={}, evaluate_fn=evaluate_fn, betas=(0.5,), write_strides=(1,))
+    assert (alone.chosen.capacity, alone.chosen.write_every) == (32, 1)
+    assert {t.config.write_every for t in alone.trials} == {1}
+    for bad in ((0,), (2, -1), (True,), (1.5,)):
+        with pytest.raises(ValueError, match="write_strides must be ints >= 1"):
+            search(bundle, cfg, envs={}, evaluate_fn=None, write_strides=bad)  # refused before evaluating

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
+from tempofit_jax.memory import state as mstate
 from tempofit_jax.memory.knobs import MemoryKnobs, can_share, knobs_for, superset_config
 from tempofit_jax.models import pi0
 from tempofit_jax.policy import make_policy
@@ -136,39 +137,66 @@ def test_knobs_refuse_what_the_superset_cannot_represent():
 
 
 STRIDED = dataclasses.replace(BASE, write_every=2, capacity=2)
-STRIDE_ROWS = {  # a write stride of 2: C slots span 2·C calls; the knobs' capacity window scales with it
+STRIDE_ROWS = {  # write strides are knobs too: strides 1, 2 and 3 share one compile
     "W2": STRIDED,
     "W2_C1": dataclasses.replace(STRIDED, capacity=1),
     "W2_layer1_no_norm": dataclasses.replace(STRIDED, layers=(1,), injection="residual"),
     "memoryless": MEMORYLESS,
     "W2_no_fgtb": dataclasses.replace(STRIDED, fgtb=False),
+    "W1": BASE,  # stride 1, C = 3: the superset's capacity comes from this row
+    "W3_C2": dataclasses.replace(BASE, write_every=3, capacity=2, beta=1.0),
 }
 
 
 @pytest.fixture(scope="module")
 def packed_strided(params, observations):
     sup = superset_config(STRIDE_ROWS.values(), DEPTH)
-    assert sup.write_every == 2 and sup.capacity == 2
-    return run(make_policy(CFG, sup, num_steps=2), params, observations,
-               knobs=knobs_for(sup, list(STRIDE_ROWS.values()), DEPTH))
+    assert sup.write_every == 1 and sup.capacity == 3  # the rows' strides come from the knobs
+    knobs = knobs_for(sup, list(STRIDE_ROWS.values()), DEPTH)
+    np.testing.assert_array_equal(np.asarray(knobs.write_every), [2, 2, 2, 1, 2, 1, 3])
+    policy = make_policy(CFG, sup, num_steps=2)
+    state = policy.init_state(len(STRIDE_ROWS), jax.random.key(7), episode_id=np.zeros(len(STRIDE_ROWS), np.int32),
+                              knobs=knobs)
+    acts = []
+    for obs in observations:
+        obs = jax.tree.map(lambda x: jnp.concatenate([x, x[:2]]), obs)  # 5 -> 7 rows (same content)
+        a, state = policy.step(params, state, obs)
+        acts.append(np.asarray(a))
+    assert policy.trace_count == 1
+    return np.stack(acts, 1)
 
 
-@pytest.mark.parametrize("name", ["W2", "W2_C1"])
+@pytest.mark.parametrize("name", list(STRIDE_ROWS))
 def test_strided_rows_act_as_their_own_variant(name, packed_strided, params, observations):
+    """Each stride's row equals its own compile (a FIFO of its own C, storing every k-th frame)."""
     static = run(make_policy(CFG, STRIDE_ROWS[name], num_steps=2), params, observations)
     b = list(STRIDE_ROWS).index(name)
-    np.testing.assert_allclose(packed_strided[b], static[b], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(packed_strided[b], static[0], rtol=1e-5, atol=1e-5)  # static rows: one content
 
 
-def test_write_stride_changes_what_is_retrieved(packed, packed_strided):
-    w2, w2c1 = (packed_strided[list(STRIDE_ROWS).index(n)] for n in ("W2", "W2_C1"))
-    base = packed[list(VARIANTS).index("base")]  # stride 1, C = 3
+def test_write_stride_changes_what_is_retrieved(packed_strided):
+    w2, w2c1, w1, w3 = (packed_strided[list(STRIDE_ROWS).index(n)] for n in ("W2", "W2_C1", "W1", "W3_C2"))
     # calls 0 and 1 see only frame 0 under stride 2 or 1 alike (call 1 stride 1 sees frame 0 too)
-    np.testing.assert_allclose(w2[:2], base[:2], rtol=1e-5, atol=1e-6)
-    assert np.abs(w2[2] - base[2]).max() > 1e-4  # call 2: frame 0 only vs frames 0 and 1
+    np.testing.assert_allclose(w2[:2], w1[:2], rtol=1e-5, atol=1e-6)
+    assert np.abs(w2[2] - w1[2]).max() > 1e-4  # call 2: frame 0 only vs frames 0 and 1
     np.testing.assert_allclose(w2c1[:3], w2[:3], rtol=1e-5, atol=1e-6)  # <= 1 stored frame so far
     assert np.abs(w2c1[3] - w2[3]).max() > 1e-4  # call 3: frame 2 only vs frames 0 and 2
-    with pytest.raises(ValueError, match="write_every must match"):
-        superset_config([BASE, STRIDED], DEPTH)
+    assert np.abs(w3[4] - w3[3]).max() > 1e-4  # call 4 sees frames 0 and 3, call 3 frame 0 only
     with pytest.raises(ValueError, match=r"TempoFitConfig.write_every must be an int >= 1, got 0"):
         TempoFitConfig(write_every=0)
+
+
+def test_write_refuses_a_stride_array_of_the_wrong_shape_or_dtype():
+    mem = mstate.init(1, 2, 3, 4, 1, 8)
+    kv = jnp.zeros((1, 2, 4, 1, 8))
+    mask = jnp.ones((2, 4), bool)
+    with pytest.raises(ValueError, match=r"memory.write: every: expected shape \(2,\), got \(3,\)"):
+        mstate.write(mem, kv, kv, mask, every=jnp.ones((3,), jnp.int32))
+    with pytest.raises(ValueError, match=r"memory.write: every: expected dtype int32"):
+        mstate.write(mem, kv, kv, mask, every=jnp.ones((2,), jnp.float32))
+    out = mstate.write(mem, kv + 1, kv + 1, mask, every=jnp.array([1, 2], jnp.int32))
+    out = mstate.write(out, kv + 2, kv + 2, mask, every=jnp.array([1, 2], jnp.int32))
+    # episode 0 stores both frames (slots 0, 1); episode 1 stores frame 0 only (t = 1 is odd)
+    np.testing.assert_array_equal(np.asarray(out.slot_valid), [[True, True, False], [True, False, False]])
+    np.testing.assert_array_equal(np.asarray(out.t), [2, 2])
+    assert float(out.k[0, 1, 0].max()) == 1.0 and float(out.k[0, 0, 1].max()) == 2.0

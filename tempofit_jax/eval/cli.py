@@ -14,7 +14,7 @@ from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
-from tempofit_jax.eval.search import layer_windows, search, search_superset
+from tempofit_jax.eval.search import WRITE_STRIDES, layer_windows, search, search_superset
 from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, parse_variant_spec, select
 from tempofit_jax.eval.results import paired_subgoals
 from tempofit_jax.eval.wilson import intervals_overlap, sign_test
@@ -55,6 +55,8 @@ class EvaluateArgs:
         choice on the test seeds as the variant ``searched``.
       search_widths: layer-window widths the search tries.
       search_betas / search_capacities: β and C values the search tries.
+      search_write_every: write strides k the search tries with every C (its span stage: C slots
+        span C·k policy calls); ``1`` alone is the paper's C sweep.
       search_score: what the search maximises on the validation episodes: ``subgoals`` (the
         mean fraction of ordered subgoals met; ties to success) or ``success`` (pooled success).
       devices: split each batch's episodes over this many devices (None: one device); ``batch``
@@ -96,6 +98,7 @@ class EvaluateArgs:
     search_widths: tuple[int, ...] = (2, 3, 4)
     search_betas: tuple[float, ...] = BETAS
     search_capacities: tuple[int, ...] = CAPACITIES
+    search_write_every: tuple[int, ...] = WRITE_STRIDES
     search_score: Literal["subgoals", "success"] = "subgoals"
     gif: bool = False
     devices: int | None = None
@@ -186,7 +189,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     if args.search:
         sbar = tqdm(desc="search (validation seeds)", disable=not args.progress)
         sr = search(bundle, cfg, layer_candidates=layer_windows(depth, args.search_widths),
-                    betas=args.search_betas, capacities=args.search_capacities, envs=envs, runners=runners,
+                    betas=args.search_betas, capacities=args.search_capacities,
+                    write_strides=args.search_write_every, envs=envs, runners=runners,
                     progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
                     score=args.search_score)
         sbar.close()

@@ -1,9 +1,16 @@
-"""Training-free search over memory layers, β and C (the paper's "automatic layer discovery").
+"""Training-free search over memory layers, β and the memory span (the paper's "automatic layer
+discovery").
 
 Coordinate search on *validation* episodes (``EvalConfig.seed = VAL_SEED``): first the layer
 subset (contiguous windows of the decoder, plus the halves and the default) with the base β
-and C, then β with the chosen layers, then C. The choice is then reported on the disjoint *test*
-episodes next to memoryless and the hand-picked default -- the search never sees a test episode.
+and C, then β with the chosen layers, then the span: every capacity C times every write stride
+k (``TempoFitConfig.write_every``; C slots then span C·k policy calls). The choice is then
+reported on the disjoint *test* episodes next to memoryless and the hand-picked default -- the
+search never sees a test episode.
+
+The stride is searched with C since session 17: on ``two_in_bin`` a memory that spans the task
+(C = 32, k = 4) was the first setting to move the memory task, and the paper's C sweep at k = 1
+never reaches that far (C = 32 at K = 2 spans 64 control steps).
 
 The score of a config (``score``):
 
@@ -27,6 +34,8 @@ from tempofit_jax.config import TempoFitConfig, default_memory_layers
 from tempofit_jax.eval.harness import EvalConfig, VAL_SEED, evaluate
 from tempofit_jax.eval.results import pooled, pooled_subgoal_frac
 from tempofit_jax.eval.variants import BETAS, CAPACITIES
+
+WRITE_STRIDES = (1, 2, 4)  # the strides the span stage tries with every capacity
 from tempofit_jax.memory.knobs import superset_config
 
 
@@ -90,7 +99,7 @@ def search_superset(base: TempoFitConfig, depth: int, capacities=CAPACITIES) -> 
 
 
 def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer_candidates=None,
-           betas=BETAS, capacities=CAPACITIES, envs: dict | None = None, progress=None,
+           betas=BETAS, capacities=CAPACITIES, write_strides=WRITE_STRIDES, envs: dict | None = None, progress=None,
            evaluate_fn=evaluate, runners=None, pack: bool = False,
            superset: TempoFitConfig | None = None, score: str = "subgoals") -> SearchResult:
     """Coordinate search on validation episodes; see the module docstring.
@@ -101,9 +110,14 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     ``pack``: evaluate each stage's candidates together as rows of one superset rollout per task
     (``superset``, default :func:`search_superset`): no compile per candidate.
     ``score``: ``"subgoals"`` or ``"success"`` (module docstring).
+    ``write_strides``: the strides k of the span stage, each tried with every capacity (``(1,)``:
+    the paper's C sweep only). Strides are knobs, so a packed stage is still one rollout per task.
     """
     if score not in SCORES:
         raise ValueError(f"search: score must be one of {SCORES}, got {score!r}")
+    bad = [k for k in write_strides if isinstance(k, bool) or not isinstance(k, int) or k < 1]
+    if bad:
+        raise ValueError(f"search: write_strides must be ints >= 1, got {tuple(write_strides)}")
     if cfg.seed != VAL_SEED:
         cfg = dataclasses.replace(cfg, seed=VAL_SEED)
     base = TempoFitConfig() if base is None else base
@@ -126,7 +140,8 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
         trials.append(cache[c])
         if progress is not None:
             graded = "" if frac is None else f", subgoals {frac:.3f}"
-            progress(f"{stage}: {c.layers} β={c.beta:g} C={c.capacity} -> {100 * p.rate:.1f}%{graded}")
+            stride = "" if c.write_every == 1 else f" k={c.write_every}"
+            progress(f"{stage}: {c.layers} β={c.beta:g} C={c.capacity}{stride} -> {100 * p.rate:.1f}%{graded}")
 
     def run_stage(stage, configs):
         new = list(dict.fromkeys(c for c in configs if c not in cache))
@@ -143,5 +158,6 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     cur = dataclasses.replace(base, layers=base.resolved_layers(depth))
     cur = run_stage("layers", [dataclasses.replace(cur, layers=l) for l in layer_candidates])
     cur = run_stage("beta", [dataclasses.replace(cur, beta=b) for b in (cur.beta, *betas)])
-    cur = run_stage("capacity", [dataclasses.replace(cur, capacity=c) for c in (cur.capacity, *capacities)])
+    spans = [(cur.capacity, cur.write_every)] + [(c, k) for k in write_strides for c in capacities]
+    cur = run_stage("span", [dataclasses.replace(cur, capacity=c, write_every=k) for c, k in spans])
     return SearchResult(cur, tuple(trials), score)

@@ -90,7 +90,7 @@ class TempoFitHook:
             bias = retrieval.fgtb_bias(mem.t, mem.tau, slopes, beta, cfg.resolved_alpha_s(s))
         hist_mask = mem.token_mask()
         if kn is not None:  # each episode retrieves only its newest `capacity` stored frames
-            span = kn.capacity[:, None] * cfg.write_every
+            span = kn.capacity[:, None] * kn.write_every[:, None]
             hist_mask = hist_mask & ((mem.t[:, None] - mem.tau) <= span)[:, :, None]
         retrieve = retrieval.kk_retrieve if cfg.retrieval == "kk" else retrieval.qk_retrieve
         probes = k if cfg.retrieval == "kk" else q

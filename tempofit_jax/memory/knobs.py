@@ -14,15 +14,25 @@ row behaves exactly like its own variant:
                                               ``layer_on[b, i]`` (others pass K/V through)
   ``beta``           float32 [B]              ``beta`` (0 = no FGTB: the bias is exactly 0)
   ``capacity``       int32 [B]                ``capacity``: only frames ``t - τ <= capacity·k``
-                                              are retrieved (k = ``write_every``; a FIFO of
-                                              that size holds exactly those frames)
+                                              are retrieved (k = the row's ``write_every``; a
+                                              FIFO of that size holds exactly those frames)
+  ``write_every``    int32 [B]                ``write_every`` = k: the row stores frame t only
+                                              when ``t % k == 0``, in slot ``(t // k) % C``
+                                              of the superset's C >= ``capacity`` slots
   ``preserve_norm``  bool [B]                 ``injection`` = residual_norm (True) / residual
   =================  =======================  ==============================================
 
 A row with no layer on is the memoryless policy (the prefix pass is bit-identical to it: the
 hook returns K/V unchanged). What must stay static -- and so is shared by every row of one
 compiled policy -- is the retrieval (KK / QK), the injection family (residual / concat),
-``store``, ``alpha_s``, ``epsilon`` and ``write_every``; :func:`superset_config` groups accordingly.
+``store``, ``alpha_s``, ``epsilon`` and ``retrieval_impl``; :func:`superset_config` groups
+accordingly. (``write_every`` became a knob in session 17: a memory span is C·k, and a search or
+a sweep over spans then costs one compile instead of one per stride.)
+
+Why a stride can be a knob: with C_sup >= C slots and stride k, the superset ring holds the
+newest C_sup frames ``τ ≡ 0 (mod k)``; the retrieval window ``t - τ <= C·k`` keeps exactly the
+newest C of them (a window of C·k consecutive frames holds C multiples of k), which is what the
+row's own C-slot FIFO would hold.
 """
 
 from __future__ import annotations
@@ -48,6 +58,7 @@ class MemoryKnobs:
     beta: Array  # [B] float32
     capacity: Array  # [B] int32
     preserve_norm: Array  # [B] bool
+    write_every: Array  # [B] int32, >= 1
 
     @property
     def batch_size(self) -> int:
@@ -59,12 +70,13 @@ class MemoryKnobs:
         check_array("MemoryKnobs.beta", self.beta, (batch_size,), jnp.float32)
         check_array("MemoryKnobs.capacity", self.capacity, (batch_size,), jnp.int32)
         check_array("MemoryKnobs.preserve_norm", self.preserve_norm, (batch_size,), jnp.bool_)
+        check_array("MemoryKnobs.write_every", self.write_every, (batch_size,), jnp.int32)
 
 
 def _static_key(cfg: TempoFitConfig) -> tuple:
     """What one compiled superset shares: everything the knobs cannot vary."""
     family = "concat" if cfg.injection == "concat" else "residual"
-    return (cfg.retrieval, family, cfg.store, cfg.alpha_s, cfg.epsilon, cfg.retrieval_impl, cfg.write_every)
+    return (cfg.retrieval, family, cfg.store, cfg.alpha_s, cfg.epsilon, cfg.retrieval_impl)
 
 
 def can_share(a: TempoFitConfig, b: TempoFitConfig) -> bool:
@@ -74,7 +86,9 @@ def can_share(a: TempoFitConfig, b: TempoFitConfig) -> bool:
 
 def superset_config(configs, depth: int) -> TempoFitConfig:
     """The compiled config whose rows can act as each of ``configs`` (enabled ones; memoryless
-    entries are skipped: any superset runs them). Raises if two cannot share one compile."""
+    entries are skipped: any superset runs them). Raises if two cannot share one compile.
+
+    Its own ``write_every`` is 1; with knobs every row writes at its own stride."""
     on = [c for c in configs if c.enabled]
     if not on:
         raise ValueError("superset_config: no enabled TempoFitConfig among the configs")
@@ -82,12 +96,12 @@ def superset_config(configs, depth: int) -> TempoFitConfig:
         if not can_share(on[0], c):
             raise ValueError(
                 f"superset_config: {c} cannot share a compiled policy with {on[0]} (retrieval, "
-                f"injection family, store, alpha_s, epsilon, retrieval_impl and write_every must match)"
+                f"injection family, store, alpha_s, epsilon and retrieval_impl must match)"
             )
     layers = sorted({l for c in on for l in c.resolved_layers(depth)})
     injection = "concat" if on[0].injection == "concat" else "residual_norm"
     return dataclasses.replace(on[0], layers=tuple(layers), capacity=max(c.capacity for c in on),
-                               fgtb=True, injection=injection, beta=0.0)
+                               fgtb=True, injection=injection, beta=0.0, write_every=1)
 
 
 def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
@@ -100,6 +114,7 @@ def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
     beta = np.zeros((n,), np.float32)
     capacity = np.full((n,), superset.capacity, np.int32)
     preserve = np.ones((n,), bool)
+    every = np.ones((n,), np.int32)
     for b, c in enumerate(rows):
         if not c.enabled:
             continue
@@ -114,5 +129,7 @@ def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
         beta[b] = c.beta if c.fgtb else 0.0
         capacity[b] = c.capacity
         preserve[b] = c.injection == "residual_norm"
+        every[b] = c.write_every
     return MemoryKnobs(layer_on=jnp.asarray(layer_on), beta=jnp.asarray(beta),
-                       capacity=jnp.asarray(capacity), preserve_norm=jnp.asarray(preserve))
+                       capacity=jnp.asarray(capacity), preserve_norm=jnp.asarray(preserve),
+                       write_every=jnp.asarray(every))

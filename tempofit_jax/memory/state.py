@@ -125,9 +125,10 @@ def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array, *, every
       k_new, v_new: [M, B, S, K, H] this frame's keys / values at the memory layers (pre-RoPE);
         cast to the memory dtype.
       token_mask: [B, S] bool, this frame's prefix mask.
-      every: static write stride k (``TempoFitConfig.write_every``): the frame is stored only
+      every: write stride k (``TempoFitConfig.write_every``): the frame is stored only
         in episodes whose ``t`` is a multiple of k, in slot ``(t // k) % C``; the others keep
-        their memory bit for bit and only count the frame.
+        their memory bit for bit and only count the frame. A static int, or an int32 [B] array
+        of per-episode strides (``MemoryKnobs.write_every``; values must be >= 1).
 
     Returns:
       The memory with slot ``t % C`` (``(t // k) % C``) of each storing episode overwritten
@@ -138,10 +139,14 @@ def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array, *, every
     check_array("memory.write: k_new", k_new, (m, b, s, kh, h), kind="float")
     check_array("memory.write: v_new", v_new, (m, b, s, kh, h), kind="float")
     check_array("memory.write: token_mask", token_mask, (b, s), jnp.bool_)
-    every = check_positive_int("memory.write: every", every)
+    if hasattr(every, "shape"):  # per-episode strides (knobs); their values are checked where made
+        check_array("memory.write: every", every, (b,), jnp.int32)
+        store = mem.t % every == 0  # [B]
+    else:
+        every = check_positive_int("memory.write: every", every)
+        store = None if every == 1 else mem.t % every == 0  # [B]; None: every episode stores
     rows = jnp.arange(b)
     slot = (mem.t // every) % c  # [B]
-    store = None if every == 1 else mem.t % every == 0  # [B]; None: every episode stores
 
     def put(buf, new, ep_axis=0):
         """``buf[..., rows, slot]`` (episode axis ``ep_axis``) := new, where the episode stores."""
