@@ -66,6 +66,14 @@ def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
     res = evaluate(bundle, variants, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, runners=cache)
     direct = pr.run(variants)
     assert len(cache) == n_compiled and {n: r[TASK] for n, r in res.items()} == direct
+    # fewer episodes: the same compile, and episode e is the same episode (a prefix of the results)
+    one = evaluate(bundle, variants, dc.replace(CFG, batch=4, episodes=1), envs={TASK: env}, pack=True, runners=cache)
+    assert len(cache) == n_compiled
+    for n in variants:
+        a, b = one[n][TASK], direct[n]
+        assert (a.success, a.length, a.subgoals) == (b.success[:1], b.length[:1], b.subgoals[:1])
+    with pytest.raises(ValueError, match="episodes must be an int >= 1, got 0"):
+        pr.run(variants, episodes=0)
 
 
 def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choice(bundle, env, cache, tmp_path):
@@ -84,11 +92,17 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
     args = EvaluateArgs(out_dir=tmp_path / "s", variants=("memoryless", "tempofit"), tasks=(TASK,), episodes=2,
                         batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every, progress=False,
                         search=True, search_widths=(2,), search_betas=(0.0,), search_capacities=(4,),
-                        search_write_every=(1, 2), custom=("c4b0:capacity=4,beta=0", "w2:capacity=4,write_every=2"))
-    for bad, match in ((("tempofit:capacity=4",), "the name 'tempofit' .* is already a row"),
-                       (("deep:layers=2-9",), r"indices \[4, 5, 6, 7, 8, 9\] outside \[0, 4\)")):
+                        search_write_every=(1, 2), custom=("c4b0:capacity=4,beta=0", "w2:capacity=4,write_every=2"),
+                        search_episodes=1, search_base="capacity=4,write_every=2")
+    for bad, match in (({"custom": ("tempofit:capacity=4",)}, "the name 'tempofit' .* is already a row"),
+                       ({"custom": ("deep:layers=2-9",)}, r"indices \[4, 5, 6, 7, 8, 9\] outside \[0, 4\)"),
+                       ({"search_base": "capacity=four"}, "search_base .*capacity expects an integer, got 'four'"),
+                       ({"search_base": "enabled=false"}, "search_base.*turns TempoFit off"),
+                       ({"search_base": "layers=3-5"}, r"outside \[0, 4\)"),
+                       ({"search_episodes": 0}, "search_episodes must be an int >= 1"),
+                       ({"search_write_every": (1, 0)}, "write_strides must be ints >= 1")):
         with pytest.raises(ValueError, match=match):  # refused before anything compiles or is written
-            cli_run(dc.replace(args, out_dir=tmp_path / "bad", custom=bad), bundle=bundle, envs={TASK: env},
+            cli_run(dc.replace(args, out_dir=tmp_path / "bad", **bad), bundle=bundle, envs={TASK: env},
                     echo=print, runners=cache)
     assert not (tmp_path / "bad").exists()
     n_before = len(cache)
@@ -100,9 +114,15 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
     assert (meta["capacity"], meta["beta"], meta["layers"]) == (4, 0.0, None)
     assert "- `c4b0`: L=1 C=4 β=0 kk residual_norm" in printed[0]
     js = json.loads((tmp_path / "s" / "search.json").read_text())
-    assert js["score"] == "subgoals" and len(js["trials"]) == len(sr.trials) == 6  # 3 windows, 1 β, 2 spans
+    # started from C = 4, k = 2: 3 windows, 1 β, then the span (4, 1) ((4, 2) is the start, evaluated)
+    assert js["score"] == "subgoals" and len(js["trials"]) == len(sr.trials) == 5
+    assert (js["base"]["capacity"], js["base"]["write_every"]) == (4, 2)
+    assert all(t["config"]["write_every"] == 2 for t in js["trials"] if t["stage"] != "span")
     assert [(t["config"]["capacity"], t["config"]["write_every"]) for t in js["trials"] if t["stage"] == "span"] \
-        == [(4, 1), (4, 2)]
+        == [(4, 1)]
+    assert all(t["episodes"] == 1 for t in js["trials"])  # --search-episodes 1; the test rows have 2
+    assert all(len(r[TASK].success) == 2 for r in res.values())
+    assert "on 1 episodes per task" in printed[0]
     key = lambda t: (t["subgoal_frac"], t["rate"], -t["mean_length"])
     chosen = None
     for stage in ("layers", "beta", "span"):
@@ -114,7 +134,7 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
     assert json.loads(json.dumps(dc.asdict(sr.chosen))) == chosen
     # each trial is its config evaluated on the validation seeds (same superset: nothing compiles)
     sup = search_superset(TempoFitConfig(), bundle.model.depth, (4, 8))
-    val_cfg = dc.replace(CFG, seed=VAL_SEED, per_episode_seeds=True, batch=2)
+    val_cfg = dc.replace(CFG, seed=VAL_SEED, per_episode_seeds=True, batch=2, episodes=1)
     val = evaluate(bundle, {f"t{i}": t.config for i, t in enumerate(sr.trials)}, val_cfg, envs={TASK: env},
                    pack=True, superset=sup, runners=cache)
     assert len(cache) == n_before + 1

@@ -14,7 +14,7 @@ from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
-from tempofit_jax.eval.search import WRITE_STRIDES, layer_windows, search, search_superset
+from tempofit_jax.eval.search import WRITE_STRIDES, check_write_strides, layer_windows, search, search_superset
 from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, parse_variant_spec, select
 from tempofit_jax.eval.results import paired_subgoals
 from tempofit_jax.eval.wilson import intervals_overlap, sign_test
@@ -57,6 +57,11 @@ class EvaluateArgs:
       search_betas / search_capacities: β and C values the search tries.
       search_write_every: write strides k the search tries with every C (its span stage: C slots
         span C·k policy calls); ``1`` alone is the paper's C sweep.
+      search_episodes: validation episodes per task and candidate (None: ``episodes``). Packed,
+        a smaller search budget reuses the test rows' compiled rollout.
+      search_base: the config the search starts from, as ``field=value,...`` over TempoFit
+        full (the ``--custom`` syntax without the name), e.g. ``capacity=32,write_every=4`` to
+        search layers and β at a long span. None: TempoFit full.
       search_score: what the search maximises on the validation episodes: ``subgoals`` (the
         mean fraction of ordered subgoals met; ties to success) or ``success`` (pooled success).
       devices: split each batch's episodes over this many devices (None: one device); ``batch``
@@ -99,6 +104,8 @@ class EvaluateArgs:
     search_betas: tuple[float, ...] = BETAS
     search_capacities: tuple[int, ...] = CAPACITIES
     search_write_every: tuple[int, ...] = WRITE_STRIDES
+    search_episodes: int | None = None
+    search_base: str | None = None
     search_score: Literal["subgoals", "success"] = "subgoals"
     gif: bool = False
     devices: int | None = None
@@ -162,6 +169,19 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         c.resolved_layers(depth)  # layers outside the decoder are refused before anything compiles
         variants[name] = c
     check_replan_every(args.replan_every, bundle, "EvaluateArgs")
+    search_base = None
+    if args.search_base is not None:
+        try:
+            _, search_base = parse_variant_spec(f"search_base:{args.search_base}")
+        except ValueError as e:
+            raise ValueError(f"EvaluateArgs.search_base (field=value,...): {e}") from None
+        if not search_base.enabled:
+            raise ValueError(f"EvaluateArgs.search_base: {args.search_base!r} turns TempoFit off; the search "
+                             f"needs an enabled config to start from")
+        search_base.resolved_layers(depth)
+    check_write_strides(args.search_write_every, "EvaluateArgs.search_write_every")
+    if args.search_episodes is not None and (isinstance(args.search_episodes, bool) or args.search_episodes < 1):
+        raise ValueError(f"EvaluateArgs.search_episodes must be an int >= 1 (or None), got {args.search_episodes!r}")
     pack = args.pack and args.devices is None  # packed evaluation is single-device
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, replan_every=args.replan_every,
@@ -184,11 +204,13 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     if pack and args.search:  # one superset for the search and the test-seed rows
         caps = tuple(args.search_capacities) + tuple(c.capacity for c in variants.values()
                                                      if isinstance(c, TempoFitConfig) and c.enabled)
-        sup = search_superset(TempoFitConfig(), depth, caps)
+        start = search_base or TempoFitConfig()
+        sup = search_superset(start, depth, caps + (start.capacity,))
     sr = None
     if args.search:
         sbar = tqdm(desc="search (validation seeds)", disable=not args.progress)
-        sr = search(bundle, cfg, layer_candidates=layer_windows(depth, args.search_widths),
+        scfg = cfg if args.search_episodes is None else dataclasses.replace(cfg, episodes=args.search_episodes)
+        sr = search(bundle, scfg, base=search_base, layer_candidates=layer_windows(depth, args.search_widths),
                     betas=args.search_betas, capacities=args.search_capacities,
                     write_strides=args.search_write_every, envs=envs, runners=runners,
                     progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
@@ -215,7 +237,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     if ctrl:
         lines += ["", ctrl]
     if sr is not None:
-        lines += ["", f"Search (validation seed base {VAL_SEED}, {len(sr.trials)} configs tried, "
+        lines += ["", f"Search (validation seed base {VAL_SEED}, {len(sr.trials)} configs tried on "
+                  f"{sr.trials[0].n // len(cfg.tasks)} episodes per task, "
                   f"score: {sr.score}) chose "
                   f"{describe(sr.chosen, depth)}; test-seed results are the `searched` column."]
     text = "\n".join(lines) + "\n"

@@ -277,14 +277,18 @@ class PackedTaskRunner:
         env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, max(e for _, e in rows) + 1)
         return self._run(*self._args(list(rows), env_keys, k_pol))
 
-    def run(self, variants: dict, *, seed: int | None = None, progress=None) -> dict:
+    def run(self, variants: dict, *, seed: int | None = None, episodes: int | None = None, progress=None) -> dict:
         """name -> TaskResult for ``variants`` (TempoFitConfigs the superset can represent;
-        memoryless included), ``cfg.episodes`` seeded episodes each."""
+        memoryless included), ``episodes`` (default ``cfg.episodes``) seeded episodes each. The
+        compiled rollout does not depend on the episode count, so any count reuses it."""
         cfg = self.cfg
         seed = cfg.seed if seed is None else seed
+        episodes = cfg.episodes if episodes is None else episodes
+        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+            raise ValueError(f"PackedTaskRunner.run: episodes must be an int >= 1, got {episodes!r}")
         names = list(variants)
-        rows = [(n, e) for n in names for e in range(cfg.episodes)]
-        env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, cfg.episodes)
+        rows = [(n, e) for n in names for e in range(episodes)]
+        env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, episodes)
         succ, length, goals = {}, {}, {}
         for i in range(0, len(rows), self.b):
             chunk = rows[i:i + self.b]
@@ -296,7 +300,7 @@ class PackedTaskRunner:
             if progress is not None:
                 progress(min(i + self.b, len(rows)), len(rows))
         task = self.env.config.task
-        eps = range(cfg.episodes)
+        eps = range(episodes)
         return {n: TaskResult(task, tuple(succ[(n, e)] for e in eps), tuple(length[(n, e)] for e in eps),
                               tuple(goals[(n, e)] for e in eps), self.env.n_subgoals) for n in names}
 
@@ -336,7 +340,8 @@ class RunnerCache:
         return self._runners[key]
 
     def get_packed(self, bundle, env, superset: TempoFitConfig, cfg: EvalConfig) -> PackedTaskRunner:
-        key = ("packed", id(bundle), id(env), superset, dataclasses.replace(cfg, seed=0))
+        # the episode count is an argument of PackedTaskRunner.run, not part of the compile
+        key = ("packed", id(bundle), id(env), superset, dataclasses.replace(cfg, seed=0, episodes=1))
         if key not in self._runners:
             self._runners[key] = PackedTaskRunner(bundle, env, superset, cfg)
         return self._runners[key]
@@ -423,7 +428,7 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
 
         if sup is not None:
             res = runners.get_packed(bundle, envs[task], sup, cfg).run({n: variants[n] for n in packed_names},
-                                                                       seed=cfg.seed)
+                                                                       seed=cfg.seed, episodes=cfg.episodes)
             for name in packed_names:
                 out[name][task] = res[name]
                 if progress is not None:

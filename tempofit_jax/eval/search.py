@@ -69,9 +69,11 @@ class SearchResult:
     chosen: TempoFitConfig
     trials: tuple[Trial, ...]
     score: str  # "subgoals" or "success": what chose it (SCORES)
+    base: TempoFitConfig  # where the search started (its layers resolved)
 
     def to_json(self) -> dict:
         return {"chosen": dataclasses.asdict(self.chosen), "score": self.score,
+                "base": dataclasses.asdict(self.base),
                 "trials": [{"stage": t.stage, "config": dataclasses.asdict(t.config), "rate": t.rate,
                             "subgoal_frac": t.subgoal_frac, "mean_length": t.mean_length, "episodes": t.n}
                            for t in self.trials]}
@@ -98,6 +100,12 @@ def search_superset(base: TempoFitConfig, depth: int, capacities=CAPACITIES) -> 
                                                 capacity=max((base.capacity, *capacities)))], depth)
 
 
+def check_write_strides(write_strides, where: str) -> None:
+    """Every stride of the span stage must be an int >= 1."""
+    if any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in write_strides):
+        raise ValueError(f"{where}: write_strides must be ints >= 1, got {tuple(write_strides)}")
+
+
 def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer_candidates=None,
            betas=BETAS, capacities=CAPACITIES, write_strides=WRITE_STRIDES, envs: dict | None = None, progress=None,
            evaluate_fn=evaluate, runners=None, pack: bool = False,
@@ -115,9 +123,7 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     """
     if score not in SCORES:
         raise ValueError(f"search: score must be one of {SCORES}, got {score!r}")
-    bad = [k for k in write_strides if isinstance(k, bool) or not isinstance(k, int) or k < 1]
-    if bad:
-        raise ValueError(f"search: write_strides must be ints >= 1, got {tuple(write_strides)}")
+    check_write_strides(write_strides, "search")
     if cfg.seed != VAL_SEED:
         cfg = dataclasses.replace(cfg, seed=VAL_SEED)
     base = TempoFitConfig() if base is None else base
@@ -155,9 +161,9 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
                 record(stage, c, evaluate_fn(bundle, {"cand": c}, cfg, envs=envs, runners=runners)["cand"])
         return _best([cache[c] for c in configs], score).config
 
-    cur = dataclasses.replace(base, layers=base.resolved_layers(depth))
+    cur = start = dataclasses.replace(base, layers=base.resolved_layers(depth))
     cur = run_stage("layers", [dataclasses.replace(cur, layers=l) for l in layer_candidates])
     cur = run_stage("beta", [dataclasses.replace(cur, beta=b) for b in (cur.beta, *betas)])
     spans = [(cur.capacity, cur.write_every)] + [(c, k) for k in write_strides for c in capacities]
     cur = run_stage("span", [dataclasses.replace(cur, capacity=c, write_every=k) for c, k in spans])
-    return SearchResult(cur, tuple(trials), score)
+    return SearchResult(cur, tuple(trials), score, start)
