@@ -14,11 +14,12 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
 mkdir -p /tmp/eval
 [ "${BENCH_ENVS:-1}" = 1 ] && timeout 100 $PY scripts/bench_envs.py --out /tmp/eval/bench_envs_gpu.json \
   2>&1 | grep -v "^W0000\|warp" | tee /tmp/eval/bench_envs.log
-# Table IV + frame stacking first (results written after each task), then the search
+# Table IV + frame stacking + the long-span row (session 16/17's best) first (results written
+# after each task), then the search (layers, β, then every C x write stride)
 LEFT=$(( TOTAL - 15 - SEARCH_S - ($(date +%s) - T0) ))
 echo "table budget $LEFT s"
 timeout $LEFT $PY scripts/evaluate.py --policy $POLICY --out-dir /tmp/eval/table4 --variants all \
-  --episodes $EPISODES --batch 128 --compile-workers 16 --gif --no-progress $EVAL_ARGS 2>&1 | grep -v "^W0000\|warp" \
+  --custom span256:capacity=32,write_every=4 --episodes $EPISODES --batch 128 --compile-workers 16 --gif --no-progress $EVAL_ARGS 2>&1 | grep -v "^W0000\|warp" \
   | tee /tmp/eval/table4.log
 LEFT=$(( TOTAL - 15 - ($(date +%s) - T0) ))
 echo "search budget $LEFT s"
