@@ -34,9 +34,9 @@ from tempofit_jax.config import TempoFitConfig, default_memory_layers
 from tempofit_jax.eval.harness import EvalConfig, VAL_SEED, evaluate
 from tempofit_jax.eval.results import pooled, pooled_subgoal_frac
 from tempofit_jax.eval.variants import BETAS, CAPACITIES
+from tempofit_jax.memory.knobs import superset_config
 
 WRITE_STRIDES = (1, 2, 4)  # the strides the span stage tries with every capacity
-from tempofit_jax.memory.knobs import superset_config
 
 
 def layer_windows(depth: int, widths=(2, 3, 4), stride: int = 2) -> list[tuple[int, ...]]:
