@@ -100,7 +100,8 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
                        ({"search_base": "enabled=false"}, "search_base.*turns TempoFit off"),
                        ({"search_base": "layers=3-5"}, r"outside \[0, 4\)"),
                        ({"search_episodes": 0}, "search_episodes must be an int >= 1"),
-                       ({"search_write_every": (1, 0)}, "write_strides must be ints >= 1")):
+                       ({"search_write_every": (1, 0)}, "write_strides must be ints >= 1"),
+                       ({"search_superset": "all"}, r"search_superset must be one of \('one', 'layers'\), got 'all'")):
         with pytest.raises(ValueError, match=match):  # refused before anything compiles or is written
             cli_run(dc.replace(args, out_dir=tmp_path / "bad", **bad), bundle=bundle, envs={TASK: env},
                     echo=print, runners=cache)

@@ -107,6 +107,39 @@ def test_packed_search_evaluates_each_stage_once_on_one_superset():
     assert sum(n for n, _, _ in calls) == len(res.trials)  # every candidate once
 
 
+def test_packed_search_by_layer_set_runs_no_row_on_memory_it_does_not_use():
+    """``superset_mode="layers"``: one superset per stage and layer set, each exactly its rows'
+    layers and largest C; the same trials and choice as the one-superset search."""
+    def packed(calls):
+        def evaluate_fn(bundle, variants, cfg, *, envs=None, runners=None, pack=False, superset=None):
+            calls.append((tuple(variants.values()), pack, superset))
+            return _fake_evaluate([])(bundle, variants, cfg, envs=envs, runners=runners)
+        return evaluate_fn
+
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    kw = dict(envs={}, betas=(0.1, 0.25, 0.5, 1.0), capacities=(4, 8, 16, 32), pack=True)
+    cfg = EvalConfig(tasks=("stove_toggle",), episodes=2)
+    one_calls, calls = [], []
+    one = search(bundle, cfg, evaluate_fn=packed(one_calls), **kw)
+    res = search(bundle, cfg, evaluate_fn=packed(calls), superset_mode="layers", **kw)
+    assert len(one_calls) == 3 and len({s for _, _, s in one_calls}) == 1
+    assert res.chosen == one.chosen and (res.chosen.layers, res.chosen.beta, res.chosen.capacity) == BEST
+    assert [(t.stage, t.config, t.rate, t.subgoal_frac) for t in res.trials] == \
+        [(t.stage, t.config, t.rate, t.subgoal_frac) for t in one.trials]  # same order too
+    n_windows = len(layer_windows(DEPTH))
+    assert len(calls) == n_windows + 2  # one per window, then one each for β and the span
+    for rows, pack, sup in calls:
+        assert pack and len({r.resolved_layers(DEPTH) for r in rows}) == 1
+        assert sup.resolved_layers(DEPTH) == rows[0].resolved_layers(DEPTH)
+        assert sup.capacity == max(r.capacity for r in rows) and sup.write_every == 1
+    assert [len(rows) for rows, _, _ in calls[:n_windows]] == [1] * n_windows
+    assert calls[-1][2].capacity == 32 and calls[-1][2].layers == BEST[0]
+    with pytest.raises(ValueError, match=r"superset_mode must be one of \('one', 'layers'\), got 'stage'"):
+        search(bundle, cfg, evaluate_fn=None, superset_mode="stage", **kw)
+    with pytest.raises(ValueError, match="a given superset is shared by the whole search"):
+        search(bundle, cfg, evaluate_fn=None, superset_mode="layers", superset=calls[0][2], **kw)
+
+
 def _far_layers(c: TempoFitConfig) -> int:
     """Subgoals a failed episode meets: 2 where memory starts at layer 8, else 0."""
     return 2 if min(c.resolved_layers(DEPTH)) == 8 else 0

@@ -14,7 +14,8 @@ from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
-from tempofit_jax.eval.search import WRITE_STRIDES, check_write_strides, layer_windows, search, search_superset
+from tempofit_jax.eval.search import (SUPERSET_MODES, WRITE_STRIDES, check_write_strides, layer_windows, search,
+                                     search_superset)
 from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, parse_variant_spec, select
 from tempofit_jax.eval.results import paired_subgoals
 from tempofit_jax.eval.wilson import intervals_overlap, sign_test
@@ -64,6 +65,10 @@ class EvaluateArgs:
         search layers and β at a long span. None: TempoFit full.
       search_score: what the search maximises on the validation episodes: ``subgoals`` (the
         mean fraction of ordered subgoals met; ties to success) or ``success`` (pooled success).
+      search_superset: with ``pack``, which compiled supersets the search's rows run on: ``one``
+        for the whole search and the test rows (all layers, the largest C: one compile per
+        task, the choice on a GPU) or ``layers``, one per stage and layer set (no row pays for
+        memory it does not use: the choice on a CPU; the test rows get their own superset).
       devices: split each batch's episodes over this many devices (None: one device); ``batch``
         must be a multiple of it. Multi-host: ``jax.distributed`` is initialized from the standard
         env vars (``tempofit_jax.sharding.initialize_distributed``).
@@ -107,6 +112,7 @@ class EvaluateArgs:
     search_episodes: int | None = None
     search_base: str | None = None
     search_score: Literal["subgoals", "success"] = "subgoals"
+    search_superset: Literal["one", "layers"] = "one"
     gif: bool = False
     devices: int | None = None
     fsdp: int = 1
@@ -180,6 +186,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                              f"needs an enabled config to start from")
         search_base.resolved_layers(depth)
     check_write_strides(args.search_write_every, "EvaluateArgs.search_write_every")
+    if args.search_superset not in SUPERSET_MODES:
+        raise ValueError(f"EvaluateArgs.search_superset must be one of {SUPERSET_MODES}, got {args.search_superset!r}")
     if args.search_episodes is not None and (isinstance(args.search_episodes, bool) or args.search_episodes < 1):
         raise ValueError(f"EvaluateArgs.search_episodes must be an int >= 1 (or None), got {args.search_episodes!r}")
     pack = args.pack and args.devices is None  # packed evaluation is single-device
@@ -201,7 +209,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     runners = RunnerCache() if runners is None else runners
 
     sup = None
-    if pack and args.search:  # one superset for the search and the test-seed rows
+    if pack and args.search and args.search_superset == "one":  # one superset for the search and the test rows
         caps = tuple(args.search_capacities) + tuple(c.capacity for c in variants.values()
                                                      if isinstance(c, TempoFitConfig) and c.enabled)
         start = search_base or TempoFitConfig()
@@ -214,7 +222,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                     betas=args.search_betas, capacities=args.search_capacities,
                     write_strides=args.search_write_every, envs=envs, runners=runners,
                     progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
-                    score=args.search_score)
+                    score=args.search_score, superset_mode=args.search_superset)
         sbar.close()
         write_plain_json(sr.to_json(), out / "search.json")
         variants = {**variants, "searched": sr.chosen}

@@ -24,6 +24,21 @@ The score of a config (``score``):
   episode.
 
 Remaining ties go to the earlier candidate, so the default wins a tie.
+
+Packed (``pack=True``), the candidates run as rows of compiled superset rollouts
+(``MemoryKnobs``). ``superset_mode`` says which:
+
+* ``"one"`` (the default): one superset for the whole search (all layers, the largest C), so
+  the search costs one compile per task; but every row then pays for memory at every layer and
+  the largest C, whatever it uses (on a 2-core CPU a 12-layer C = 32 row costs about three
+  times a 3-layer one).
+* ``"layers"``: one superset per stage and distinct layer set, each as small as its rows allow
+  (their layers, their largest C). The layer stage then compiles once per window and task, the
+  β and span stages once per task; no row computes memory at a layer it does not use. This is
+  the cheaper choice where a row costs more than a compile (a CPU, many episodes).
+
+Both give every candidate the same per-episode seeds, so they choose alike; only the cost
+differs.
 """
 
 from __future__ import annotations
@@ -37,6 +52,7 @@ from tempofit_jax.eval.variants import BETAS, CAPACITIES
 from tempofit_jax.memory.knobs import superset_config
 
 WRITE_STRIDES = (1, 2, 4)  # the strides the span stage tries with every capacity
+SUPERSET_MODES = ("one", "layers")  # see the module docstring
 
 
 def layer_windows(depth: int, widths=(2, 3, 4), stride: int = 2) -> list[tuple[int, ...]]:
@@ -109,14 +125,16 @@ def check_write_strides(write_strides, where: str) -> None:
 def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer_candidates=None,
            betas=BETAS, capacities=CAPACITIES, write_strides=WRITE_STRIDES, envs: dict | None = None, progress=None,
            evaluate_fn=evaluate, runners=None, pack: bool = False,
-           superset: TempoFitConfig | None = None, score: str = "subgoals") -> SearchResult:
+           superset: TempoFitConfig | None = None, score: str = "subgoals",
+           superset_mode: str = "one") -> SearchResult:
     """Coordinate search on validation episodes; see the module docstring.
 
     ``cfg.seed`` is replaced by ``VAL_SEED`` (validation episodes), so the test set is never
     searched whatever ``cfg`` says. ``evaluate_fn`` is the harness's :func:`evaluate` (injectable
     for the search's own tests); ``runners`` (a ``RunnerCache``) is passed on to it.
-    ``pack``: evaluate each stage's candidates together as rows of one superset rollout per task
-    (``superset``, default :func:`search_superset`): no compile per candidate.
+    ``pack``: evaluate each stage's candidates together as rows of superset rollouts:
+    ``superset_mode="one"`` one for the whole search (``superset``, default
+    :func:`search_superset`), ``"layers"`` one per stage and layer set (module docstring).
     ``score``: ``"subgoals"`` or ``"success"`` (module docstring).
     ``write_strides``: the strides k of the span stage, each tried with every capacity (``(1,)``:
     the paper's C sweep only). Strides are knobs, so a packed stage is still one rollout per task.
@@ -124,6 +142,11 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     if score not in SCORES:
         raise ValueError(f"search: score must be one of {SCORES}, got {score!r}")
     check_write_strides(write_strides, "search")
+    if superset_mode not in SUPERSET_MODES:
+        raise ValueError(f"search: superset_mode must be one of {SUPERSET_MODES}, got {superset_mode!r}")
+    if superset is not None and superset_mode != "one":
+        raise ValueError(f"search: a given superset is shared by the whole search (superset_mode='one'), "
+                         f"got superset_mode={superset_mode!r}")
     if cfg.seed != VAL_SEED:
         cfg = dataclasses.replace(cfg, seed=VAL_SEED)
     base = TempoFitConfig() if base is None else base
@@ -133,7 +156,7 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     trials: list[Trial] = []
     cache: dict[TempoFitConfig, Trial] = {}
 
-    sup = (superset or search_superset(base, depth, capacities)) if pack else None
+    sup = (superset or search_superset(base, depth, capacities)) if pack and superset_mode == "one" else None
 
     def record(stage, c, res):
         p = pooled(res)
@@ -152,10 +175,20 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     def run_stage(stage, configs):
         new = list(dict.fromkeys(c for c in configs if c not in cache))
         if pack and new:
-            res = evaluate_fn(bundle, {f"cand{i}": c for i, c in enumerate(new)}, cfg, envs=envs,
-                              runners=runners, pack=True, superset=sup)
-            for i, c in enumerate(new):
-                record(stage, c, res[f"cand{i}"])
+            if superset_mode == "one":
+                groups = [(sup, new)]
+            else:  # one superset per layer set, as small as its rows allow
+                by_layers: dict[tuple[int, ...], list[TempoFitConfig]] = {}
+                for c in new:
+                    by_layers.setdefault(c.resolved_layers(depth), []).append(c)
+                groups = [(superset_config(g, depth), g) for g in by_layers.values()]
+            got = {}
+            for sup_g, g in groups:
+                res = evaluate_fn(bundle, {f"cand{i}": c for i, c in enumerate(g)}, cfg, envs=envs,
+                                  runners=runners, pack=True, superset=sup_g)
+                got.update({c: res[f"cand{i}"] for i, c in enumerate(g)})
+            for c in new:  # recorded in candidate order, whatever the grouping
+                record(stage, c, got[c])
         else:
             for c in new:
                 record(stage, c, evaluate_fn(bundle, {"cand": c}, cfg, envs=envs, runners=runners)["cand"])
