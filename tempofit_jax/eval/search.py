@@ -182,13 +182,11 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
                 for c in new:
                     by_layers.setdefault(c.resolved_layers(depth), []).append(c)
                 groups = [(superset_config(g, depth), g) for g in by_layers.values()]
-            got = {}
-            for sup_g, g in groups:
+            for sup_g, g in groups:  # recorded (and reported) as each rollout finishes
                 res = evaluate_fn(bundle, {f"cand{i}": c for i, c in enumerate(g)}, cfg, envs=envs,
                                   runners=runners, pack=True, superset=sup_g)
-                got.update({c: res[f"cand{i}"] for i, c in enumerate(g)})
-            for c in new:  # recorded in candidate order, whatever the grouping
-                record(stage, c, got[c])
+                for i, c in enumerate(g):
+                    record(stage, c, res[f"cand{i}"])
         else:
             for c in new:
                 record(stage, c, evaluate_fn(bundle, {"cand": c}, cfg, envs=envs, runners=runners)["cand"])
