@@ -101,6 +101,7 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
                        ({"search_base": "layers=3-5"}, r"outside \[0, 4\)"),
                        ({"search_episodes": 0}, "search_episodes must be an int >= 1"),
                        ({"search_write_every": (1, 0)}, "write_strides must be ints >= 1"),
+                       ({"search_gate": 1.5}, r"search_gate: gate must be None or a number in \(0, 1\), got 1.5"),
                        ({"search_superset": "all"}, r"search_superset must be one of \('one', 'layers'\), got 'all'")):
         with pytest.raises(ValueError, match=match):  # refused before anything compiles or is written
             cli_run(dc.replace(args, out_dir=tmp_path / "bad", **bad), bundle=bundle, envs={TASK: env},

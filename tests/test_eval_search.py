@@ -12,7 +12,8 @@ from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig
 import pytest
 
 from tempofit_jax.eval.results import TaskResult, pooled_subgoal_frac
-from tempofit_jax.eval.search import layer_windows, search
+from tempofit_jax.eval.search import check_gate, layer_windows, paired_gain, search
+from tempofit_jax.eval.wilson import sign_test
 
 DEPTH = 12
 BEST = ((4, 5), 0.5, 16)
@@ -244,3 +245,83 @@ def test_the_span_stage_finds_a_span_that_needs_a_stride():
     for bad in ((0,), (2, -1), (True,), (1.5,)):
         with pytest.raises(ValueError, match="write_strides must be ints >= 1"):
             search(bundle, cfg, envs={}, evaluate_fn=None, write_strides=bad)  # refused before evaluating
+
+
+def _per_episode_evaluate(outcomes, n_sub=3):
+    """Each config's episodes: ``outcomes(c)`` -> per-episode subgoal counts (n_sub = success)."""
+    def evaluate_fn(bundle, variants, cfg, *, envs=None, runners=None):
+        out = {}
+        for name, c in variants.items():
+            g = outcomes(c)
+            out[name] = {t: TaskResult(t, tuple(x == n_sub for x in g), tuple([50] * len(g)), tuple(g), n_sub)
+                         for t in cfg.tasks}
+        return out
+    return evaluate_fn
+
+
+def test_the_gate_moves_a_stage_only_on_paired_evidence():
+    """A window that leads the start by 2 of 20 episodes (+2 / -0, p = 0.5) is chosen by the
+    argmax and refused by the gate; one that leads by 12 (+12 / -0) passes it, also after the
+    Bonferroni split over the stage's challengers; every trial keeps its per-episode scores."""
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    cfg = EvalConfig(tasks=("stove_toggle",), episodes=20)
+    start = tuple(1 for _ in range(20))
+
+    def outcomes(lead_layers, lead):
+        def f(c):
+            if c.resolved_layers(DEPTH) == lead_layers:
+                return tuple([3] * lead + [1] * (20 - lead))
+            return start
+        return f
+
+    kw = dict(envs={}, betas=(0.5,), capacities=(8,), write_strides=(1,))
+    small = _per_episode_evaluate(outcomes((0, 1), 2))
+    assert search(bundle, cfg, evaluate_fn=small, **kw).chosen.layers == (0, 1)
+    gated = search(bundle, cfg, evaluate_fn=small, gate=0.1, **kw)
+    assert gated.chosen.layers == default_memory_layers(DEPTH) and gated.gate == 0.1
+    lay = [t for t in gated.trials if t.stage == "layers"]
+    w, l, p = paired_gain(next(t for t in lay if t.config.layers == (0, 1)), lay[0])
+    assert (w, l) == (2, 0) and p == pytest.approx(0.5)
+    m = len(lay) - 1  # the challengers of the layer stage
+    big = search(bundle, cfg, evaluate_fn=_per_episode_evaluate(outcomes((0, 1), 12)), gate=0.1, **kw)
+    assert big.chosen.layers == (0, 1) and sign_test(12, 0) <= 0.1 / m
+    # a lead the argmax takes but the Bonferroni split refuses: +5 / -0, p = 0.0625 > 0.1 / m
+    assert sign_test(5, 0) > 0.1 / m
+    mid = _per_episode_evaluate(outcomes((0, 1), 5))
+    assert search(bundle, cfg, evaluate_fn=mid, gate=0.1, **kw).chosen.layers == default_memory_layers(DEPTH)
+    assert search(bundle, cfg, evaluate_fn=mid, **kw).chosen.layers == (0, 1)
+    # per-episode scores: the fraction of subgoals met, in episode order; success 1 / 0
+    t0 = lay[0]
+    assert t0.per_episode == tuple(g / 3 for g in start) and len(t0.per_episode) == t0.n == 20
+    js = gated.to_json()
+    assert js["gate"] == 0.1 and js["trials"][0]["per_episode"] == list(t0.per_episode)
+    by_success = search(bundle, cfg, evaluate_fn=small, score="success", **kw)
+    assert next(t for t in by_success.trials if t.config.layers == (0, 1)).per_episode == \
+        tuple([1.0] * 2 + [0.0] * 18)
+
+
+def test_the_layer_stage_starts_from_the_start_s_own_layers():
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    cfg = EvalConfig(tasks=("stove_toggle",), episodes=4)
+    flat = _per_episode_evaluate(lambda c: (1, 1, 2, 0))
+    base = TempoFitConfig(layers=(7, 9))  # not a window
+    res = search(bundle, cfg, evaluate_fn=flat, base=base, envs={}, betas=(0.5,), capacities=(8,),
+                 write_strides=(1,))
+    assert res.trials[0].config.layers == (7, 9) and res.chosen.layers == (7, 9)  # it wins the flat ties
+
+
+@pytest.mark.parametrize("bad", [0, 1, 1.5, -0.1, True, "0.1"])
+def test_bad_gates_are_refused(bad):
+    with pytest.raises(ValueError, match="gate must be None or a number in"):
+        check_gate(bad, "search")
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    with pytest.raises(ValueError, match=r"search: gate must be None"):
+        search(bundle, EvalConfig(tasks=("stove_toggle",), episodes=2), envs={}, evaluate_fn=None, gate=bad)
+
+
+def test_paired_gain_needs_the_same_episodes():
+    from tempofit_jax.eval.search import Trial
+    a = Trial("layers", TempoFitConfig(), 0.5, 10, 2, 0.5, (1.0, 0.0))
+    b = Trial("layers", TempoFitConfig(capacity=4), 0.5, 10, 3, 0.5, (1.0, 0.0, 0.5))
+    with pytest.raises(ValueError, match="per-episode scores of the same episodes, got 2 and 3"):
+        paired_gain(a, b)

@@ -14,8 +14,8 @@ from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
-from tempofit_jax.eval.search import (SUPERSET_MODES, WRITE_STRIDES, check_write_strides, layer_windows, search,
-                                     search_superset)
+from tempofit_jax.eval.search import (SUPERSET_MODES, WRITE_STRIDES, check_gate, check_write_strides,
+                                     layer_windows, search, search_superset)
 from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, parse_variant_spec, select
 from tempofit_jax.eval.results import paired_subgoals
 from tempofit_jax.eval.wilson import intervals_overlap, sign_test
@@ -69,6 +69,9 @@ class EvaluateArgs:
         for the whole search and the test rows (all layers, the largest C: one compile per
         task, the choice on a GPU) or ``layers``, one per stage and layer set (no row pays for
         memory it does not use: the choice on a CPU; the test rows get their own superset).
+      search_gate: None (each stage takes its best candidate) or α in (0, 1): a stage changes the
+        config only if its best candidate beats the incumbent paired on the validation episodes
+        (more better than worse, sign test p ≤ α / challengers). The choice for small budgets.
       devices: split each batch's episodes over this many devices (None: one device); ``batch``
         must be a multiple of it. Multi-host: ``jax.distributed`` is initialized from the standard
         env vars (``tempofit_jax.sharding.initialize_distributed``).
@@ -113,6 +116,7 @@ class EvaluateArgs:
     search_base: str | None = None
     search_score: Literal["subgoals", "success"] = "subgoals"
     search_superset: Literal["one", "layers"] = "one"
+    search_gate: float | None = None
     gif: bool = False
     devices: int | None = None
     fsdp: int = 1
@@ -186,6 +190,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                              f"needs an enabled config to start from")
         search_base.resolved_layers(depth)
     check_write_strides(args.search_write_every, "EvaluateArgs.search_write_every")
+    check_gate(args.search_gate, "EvaluateArgs.search_gate")
     if args.search_superset not in SUPERSET_MODES:
         raise ValueError(f"EvaluateArgs.search_superset must be one of {SUPERSET_MODES}, got {args.search_superset!r}")
     if args.search_episodes is not None and (isinstance(args.search_episodes, bool) or args.search_episodes < 1):
@@ -222,7 +227,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                     betas=args.search_betas, capacities=args.search_capacities,
                     write_strides=args.search_write_every, envs=envs, runners=runners,
                     progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
-                    score=args.search_score, superset_mode=args.search_superset)
+                    score=args.search_score, superset_mode=args.search_superset, gate=args.search_gate)
         sbar.close()
         write_plain_json(sr.to_json(), out / "search.json")
         variants = {**variants, "searched": sr.chosen}
@@ -247,7 +252,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     if sr is not None:
         lines += ["", f"Search (validation seed base {VAL_SEED}, {len(sr.trials)} configs tried on "
                   f"{sr.trials[0].n // len(cfg.tasks)} episodes per task, "
-                  f"score: {sr.score}) chose "
+                  f"score: {sr.score}{'' if sr.gate is None else f', gate α = {sr.gate:g}'}) chose "
                   f"{describe(sr.chosen, depth)}; test-seed results are the `searched` column."]
     text = "\n".join(lines) + "\n"
     echo(text)

@@ -23,7 +23,19 @@ The score of a config (``score``):
 * ``"success"``: pooled success over the validation episodes; ties go to the shorter mean
   episode.
 
-Remaining ties go to the earlier candidate, so the default wins a tie.
+Remaining ties go to the earlier candidate, so the start wins a tie (the layer stage runs the
+start's own layers first, whether or not they are among the windows).
+
+**The gate** (``gate=α``, ``--search-gate``): by default each stage takes its best-scoring
+candidate, however small its lead. On a small validation budget that choice is mostly noise
+(session 18: 8 layer windows on 12 scenes spread over 3 subgoal events of 36, and the window
+chosen lost on the test scenes to the one it replaced). With a gate, the stage's best candidate
+replaces the incumbent (the start in the layer stage, the previous stage's choice after it)
+only if it beats the incumbent *paired on the same validation episodes*: more episodes better
+than worse (by subgoals met, or by success with ``score="success"``), with a two-sided exact
+sign test p ≤ α / m, m the stage's challengers (Bonferroni: the chance that noise alone moves a
+stage is at most α). Every trial keeps its per-episode scores (``Trial.per_episode``, in
+``search.json``), so any gate can be applied to a finished search afterwards.
 
 Packed (``pack=True``), the candidates run as rows of compiled superset rollouts
 (``MemoryKnobs``). ``superset_mode`` says which:
@@ -49,6 +61,7 @@ from tempofit_jax.config import TempoFitConfig, default_memory_layers
 from tempofit_jax.eval.harness import EvalConfig, VAL_SEED, evaluate
 from tempofit_jax.eval.results import pooled, pooled_subgoal_frac
 from tempofit_jax.eval.variants import BETAS, CAPACITIES
+from tempofit_jax.eval.wilson import sign_test
 from tempofit_jax.memory.knobs import superset_config
 
 WRITE_STRIDES = (1, 2, 4)  # the strides the span stage tries with every capacity
@@ -78,6 +91,9 @@ class Trial:
     mean_length: float
     n: int
     subgoal_frac: float | None = None
+    # the per-episode score the gate pairs (fraction of subgoals met, or 1 / 0 success), the
+    # episodes of every task in task order
+    per_episode: tuple[float, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,12 +102,14 @@ class SearchResult:
     trials: tuple[Trial, ...]
     score: str  # "subgoals" or "success": what chose it (SCORES)
     base: TempoFitConfig  # where the search started (its layers resolved)
+    gate: float | None = None  # the sign-test level a stage's change had to pass (None: argmax)
 
     def to_json(self) -> dict:
         return {"chosen": dataclasses.asdict(self.chosen), "score": self.score,
-                "base": dataclasses.asdict(self.base),
+                "base": dataclasses.asdict(self.base), "gate": self.gate,
                 "trials": [{"stage": t.stage, "config": dataclasses.asdict(t.config), "rate": t.rate,
-                            "subgoal_frac": t.subgoal_frac, "mean_length": t.mean_length, "episodes": t.n}
+                            "subgoal_frac": t.subgoal_frac, "mean_length": t.mean_length, "episodes": t.n,
+                            "per_episode": list(t.per_episode)}
                            for t in self.trials]}
 
 
@@ -107,6 +125,35 @@ def _rank_key(score: str):
 def _best(trials: list[Trial], score: str) -> Trial:
     # sorted() is stable -> the earliest candidate wins exact ties
     return sorted(trials, key=_rank_key(score))[0]
+
+
+def paired_gain(challenger: Trial, incumbent: Trial) -> tuple[int, int, float]:
+    """(episodes better, episodes worse, two-sided sign-test p) of ``challenger`` against
+    ``incumbent`` on the same validation episodes (``Trial.per_episode``)."""
+    a, b = challenger.per_episode, incumbent.per_episode
+    if len(a) != len(b) or not a:
+        raise ValueError(f"paired_gain: the trials must hold per-episode scores of the same episodes, "
+                         f"got {len(a)} and {len(b)}")
+    wins = sum(x > y for x, y in zip(a, b))
+    losses = sum(x < y for x, y in zip(a, b))
+    return wins, losses, sign_test(wins, losses)
+
+
+def gated_choice(trials: list[Trial], incumbent: Trial, score: str, gate: float | None) -> Trial:
+    """The stage's choice among ``trials`` (the incumbent among them): the best by ``score``;
+    with ``gate``, only if it beats ``incumbent`` paired with p ≤ gate / (challengers)."""
+    best = _best(trials, score)
+    if gate is None or best.config == incumbent.config:
+        return best
+    m = len({t.config for t in trials} - {incumbent.config})
+    wins, losses, p = paired_gain(best, incumbent)
+    return best if wins > losses and p <= gate / m else incumbent
+
+
+def check_gate(gate, where: str) -> None:
+    """A gate is None or a float in (0, 1)."""
+    if gate is not None and (isinstance(gate, bool) or not isinstance(gate, (int, float)) or not 0 < gate < 1):
+        raise ValueError(f"{where}: gate must be None or a number in (0, 1), got {gate!r}")
 
 
 def search_superset(base: TempoFitConfig, depth: int, capacities=CAPACITIES) -> TempoFitConfig:
@@ -126,7 +173,7 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
            betas=BETAS, capacities=CAPACITIES, write_strides=WRITE_STRIDES, envs: dict | None = None, progress=None,
            evaluate_fn=evaluate, runners=None, pack: bool = False,
            superset: TempoFitConfig | None = None, score: str = "subgoals",
-           superset_mode: str = "one") -> SearchResult:
+           superset_mode: str = "one", gate: float | None = None) -> SearchResult:
     """Coordinate search on validation episodes; see the module docstring.
 
     ``cfg.seed`` is replaced by ``VAL_SEED`` (validation episodes), so the test set is never
@@ -138,10 +185,13 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     ``score``: ``"subgoals"`` or ``"success"`` (module docstring).
     ``write_strides``: the strides k of the span stage, each tried with every capacity (``(1,)``:
     the paper's C sweep only). Strides are knobs, so a packed stage is still one rollout per task.
+    ``gate``: None (each stage takes its best candidate) or α: a stage changes the config only
+    on paired evidence (module docstring).
     """
     if score not in SCORES:
         raise ValueError(f"search: score must be one of {SCORES}, got {score!r}")
     check_write_strides(write_strides, "search")
+    check_gate(gate, "search")
     if superset_mode not in SUPERSET_MODES:
         raise ValueError(f"search: superset_mode must be one of {SUPERSET_MODES}, got {superset_mode!r}")
     if superset is not None and superset_mode != "one":
@@ -165,14 +215,18 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
             missing = [t for t, r in res.items() if not r.subgoals]
             raise ValueError(f"search(score='subgoals'): the evaluation of {c} recorded no per-episode "
                              f"subgoals for task(s) {missing}; use score='success'")
-        cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n, frac)
+        if score == "subgoals":
+            per_ep = tuple(g / r.n_subgoals for r in res.values() for g in r.subgoals)
+        else:
+            per_ep = tuple(float(x) for r in res.values() for x in r.success)
+        cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n, frac, per_ep)
         trials.append(cache[c])
         if progress is not None:
             graded = "" if frac is None else f", subgoals {frac:.3f}"
             stride = "" if c.write_every == 1 else f" k={c.write_every}"
             progress(f"{stage}: {c.layers} β={c.beta:g} C={c.capacity}{stride} -> {100 * p.rate:.1f}%{graded}")
 
-    def run_stage(stage, configs):
+    def run_stage(stage, configs, incumbent):
         new = list(dict.fromkeys(c for c in configs if c not in cache))
         if pack and new:
             if superset_mode == "one":
@@ -190,11 +244,12 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
         else:
             for c in new:
                 record(stage, c, evaluate_fn(bundle, {"cand": c}, cfg, envs=envs, runners=runners)["cand"])
-        return _best([cache[c] for c in configs], score).config
+        return gated_choice([cache[c] for c in configs], cache[incumbent], score, gate).config
 
     cur = start = dataclasses.replace(base, layers=base.resolved_layers(depth))
-    cur = run_stage("layers", [dataclasses.replace(cur, layers=l) for l in layer_candidates])
-    cur = run_stage("beta", [dataclasses.replace(cur, beta=b) for b in (cur.beta, *betas)])
+    # the start's own layers first: the incumbent of the layer stage, and the winner of ties
+    cur = run_stage("layers", [start] + [dataclasses.replace(cur, layers=l) for l in layer_candidates], start)
+    cur = run_stage("beta", [dataclasses.replace(cur, beta=b) for b in (cur.beta, *betas)], cur)
     spans = [(cur.capacity, cur.write_every)] + [(c, k) for k in write_strides for c in capacities]
-    cur = run_stage("span", [dataclasses.replace(cur, capacity=c, write_every=k) for c, k in spans])
-    return SearchResult(cur, tuple(trials), score, start)
+    cur = run_stage("span", [dataclasses.replace(cur, capacity=c, write_every=k) for c, k in spans], cur)
+    return SearchResult(cur, tuple(trials), score, start, gate)
