@@ -15,7 +15,9 @@ mkdir -p /tmp/eval
 [ "${BENCH_ENVS:-1}" = 1 ] && timeout 100 $PY scripts/bench_envs.py --out /tmp/eval/bench_envs_gpu.json \
   2>&1 | grep -v "^W0000\|warp" | tee /tmp/eval/bench_envs.log
 # Table IV + frame stacking + the long-span row (session 16/17's best) first (results written
-# after each task), then the search (layers, β, then every C x write stride)
+# after each task), then the search (layers, β, then every C x write stride), gated: a stage
+# moves only on paired evidence (session 18: ungated, 12 validation scenes chose noise); the
+# ungated choice can be recomputed from search.json (every trial's per-episode scores)
 LEFT=$(( TOTAL - 15 - SEARCH_S - ($(date +%s) - T0) ))
 echo "table budget $LEFT s"
 timeout $LEFT $PY scripts/evaluate.py --policy $POLICY --out-dir /tmp/eval/table4 --variants all \
@@ -24,7 +26,7 @@ timeout $LEFT $PY scripts/evaluate.py --policy $POLICY --out-dir /tmp/eval/table
 LEFT=$(( TOTAL - 15 - ($(date +%s) - T0) ))
 echo "search budget $LEFT s"
 [ $LEFT -gt 60 ] && timeout $LEFT $PY scripts/evaluate.py --policy $POLICY --out-dir /tmp/eval/search \
-  --variants memoryless tempofit --search --episodes $EPISODES --batch 128 --compile-workers 16 --no-progress $EVAL_ARGS \
+  --variants memoryless tempofit --search --search-gate 0.1 --episodes $EPISODES --batch 128 --compile-workers 16 --no-progress $EVAL_ARGS \
   2>&1 | grep -v "^W0000\|warp" | tee /tmp/eval/search.log
 ( cd /tmp && tar -cf $OUT/eval.tar eval )
 echo "done after $(( $(date +%s) - T0 )) s"
