@@ -91,3 +91,111 @@ def test_compare_runs_pairs_episodes(tmp_path):
     short = {"memoryless": {"stove_toggle": _g("stove_toggle", ga[0][:5])}}
     with pytest.raises(ValueError, match="not the same episodes"):
         compare_runs((base, meta), (short, meta))
+
+
+def _run(cells: dict, seed, *, packed=True, max_steps=None, variants=None, replan=2):
+    """(results, meta) as scripts/evaluate.py records them."""
+    meta = {"seed": seed, "packed": packed, "eval_config": {"replan_every": replan, "num_flow_steps": 10,
+                                                            "noise_scale": 1.0, "temporal_ensemble": None}}
+    if max_steps is not None:
+        meta["max_steps"] = max_steps
+    if variants is not None:
+        meta["variants"] = variants
+    return cells, meta
+
+
+def test_pool_seed_sets_concatenates_disjoint_sets_and_keeps_pairs(tmp_path):
+    """Each pooled cell is its sets' episodes in increasing seed order (one set may come in two
+    files); pairing across variants survives, so the paired counts are the sets' sums."""
+    import numpy as np
+
+    from tempofit_jax.eval.merge import pool_seed_sets
+    from tempofit_jax.eval.results import paired_subgoals, paired_successes
+
+    rng = np.random.default_rng(3)
+    g = {s: rng.integers(0, 4, (2, 2, 7)) for s in (20000, 10000)}  # seed -> [variant, task, episode]
+    names, tasks = ("memoryless", "span"), ("stove_toggle", "two_in_bin")
+    runs = []
+    for s, arr in g.items():
+        for ti, t in enumerate(tasks):  # one file per task, as split runs write them
+            runs.append(_run({v: {t: _g(t, arr[vi, ti])} for vi, v in enumerate(names)}, s,
+                             max_steps={t: 100 + ti}))
+    for i, (res, meta) in enumerate(runs):
+        write_json(res, tmp_path / f"{i}.json", meta=meta)
+    out, meta = pool_seed_sets([read_results(tmp_path / f"{i}.json") for i in range(len(runs))])
+    assert meta["seeds"] == [10000, 20000] and meta["episodes_per_task"] == [14] and meta["parts"] == 4
+    for vi, v in enumerate(names):
+        for ti, t in enumerate(tasks):
+            want = np.concatenate([g[10000][vi, ti], g[20000][vi, ti]])
+            assert out[v][t].subgoals == tuple(int(x) for x in want)
+            assert out[v][t].successes == int((want == 3).sum())
+    for ti, t in enumerate(tasks):
+        a, b = np.concatenate([g[s][0, ti] for s in (10000, 20000)]), np.concatenate([g[s][1, ti] for s in (10000, 20000)])
+        assert paired_subgoals(out["memoryless"][t], out["span"][t]) == (int((b > a).sum()), int((b < a).sum()))
+        assert paired_successes(out["memoryless"][t], out["span"][t]) == (int(((b == 3) & (a < 3)).sum()),
+                                                                          int(((a == 3) & (b < 3)).sum()))
+    one, _ = pool_seed_sets([read_results(tmp_path / f"{i}.json") for i in range(len(runs))],
+                            variant_order=("span",), tasks=("two_in_bin",))
+    assert list(one) == ["span"] and list(one["span"]) == ["two_in_bin"]
+
+
+def test_pool_seed_sets_refusals():
+    from tempofit_jax.eval.merge import pool_seed_sets
+
+    t = "two_in_bin"
+    a = _run({"memoryless": {t: _g(t, [1, 3])}, "span": {t: _g(t, [3, 3])}}, 10000, max_steps={t: 340})
+    b = _run({"memoryless": {t: _g(t, [0, 3])}, "span": {t: _g(t, [2, 3])}}, 20000, max_steps={t: 340})
+    assert pool_seed_sets([a, b])[0]["span"][t].n == 4
+    with pytest.raises(ValueError, match="nothing to pool"):
+        pool_seed_sets([a, a])
+    with pytest.raises(ValueError, match="packed and per batch"):
+        pool_seed_sets([a, _run(b[0], 20000, packed=False, max_steps={t: 340})])
+    with pytest.raises(ValueError, match=r"max_steps\.two_in_bin: 340 vs 170"):
+        pool_seed_sets([a, _run(b[0], 20000, max_steps={t: 170})])
+    with pytest.raises(ValueError, match=r"eval_config\.replan_every"):
+        pool_seed_sets([a, _run(b[0], 20000, max_steps={t: 340}, replan=5)])
+    cfg = lambda c: {"span": {"type": "TempoFitConfig", "capacity": c}}
+    with pytest.raises(ValueError, match=r"variants\.span"):
+        pool_seed_sets([_run(a[0], 10000, variants=cfg(32)), _run(b[0], 20000, variants=cfg(16))])
+    with pytest.raises(ValueError, match=r"cells missing from a seed set .*\(20000, 'span', 'two_in_bin'\)"):
+        pool_seed_sets([a, _run({"memoryless": b[0]["memoryless"]}, 20000, max_steps={t: 340})])
+    with pytest.raises(ValueError, match=r"cells missing .*\(10000, 'memoryless', 'stove_toggle'\)"):
+        pool_seed_sets([a, b], tasks=("stove_toggle", t))
+    with pytest.raises(ValueError, match="unknown tasks"):
+        pool_seed_sets([a, b], tasks=("stove",))
+    with pytest.raises(ValueError, match=r"\[3, 4\] subgoals"):
+        pool_seed_sets([a, _run({"memoryless": {t: _g(t, [0, 4], 4)}, "span": {t: _g(t, [4, 4], 4)}}, 20000,
+                                max_steps={t: 340})])
+    with pytest.raises(ValueError, match="no seed base"):
+        pool_seed_sets([a, (b[0], {})])
+    # a plain merge refuses mixed protocols too
+    with pytest.raises(ValueError, match=r"merge_results: parts 0 and 1 differ in max_steps\.two_in_bin"):
+        merge_results([a, _run({"other": {t: _g(t, [1, 1])}}, 10000, max_steps={t: 170})])
+
+
+def test_merge_script_pools_the_committed_two_in_bin_runs(tmp_path, capsys):
+    """scripts/merge_results.py --pool-seeds on session 16's test and validation runs of
+    span256: the pooled counts are the two files' sums, read independently from the raw JSON."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "docs" / "bench"
+    files = [bench / "results_two_in_bin_span_stage5_cpu_24eps_replan2_limit2x.json",
+             bench / "results_span256_val_stage5_cpu_24eps_replan2_limit2x.json"]
+    spec = importlib.util.spec_from_file_location("merge_script", files[0].parents[2] / "scripts" / "merge_results.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.main(mod.MergeArgs(inputs=tuple(files), out_dir=tmp_path / "pooled", variants=("memoryless", "span256"),
+                           pool_seeds=True))
+    raw = [json.loads(f.read_text())["results"] for f in files]
+    got = json.loads((tmp_path / "pooled" / "results.json").read_text())
+    for v in ("memoryless", "span256"):
+        want = sum(sum(map(bool, r[v]["two_in_bin"]["success"])) for r in raw)
+        assert sum(map(bool, got["results"][v]["two_in_bin"]["success"])) == want
+    assert got["meta"]["seeds"] == [10000, 20000]
+    table = (tmp_path / "pooled" / "table.md").read_text()
+    assert table.startswith("Pooled over seed bases 10000, 20000 (24 + 24 episodes per cell).")
+    assert "Successes paired against `memoryless`" in table and "success.png" in {p.name for p in (tmp_path / "pooled").iterdir()}
+    with pytest.raises(SystemExit, match="--tasks applies with --pool-seeds only"):
+        mod.main(mod.MergeArgs(inputs=tuple(files), tasks=("two_in_bin",)))

@@ -100,6 +100,7 @@ def test_subgoals_summary_and_json(tmp_path):
     # paired: tempofit ahead in episodes 0, 1, 3, behind in 2; p = 2 (1 + 4) / 2^4
     assert paired_subgoals(b, a) == (3, 1) and paired_subgoals(a, b) == (1, 3)
     assert "| stove_toggle | +3 / -1 (p = 0.625) |" in md and "| **all** | +3 / -1 (p = 0.625) |" in md
+    assert "Successes paired against `memoryless`" in md and "| stove_toggle | +1 / -0 (p = 1.000) |" in md
     line = control_summary(res, task="stove_toggle")
     assert "ahead in 3, behind in 1 episodes (sign test p = 0.625): no significant difference" in line
     with pytest.raises(ValueError, match="subgoals must be"):
@@ -125,7 +126,12 @@ def test_markdown_and_plot(tmp_path):
     lo, hi = r.ci
     assert f"{100 * r.rate:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]" in md
     assert "| **mean** |" in md and "12 episodes" in md
-    assert md.count("| stove_toggle |") == 2  # success and length tables
+    assert md.count("| stove_toggle |") == 3  # success, length and paired-success tables
+    from tempofit_jax.eval.results import paired_successes
+    won, lost = paired_successes(res["memoryless"]["stove_toggle"], res["tempofit"]["stove_toggle"])
+    m, t = res["memoryless"]["stove_toggle"].success, res["tempofit"]["stove_toggle"].success
+    assert (won, lost) == (sum(b and not a for a, b in zip(m, t)), sum(a and not b for a, b in zip(m, t)))
+    assert f"| stove_toggle | +{won} / -{lost} (p = {sign_test(won, lost):.3f}) |" in md
     bar_plot(res, tmp_path / "bars.png")
     assert (tmp_path / "bars.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -4,7 +4,10 @@ Evaluations split over processes or machines -- one task per process, a later ru
 variants -- write one ``results.json`` each; :func:`merge_results` joins them into one
 ``variant -> task -> outcomes`` table. A (variant, task) cell found in two inputs must hold the
 same episodes (same count and seeds recorded in ``meta``); otherwise the merge refuses rather
-than silently picking one.
+than silently picking one. :func:`pool_seed_sets` instead pools runs over *disjoint* seed sets
+(the test seeds and a validation ``--seed``) into cells holding every set's episodes. Both refuse
+parts run under different protocols (re-planning, flow steps, noise, step limits, or one
+variant name standing for two configs).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import os
 from pathlib import Path
 
 from tempofit_jax.envs.config import TASK_NAMES
-from tempofit_jax.eval.results import Results, results_from_json
+from tempofit_jax.eval.results import Results, TaskResult, results_from_json
 
 
 def read_results(path: str | os.PathLike) -> tuple[Results, dict]:
@@ -25,17 +28,21 @@ def read_results(path: str | os.PathLike) -> tuple[Results, dict]:
     return results_from_json(d["results"]), d.get("meta", {})
 
 
-def merge_results(parts: list[tuple[Results, dict]], *, variant_order=None) -> tuple[Results, dict]:
+def merge_results(parts: list[tuple[Results, dict]], *, variant_order=None,
+                  complete: bool = True) -> tuple[Results, dict]:
     """Join ``(results, meta)`` parts; returns the merged results (tasks in suite order,
     variants in first-seen order or ``variant_order``) and a meta listing the parts' seeds.
 
-    Raises ValueError if two parts disagree on a cell, or were run with different seed bases.
+    Raises ValueError if two parts disagree on a cell, or were run with different seed bases,
+    or (``complete``, the default) a (variant, task) cell of the table is in no part; with
+    ``complete=False`` such cells are left out instead (a variant keeps only its tasks).
     """
     if not parts:
         raise ValueError("merge_results: nothing to merge")
     seeds = {m.get("seed") for _, m in parts}
     if len(seeds) > 1:
         raise ValueError(f"merge_results: the parts use different episode seed bases {sorted(map(str, seeds))}")
+    check_same_protocol([m for _, m in parts], what="merge_results")
     merged: dict[str, dict] = {}
     for res, _ in parts:
         for v, per in res.items():
@@ -51,9 +58,9 @@ def merge_results(parts: list[tuple[Results, dict]], *, variant_order=None) -> t
         raise ValueError(f"merge_results: variant_order names {missing}, not in any part ({list(merged)})")
     tasks = [t for t in TASK_NAMES if any(t in merged[v] for v in order)]
     holes = [(v, t) for v in order for t in tasks if t not in merged[v]]
-    if holes:
+    if holes and complete:
         raise ValueError(f"merge_results: cells missing from every part: {holes}")
-    out = {v: {t: merged[v][t] for t in tasks} for v in order}
+    out = {v: {t: merged[v][t] for t in tasks if t in merged[v]} for v in order}
     meta = {"seed": seeds.pop(), "parts": len(parts),
             "episodes_per_task": sorted({r.n for per in out.values() for r in per.values()})}
     return out, meta
@@ -118,3 +125,98 @@ def comparison_table(rows: list[dict], base_name: str = "base", other_name: str 
         out.append(f"| {r['task']} | {b.successes} / {b.n} | {o.successes} / {o.n} | {fb:.3f} | {fo:.3f} | "
                    f"+{r['more']} / −{r['fewer']} ({r['p']:.3g}) |")
     return "\n".join(out)
+
+
+# eval_config fields that change what an episode is (not how many or which): parts that
+# disagree on one of them ran different protocols and are not pooled or merged.
+_PROTOCOL_KEYS = ("replan_every", "num_flow_steps", "noise_scale", "temporal_ensemble")
+
+
+def check_same_protocol(metas: list[dict], *, what: str = "merge") -> None:
+    """Refuse parts run under different protocols: an ``eval_config`` field of
+    ``_PROTOCOL_KEYS``, a task's step limit (``max_steps``) or a variant's config that two parts
+    record differently. Fields a part does not record (older outputs) are not compared."""
+    seen: dict[tuple, tuple] = {}
+
+    def note(key, value, i):
+        if key in seen and seen[key][0] != value:
+            raise ValueError(f"{what}: parts {seen[key][1]} and {i} differ in {'.'.join(map(str, key))}: "
+                             f"{seen[key][0]!r} vs {value!r}")
+        seen.setdefault(key, (value, i))
+
+    for i, m in enumerate(metas):
+        ec = m.get("eval_config", {})
+        for k in _PROTOCOL_KEYS:
+            if k in ec:
+                note(("eval_config", k), ec[k], i)
+        for t, limit in (m.get("max_steps") or {}).items():
+            note(("max_steps", t), limit, i)
+        for v, c in (m.get("variants") or {}).items():
+            note(("variants", v), json.dumps(c, sort_keys=True), i)
+
+
+def pool_seed_sets(parts: list[tuple[Results, dict]], *, variant_order=None, tasks=None) -> tuple[Results, dict]:
+    """Pool evaluations of *disjoint* episode sets (runs with different seed bases, e.g. the
+    test seeds and ``--seed 20000``) into one table whose cells hold every set's episodes.
+
+    Parts with the same seed base are first joined by :func:`merge_results` (one seed set may
+    come in several files). Every (variant, task) cell must then be present in every seed set,
+    so that two variants of the pooled table still met the same episodes and stay paired; the
+    cell's episodes are concatenated in increasing seed order. Refused: a single seed set
+    (nothing to pool: use :func:`merge_results`), parts with different episode keying (packed
+    vs per batch), different protocols (:func:`check_same_protocol`), a cell missing from a
+    seed set, or a task whose subgoal count differs between sets. ``variant_order`` / ``tasks``
+    restrict the pool to those variants / tasks (default: all), each of which must then be in
+    every set.
+    """
+    if not parts:
+        raise ValueError("pool_seed_sets: nothing to pool")
+    plans = {_episode_plan(m) for _, m in parts}
+    if any(seed is None for seed, _ in plans):
+        raise ValueError("pool_seed_sets: a part records no seed base in its meta; its episodes cannot be "
+                         "told apart from another part's")
+    if len({packed for _, packed in plans}) > 1:
+        raise ValueError("pool_seed_sets: the parts key their episodes differently (packed and per batch); "
+                         "pool runs of one kind")
+    check_same_protocol([m for _, m in parts], what="pool_seed_sets")
+    seeds = sorted(seed for seed, _ in plans)
+    if len(seeds) < 2:
+        raise ValueError(f"pool_seed_sets: all parts use seed base {seeds[0]}: one episode set, nothing to "
+                         "pool (merge_results joins the cells of one set)")
+    sets = {s: merge_results([p for p in parts if p[1].get("seed") == s], complete=False)[0] for s in seeds}
+    cells = {s: {(v, t) for v, per in res.items() for t in per} for s, res in sets.items()}
+    common = set.intersection(*cells.values())
+    if variant_order is not None:
+        order = list(variant_order)
+        missing = [v for v in order if not any(c[0] == v for c in common)]
+        if missing:
+            raise ValueError(f"pool_seed_sets: variant_order names {missing}, not in every seed set")
+    else:
+        order = list(dict.fromkeys(v for s in seeds for v in sets[s]))
+    if tasks is not None:
+        unknown = [t for t in tasks if t not in TASK_NAMES]
+        if unknown:
+            raise ValueError(f"pool_seed_sets: unknown tasks {unknown}; the suite has {list(TASK_NAMES)}")
+    wanted = TASK_NAMES if tasks is None else [t for t in TASK_NAMES if t in tasks]
+    holes = sorted({(s, v, t) for s in seeds for v in order for t in wanted
+                    if (tasks is not None or any((v, t) in cells[x] for x in seeds)) and (v, t) not in cells[s]})
+    if holes:
+        raise ValueError("pool_seed_sets: cells missing from a seed set (seed, variant, task): "
+                         f"{holes}; pool only what every set ran (variant_order / tasks) or run the rest")
+    tasks = [t for t in wanted if all((v, t) in common for v in order)]
+    out: Results = {}
+    for v in order:
+        out[v] = {}
+        for t in tasks:
+            rs = [sets[s][v][t] for s in seeds]
+            n_sub = {r.n_subgoals for r in rs if r.subgoals}
+            if len(n_sub) > 1:
+                raise ValueError(f"pool_seed_sets: ({v}, {t}) has {sorted(n_sub)} subgoals in different sets")
+            keep_sub = all(r.subgoals for r in rs)
+            out[v][t] = TaskResult(t, tuple(x for r in rs for x in r.success), tuple(x for r in rs for x in r.length),
+                                   tuple(x for r in rs for x in r.subgoals) if keep_sub else (),
+                                   n_sub.pop() if keep_sub else 0)
+    meta = {"seeds": seeds, "parts": len(parts), "packed": next(iter(plans))[1],
+            "episodes_per_task": sorted({r.n for per in out.values() for r in per.values()}),
+            "episodes_per_seed": {str(s): sorted({r.n for per in sets[s].values() for r in per.values()}) for s in seeds}}
+    return out, meta

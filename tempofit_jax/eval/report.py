@@ -8,7 +8,7 @@ import os
 import numpy as np
 
 from tempofit_jax.convert.atomic import atomic_path
-from tempofit_jax.eval.results import Results, paired_subgoals, pooled, results_to_json
+from tempofit_jax.eval.results import Results, paired_subgoals, paired_successes, pooled, results_to_json
 from tempofit_jax.eval.wilson import sign_test
 
 
@@ -60,6 +60,18 @@ def markdown_table(results: Results, *, lengths: bool = True) -> str:
                     more, fewer = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
                     cells.append(f"+{more} / -{fewer} (p = {sign_test(more, fewer):.3f})")
                 out.append(f"| {'**all**' if t == 'all' else t} | " + " | ".join(cells) + " |\n")
+    if len(variants) > 1:
+        base, others = variants[0], variants[1:]
+        out.append(f"\nSuccesses paired against `{base}`: episodes only the column's variant solved / only "
+                   f"`{base}` solved, two-sided exact sign test p.\n\n| task | "
+                   + " | ".join(others) + " |\n|---|" + "---|" * len(others) + "\n")
+        for t in tasks + ["all"]:
+            cells = []
+            for v in others:
+                pairs = [paired_successes(results[base][x], results[v][x]) for x in (tasks if t == "all" else [t])]
+                won, lost = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
+                cells.append(f"+{won} / -{lost} (p = {sign_test(won, lost):.3f})")
+            out.append(f"| {'**all**' if t == 'all' else t} | " + " | ".join(cells) + " |\n")
     return "".join(out)
 
 

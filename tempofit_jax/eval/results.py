@@ -93,6 +93,16 @@ def paired_subgoals(base: TaskResult, other: TaskResult) -> tuple[int, int]:
     return int(more), int(fewer)
 
 
+def paired_successes(base: TaskResult, other: TaskResult) -> tuple[int, int]:
+    """(episodes ``other`` solved and ``base`` did not, episodes ``base`` solved and ``other``
+    did not), episode by episode over the same seeded episodes."""
+    if base.n != other.n or base.task != other.task:
+        raise ValueError(f"paired_successes: {base.task} x{base.n} vs {other.task} x{other.n} are not the same episodes")
+    won = sum(bool(o) and not bool(b) for b, o in zip(base.success, other.success))
+    lost = sum(bool(b) and not bool(o) for b, o in zip(base.success, other.success))
+    return int(won), int(lost)
+
+
 def pooled(results: dict[str, TaskResult], tasks=None) -> TaskResult:
     """All episodes of the given tasks (default: all) pooled into one ``TaskResult`` ("mean")."""
     tasks = list(results) if tasks is None else list(tasks)
