@@ -17,6 +17,22 @@ def _cell(r) -> str:
     return f"{100 * r.rate:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+def _paired_table(results: Results, tasks: list[str], pair, caption: str) -> str:
+    """Every variant after the first against the first, per task and pooled ("all"): the
+    ``pair(base, other) -> (+, −)`` split and its exact sign test."""
+    variants = list(results)
+    base, others = variants[0], variants[1:]
+    out = [f"\n{caption}\n\n| task | " + " | ".join(others) + " |\n|---|" + "---|" * len(others) + "\n"]
+    for t in tasks + ["all"]:
+        cells = []
+        for v in others:
+            pairs = [pair(results[base][x], results[v][x]) for x in (tasks if t == "all" else [t])]
+            plus, minus = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
+            cells.append(f"+{plus} / -{minus} (p = {sign_test(plus, minus):.3f})")
+        out.append(f"| {'**all**' if t == 'all' else t} | " + " | ".join(cells) + " |\n")
+    return "".join(out)
+
+
 def markdown_table(results: Results, *, lengths: bool = True) -> str:
     """Rows = tasks (+ a pooled "mean" row), columns = variants.
 
@@ -49,29 +65,13 @@ def markdown_table(results: Results, *, lengths: bool = True) -> str:
         out.append("| **mean** | " + " | ".join(
             f"{np.mean([results[v][t].subgoal_frac for t in tasks]):.3f}" for v in variants) + " |\n")
         if len(variants) > 1:
-            base, others = variants[0], variants[1:]
-            out.append(f"\nPaired against `{base}` on the same episodes: episodes with more / fewer "
-                       "subgoals met, two-sided exact sign test p.\n\n| task | "
-                       + " | ".join(others) + " |\n|---|" + "---|" * len(others) + "\n")
-            for t in tasks + ["all"]:
-                cells = []
-                for v in others:
-                    pairs = [paired_subgoals(results[base][x], results[v][x]) for x in (tasks if t == "all" else [t])]
-                    more, fewer = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
-                    cells.append(f"+{more} / -{fewer} (p = {sign_test(more, fewer):.3f})")
-                out.append(f"| {'**all**' if t == 'all' else t} | " + " | ".join(cells) + " |\n")
+            out.append(_paired_table(results, tasks, paired_subgoals,
+                                     f"Paired against `{variants[0]}` on the same episodes: episodes with more / fewer "
+                                     "subgoals met, two-sided exact sign test p."))
     if len(variants) > 1:
-        base, others = variants[0], variants[1:]
-        out.append(f"\nSuccesses paired against `{base}`: episodes only the column's variant solved / only "
-                   f"`{base}` solved, two-sided exact sign test p.\n\n| task | "
-                   + " | ".join(others) + " |\n|---|" + "---|" * len(others) + "\n")
-        for t in tasks + ["all"]:
-            cells = []
-            for v in others:
-                pairs = [paired_successes(results[base][x], results[v][x]) for x in (tasks if t == "all" else [t])]
-                won, lost = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
-                cells.append(f"+{won} / -{lost} (p = {sign_test(won, lost):.3f})")
-            out.append(f"| {'**all**' if t == 'all' else t} | " + " | ".join(cells) + " |\n")
+        out.append(_paired_table(results, tasks, paired_successes,
+                                 f"Successes paired against `{variants[0]}`: episodes only the column's variant "
+                                 f"solved / only `{variants[0]}` solved, two-sided exact sign test p."))
     return "".join(out)
 
 
