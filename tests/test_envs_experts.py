@@ -19,7 +19,7 @@ from tempofit_jax.envs.rollout import make_rollout
 from tempofit_jax.envs.tasks import bin as binmod
 from tempofit_jax.envs.tasks import drawers, pads
 
-B = 16
+B = 8
 RES = 32
 SAME = 1.5  # mean |diff| (0-255) below which two images count as the same view
 DIFFERENT = 4.0
