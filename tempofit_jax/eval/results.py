@@ -81,26 +81,27 @@ class TaskResult:
 Results = dict[str, dict[str, TaskResult]]  # variant -> task -> outcomes
 
 
+def _paired_split(name: str, base: TaskResult, other: TaskResult, a, b) -> tuple[int, int]:
+    """(episodes where ``b`` > ``a``, episodes where ``b`` < ``a``) over the same seeded episodes
+    of ``base`` and ``other`` (per-episode scores ``a`` of base, ``b`` of other)."""
+    if base.n != other.n or base.task != other.task:
+        raise ValueError(f"{name}: {base.task} x{base.n} vs {other.task} x{other.n} are not the same episodes")
+    return int(sum(y > x for x, y in zip(a, b))), int(sum(y < x for x, y in zip(a, b)))
+
+
 def paired_subgoals(base: TaskResult, other: TaskResult) -> tuple[int, int]:
     """(episodes where ``other`` met more subgoals than ``base``, episodes where it met fewer),
     episode by episode: both ran the same seeded episodes (the harness guarantees it)."""
     if not base.subgoals or not other.subgoals:
         raise ValueError(f"paired_subgoals({base.task}): both results need per-episode subgoals")
-    if base.n != other.n or base.task != other.task:
-        raise ValueError(f"paired_subgoals: {base.task} x{base.n} vs {other.task} x{other.n} are not the same episodes")
-    more = sum(o > b for b, o in zip(base.subgoals, other.subgoals))
-    fewer = sum(o < b for b, o in zip(base.subgoals, other.subgoals))
-    return int(more), int(fewer)
+    return _paired_split("paired_subgoals", base, other, base.subgoals, other.subgoals)
 
 
 def paired_successes(base: TaskResult, other: TaskResult) -> tuple[int, int]:
     """(episodes ``other`` solved and ``base`` did not, episodes ``base`` solved and ``other``
     did not), episode by episode over the same seeded episodes."""
-    if base.n != other.n or base.task != other.task:
-        raise ValueError(f"paired_successes: {base.task} x{base.n} vs {other.task} x{other.n} are not the same episodes")
-    won = sum(bool(o) and not bool(b) for b, o in zip(base.success, other.success))
-    lost = sum(bool(b) and not bool(o) for b, o in zip(base.success, other.success))
-    return int(won), int(lost)
+    return _paired_split("paired_successes", base, other, tuple(map(bool, base.success)),
+                         tuple(map(bool, other.success)))
 
 
 def pooled(results: dict[str, TaskResult], tasks=None) -> TaskResult:
