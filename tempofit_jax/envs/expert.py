@@ -24,7 +24,9 @@ def expert_state(batch_size: int) -> dict:
     return {"idx": jnp.zeros((batch_size,), jnp.int32), "count": jnp.zeros((batch_size,), jnp.int32)}
 
 
-def _plan_one(task, max_delta, horizon, advance, info, idx, count):
+def _plan_one(task, max_delta, horizon, advance, resync, info, idx, count):
+    if resync:
+        idx, count = task.resync(info, idx, count)
     pos, grip, hold = task.waypoints(info)
     n = pos.shape[0]
     lo, hi = jnp.asarray(S.HAND_LOW, jnp.float32), jnp.asarray(S.HAND_HIGH, jnp.float32)
@@ -51,8 +53,12 @@ def _plan_one(task, max_delta, horizon, advance, info, idx, count):
     return actions, idxs[advance - 1], counts[advance - 1]
 
 
-def make_expert(env, horizon: int = 5, advance: int | None = None):
-    """The task's scripted expert as a rollout policy. Returns (policy_fn, init_state_fn)."""
+def make_expert(env, horizon: int = 5, advance: int | None = None, resync: bool = False):
+    """The task's scripted expert as a rollout policy. Returns (policy_fn, init_state_fn).
+
+    ``resync``: before each plan, move the expert's plan position to where the state says it
+    is (``Task.resync``; for labelling states a learner drove to). A no-op on the expert's own
+    episodes; tasks without phase inference keep their index."""
     advance = horizon if advance is None else advance
     if not 1 <= advance <= horizon:
         raise ValueError(f"make_expert: need 1 <= advance <= horizon, got {advance}, {horizon}")
@@ -62,7 +68,7 @@ def make_expert(env, horizon: int = 5, advance: int | None = None):
         if "info" not in obs:
             raise ValueError("expert policy needs obs['info'] (call rollout(..., privileged=True))")
         actions, idx, count = jax.vmap(
-            lambda inf, i, c: _plan_one(task, max_delta, horizon, advance, inf, i, c)
+            lambda inf, i, c: _plan_one(task, max_delta, horizon, advance, resync, inf, i, c)
         )(obs["info"], state["idx"], state["count"])
         return actions, {"idx": idx, "count": count}
 

@@ -108,12 +108,14 @@ class AgreementRun:
 
 def make_agreement_run(bundle, task: str, n_episodes: int, *, tempofit=None, replan_every: int = 2,
                        num_flow_steps: int = 10, noise_scale: float = 1.0,
-                       max_steps_scale: float = 1.0):
+                       max_steps_scale: float = 1.0, resync: bool = True):
     """``run(seed) -> AgreementRun`` for ``task`` (compiled once; the policy's memory config
     ``tempofit`` defaults to memoryless). Episode ``e`` of seed ``s`` starts from the reset key
     ``fold_in(key(s), e)``, so a run is reproducible and its episodes do not depend on the batch.
     ``max_steps_scale``: the episode limit is the task's default times this (as ``evaluate.py
-    --max-steps-scale``)."""
+    --max-steps-scale``). ``resync``: the labelling expert continues its plan from the state it
+    finds (``Task.resync``), not from the last waypoint it saw reached; without it, its labels
+    keep pointing back to any waypoint the policy skipped."""
     import jax
     import jax.numpy as jnp
 
@@ -130,7 +132,7 @@ def make_agreement_run(bundle, task: str, n_episodes: int, *, tempofit=None, rep
     env = bundle.make_env(task, max_steps=max(1, round(max_steps_scale * TASKS[task]().default_max_steps)))
     policy, pfn, _ = policy_fns(bundle, MEMORYLESS if tempofit is None else tempofit,
                                 num_steps=num_flow_steps, noise_scale=noise_scale)
-    efn, ereset = make_expert(env, horizon=1, advance=1)
+    efn, ereset = make_expert(env, horizon=1, advance=1, resync=resync)
     run = make_rollout(env, efn, n_episodes, replan_every=1, reset_fn=ereset, privileged=True,
                        record=True,
                        takeover=Takeover(pfn, replan_every=replan_every, max_switch=_NEVER))

@@ -96,6 +96,9 @@ class DataConfig:
       takeover_max_frac: switch steps are uniform in 0 ... ``takeover_max_frac`` x the task's
         step limit.
       takeover_replan_every: the learner's re-planning period while it drives (the evaluation's).
+      takeover_resync: the labelling expert continues its plan from the state the learner left
+        (``Task.resync``; the bin tasks infer it, the others keep the expert's own index). Off,
+        as in stage 5: after a learner skipped a waypoint, the labels keep steering back to it.
       supersample: the envs' anti-aliasing (``EnvConfig.supersample``); recorded in the bundle's
         ``train_config.json``, so the evaluation renders the same way.
     """
@@ -116,6 +119,7 @@ class DataConfig:
     takeover_policy: str | None = None
     takeover_max_frac: float = 0.5
     takeover_replan_every: int = EVAL_REPLAN_EVERY
+    takeover_resync: bool = True
     supersample: int = 1
 
     def __post_init__(self):

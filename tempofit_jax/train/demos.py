@@ -54,7 +54,8 @@ class LearnerTakeover:
     init_state: ``(n_episodes, key) -> state`` (a fresh learner state per batch);
     episodes_per_task: takeover episodes simulated per task; replan_every: the learner's
     re-planning period; max_frac: switch steps are uniform in ``0 ... max_frac * max_steps``
-    of the task's env.
+    of the task's env; resync: the labelling expert resyncs its plan to the state
+    (``envs.expert.make_expert(resync=True)``).
     """
 
     policy_fn: Callable
@@ -62,6 +63,7 @@ class LearnerTakeover:
     episodes_per_task: int
     replan_every: int = 5
     max_frac: float = 0.5
+    resync: bool = True
 
     def __post_init__(self):
         if self.episodes_per_task < 1:
@@ -77,7 +79,8 @@ _TAKEOVER_SEED_SALT = 0x7A4E0
 
 
 def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int | None = None,
-                  perturb: ActionPerturbation | None = None, takeover: Takeover | None = None):
+                  perturb: ActionPerturbation | None = None, takeover: Takeover | None = None,
+                  resync: bool = False):
     """``record(rng) -> dict`` of one jitted batch of expert episodes (``envs.rollout`` with
     ``record=True``), device arrays:
 
@@ -93,11 +96,14 @@ def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int
 
     ``takeover``: a learner drives each episode up to its switch step (``envs.rollout.Takeover``);
     then ``record(rng, driver_state)`` also returns "driven": bool [T,B].
+
+    ``resync``: the expert continues its plan from the state it finds (``Task.resync``), for
+    labelling the learner's states; the expert's own episodes are unchanged by it.
     """
     check_demo_perturbation(perturb, replan_every, "make_recorder")
     if env.token_table is None:
         raise ValueError("make_recorder: the env has no tokenizer; build it with tokenizer=task_tokenizer(...)")
-    policy_fn, reset_fn = make_expert(env, horizon=replan_every, advance=replan_every)
+    policy_fn, reset_fn = make_expert(env, horizon=replan_every, advance=replan_every, resync=resync)
     run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
                        max_steps=max_steps, privileged=True, record=True, jit=False, perturb=perturb,
                        takeover=takeover)
@@ -171,7 +177,7 @@ def compile_recorders(envs: dict, n_episodes: int, *, replan_every: int = 5, wor
         compile_one = lambda r: r.lower(key).compile()
     else:
         recs = [make_recorder(env, n_episodes, replan_every=replan_every, perturb=perturb,
-                              takeover=takeover.for_env(env)) for env in envs.values()]
+                              takeover=takeover.for_env(env), resync=takeover.resync) for env in envs.values()]
         example = takeover.init_state(n_episodes, key)
         compile_one = lambda r: r.lower(key, example).compile()
     if workers <= 1 or len(recs) == 1:

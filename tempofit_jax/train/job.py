@@ -158,9 +158,10 @@ def learner_takeover(cfg, envs: dict, echo=print):
         return params, policy.init_state(n, key), jnp.zeros((n,), bool)
 
     echo(f"takeover learner: {path} (memoryless, re-plans every {d.takeover_replan_every} steps, "
-         f"switch <= {d.takeover_max_frac:g} of each task's step limit)")
+         f"switch <= {d.takeover_max_frac:g} of each task's step limit, expert resync "
+         f"{'on' if d.takeover_resync else 'off'})")
     return LearnerTakeover(policy_fn, init_state, d.takeover_episodes_per_task, d.takeover_replan_every,
-                           d.takeover_max_frac)
+                           d.takeover_max_frac, d.takeover_resync)
 
 
 def load_extra_demos(paths, envs: dict, spec: "FrameSpec") -> list[FrameData]:

@@ -116,6 +116,16 @@ class Task:
     def waypoints(self, info: dict):
         raise NotImplementedError
 
+    def resync(self, info: dict, idx, count):
+        """The expert's plan position ``(waypoint index, hold count)`` made consistent with the
+        state in ``info``, for states the expert did not drive to itself (a learner's, see
+        ``envs.rollout.Takeover``). The expert advances its index only when it reaches a
+        waypoint, so after a learner skipped one (grasped without the full hold, lifted
+        early, dropped a cube) it would keep steering back to it. A task that overrides this
+        maps every state to the waypoint its plan would continue from; the default keeps the
+        index (no phase inference). Must leave the expert's own episodes unchanged."""
+        return idx, count
+
     # ordered subgoals (graded progress, CALVIN-style "how far did it get"); the last is success
     n_subgoals: int = 1
 

@@ -25,6 +25,12 @@ BIN_HALF = 0.06
 DONE = np.array([-0.19, -0.08], np.float32)
 PARKED = np.array([0.0, -2.5], np.float32)
 BIN_RGBA = (0.3, 0.3, 0.33, 1)
+# a cube between closed fingers: under the hand within GRASP_XY_TOL, its centre GRASP_DEPTH
+# below the hand origin within GRASP_Z_TOL (at the grasp height: GRASP_Z - CUBE_HALF)
+GRASP_XY_TOL = 0.025
+GRASP_DEPTH = B.GRASP_Z - S.CUBE_HALF
+GRASP_Z_TOL = 0.025
+LIFTED = 0.01  # a cube this far above its resting height is off the table
 
 
 class PutTwoInBin(B.Task):
@@ -105,6 +111,38 @@ class PutTwoInBin(B.Task):
         objs = info["objects"]
         p = B.Plan()
         for i in range(2):  # cubes 0 and 1 are always on the table
-            p.pick(objs[i, :2]).drop(BIN)
-        p.press(DONE).home()
+            p.pick(objs[i, :2]).drop(BIN)  # waypoints 6i ... 6i+5 (pick: 4, drop: 2)
+        p.press(DONE).home()  # 12 ... 15
         return p.stack()
+
+    def grasped(self, info):
+        """bool [2]: cube 0 / 1 is between the closed fingers (the last gripper command closed,
+        the cube under the hand at grasp depth)."""
+        objs, hand = info["objects"][:2], info["hand"]
+        under = jnp.linalg.norm(objs[:, :2] - hand[:2], axis=-1) < GRASP_XY_TOL
+        depth = jnp.abs(hand[2] - objs[:, 2] - GRASP_DEPTH) < GRASP_Z_TOL
+        return under & depth & (info["grip"] > 0)
+
+    def resync(self, info, idx, count):
+        """Continue the plan from the state: a grasped cube (0 or 1) is carried to the bin
+        (from its lift waypoint, 6i + 3, unless it is still on the table being closed on);
+        otherwise the first of cubes 0, 1 not over the bin
+        is picked (from 6i), or "done" is pressed (12) once both are. A plan position that
+        already agrees is kept: the approach, descent and close of the cube next in turn, the
+        lift, carry and release of the grasped one, the release hold of a cube just let go
+        over the bin, the press once both are in."""
+        grasped = self.grasped(info)
+        over = jnp.all(jnp.abs(info["objects"][:2, :2] - jnp.asarray(BIN)) < BIN_HALF, axis=-1) & ~grasped
+        first = jnp.where(~over[0], 0, jnp.where(~over[1], 1, 2))
+        seg, local = idx // 6, idx % 6
+        pressing = idx >= 12
+        g = jnp.argmax(grasped)
+        lifted = info["objects"][g, 2] > S.CUBE_HALF + LIFTED
+        # the close (6i + 2) agrees only while the grasped cube is still on the table: once a
+        # learner has lifted it, the plan goes on from the lift instead of back down
+        ok_grasped = ~pressing & (seg == g) & ((local >= 3) | ((local == 2) & ~lifted))
+        ok_free = jnp.where(pressing, first == 2,
+                            jnp.where(over[jnp.minimum(seg, 1)], local == 5, (seg == first) & (local <= 2)))
+        ok = jnp.where(grasped.any(), ok_grasped, ok_free)
+        to = jnp.where(grasped.any(), 6 * g + 3, 6 * first)
+        return jnp.where(ok, idx, to).astype(idx.dtype), jnp.where(ok, count, 0).astype(count.dtype)
