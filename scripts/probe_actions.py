@@ -40,6 +40,9 @@ class Args:
       stop_tol: a translation norm below this counts as a stop (env units, max_delta per step).
       move_tol: the expert "moves" above this (for the stall count).
       tempofit: the policy's memory config (default memoryless).
+      resync: the labelling expert continues its plan from the state it finds (``Task.resync``;
+        the bin tasks); ``--no-resync``: from the last waypoint it saw reached, as the learner-first
+        demos of stage 5 did.
     """
 
     policy: Path = BUNDLED_POLICY
@@ -55,6 +58,7 @@ class Args:
     stop_tol: float = 0.15
     move_tol: float = 0.5
     tempofit: TempoFitConfig = MEMORYLESS
+    resync: bool = True
 
 
 def main(a: Args) -> None:
@@ -72,7 +76,7 @@ def main(a: Args) -> None:
         t0 = time.time()
         go = make_agreement_run(b, task, a.episodes, tempofit=a.tempofit, replan_every=a.replan_every,
                                 num_flow_steps=a.num_flow_steps, noise_scale=a.noise_scale,
-                                max_steps_scale=a.max_steps_scale)
+                                max_steps_scale=a.max_steps_scale, resync=a.resync)
         r = go(a.seed)
         rows = agreement_stats(r.expert, r.policy, r.valid, windows=a.windows, stop_tol=a.stop_tol,
                                move_tol=a.move_tol)
