@@ -1,6 +1,6 @@
-"""``Task.resync`` of the bin tasks on hand-built states (no simulation): where a learner left
-the scene, the plan continues from the waypoint the state calls for, and a plan position that
-agrees with the state is kept. (That the expert's own episodes are a fixed point is checked on
+"""``Task.resync`` on hand-built states (no simulation): bin tasks, stove, buttons, pads. Where
+a learner left the scene, the plan continues from the waypoint the state calls for, and a plan
+position that agrees with the state is kept. (That the expert's own episodes are a fixed point is checked on
 recorded episodes in tests/test_envs_experts.py.)"""
 
 from __future__ import annotations
@@ -97,7 +97,81 @@ def test_a_dropped_cube_is_picked_again():
 def test_resync_is_the_default_identity_elsewhere():
     from tempofit_jax.envs.tasks import TASKS
 
-    for name, cls in TASKS.items():
-        if name.startswith("two_in_bin"):
-            continue
-        assert cls().resync({}, 7, 2) == (7, 2), name
+    for name in ("cup_shell_game", "two_drawers"):  # no phase inference (yet)
+        assert TASKS[name]().resync({}, 7, 2) == (7, 2), name
+
+
+def _sync_task(task, info, idx, count=3):
+    i, c = task.resync(info, jnp.int32(idx), jnp.int32(count))
+    return int(i), int(c)
+
+
+def test_stove_phases():
+    from tempofit_jax.envs.tasks import stove
+
+    t = stove.StoveToggle()
+    pot_table = [0.0, 0.12, stove.POT_HALF[2]]
+    base = lambda pot, hand, grip, on: {"objects": jnp.asarray([pot], jnp.float32),
+                                        "hand": jnp.asarray(hand, jnp.float32),
+                                        "grip": jnp.float32(grip), "stove_on": jnp.bool_(on)}
+    off = base(pot_table, HOME, B.OPEN, False)
+    assert [_sync_task(t, off, i) for i in (0, 1)] == [(0, 3), (1, 3)]
+    assert all(_sync_task(t, off, i) == (0, 0) for i in (2, 3, 4, 7, 10))  # off: press first
+    on_home = base(pot_table, HOME, B.OPEN, True)
+    assert [_sync_task(t, on_home, i)[0] for i in (2, 3, 4, 5, 6)] == [2, 3, 4, 5, 6]
+    assert _sync_task(t, on_home, 0) == (4, 0) and _sync_task(t, on_home, 8) == (4, 0)
+    at_switch = base(pot_table, (*stove.SWITCH, 0.09), B.CLOSED, True)  # pressed just now
+    assert _sync_task(t, at_switch, 1) == (1, 3) and _sync_task(t, at_switch, 0) == (2, 0)
+    lifted = [0.0, 0.12, B.SAFE_Z - stove.POT_GRASP_DEPTH]
+    held = base(lifted, (0.0, 0.12, B.SAFE_Z), B.CLOSED, True)
+    assert _sync_task(t, held, 4) == (7, 0) and _sync_task(t, held, 6) == (7, 0)
+    assert [_sync_task(t, held, i)[0] for i in (7, 8, 9, 10)] == [7, 8, 9, 10]
+    closing = base(pot_table, (0.0, 0.12, B.GRASP_Z + 0.01), B.CLOSED, True)
+    assert _sync_task(t, closing, 6) == (6, 3) and _sync_task(t, closing, 5) == (6, 0)
+    on_burner = base([*stove.BURNER, stove.POT_HALF[2]], (*stove.BURNER, 0.1), B.OPEN, True)
+    assert _sync_task(t, on_burner, 10) == (10, 3) and _sync_task(t, on_burner, 11) == (11, 3)
+    assert _sync_task(t, on_burner, 9) == (10, 0)
+
+
+def test_button_phases():
+    from tempofit_jax.envs.tasks import buttons
+
+    t = buttons.ButtonSequence()
+    order = jnp.asarray([2, 0, 1], jnp.int32)
+    info = lambda p, hand: {"order": order, "progress": jnp.int32(p), "hand": jnp.asarray(hand, jnp.float32)}
+    assert [_sync_task(t, info(0, HOME), i)[0] for i in (0, 1, 2, 5, 9)] == [0, 1, 0, 0, 0]
+    at_blue = (*buttons.POSITIONS[2], 0.09)
+    # button 2 (first of the order) pressed: descent/rise/home of segment 0 and segment 1's start agree
+    assert [_sync_task(t, info(1, at_blue), i)[0] for i in (1, 2, 3, 4, 5)] == [1, 2, 3, 4, 5]
+    assert _sync_task(t, info(1, at_blue), 0) == (2, 0)  # the expert missed the press: rise
+    assert _sync_task(t, info(1, HOME), 0) == (3, 0)  # ... or, away from it, go home
+    assert _sync_task(t, info(2, HOME), 1) == (7, 0) and _sync_task(t, info(2, HOME), 9) == (9, 3)
+
+
+def test_pad_phases():
+    from tempofit_jax.envs.tasks import pads
+
+    t = pads.ReturnToPad()
+    start = jnp.int32(1)
+    pad = [*pads.PADS[1], S.CUBE_HALF]
+    info = lambda cube, hand, grip, pressed: {
+        "objects": jnp.asarray([cube], jnp.float32), "hand": jnp.asarray(hand, jnp.float32),
+        "grip": jnp.float32(grip), "button_count": jnp.asarray([int(pressed)], jnp.int32),
+        "start_pad": start}
+    s0 = info(pad, HOME, B.OPEN, False)
+    assert [_sync_task(t, s0, i)[0] for i in (0, 1, 2, 3, 8, 12)] == [0, 1, 2, 0, 0, 0]
+    carried = [*pads.PADS[1], B.SAFE_Z - pads.GRASP_DEPTH]
+    held = info(carried, (*pads.PADS[1], B.SAFE_Z), B.CLOSED, False)
+    assert _sync_task(t, held, 1) == (3, 0) and _sync_task(t, held, 5) == (5, 3)
+    tray = [*pads.TRAY, S.CUBE_HALF]
+    at_tray = info(tray, (*pads.TRAY, 0.1), B.OPEN, False)
+    assert _sync_task(t, at_tray, 6) == (6, 3) and _sync_task(t, at_tray, 2) == (7, 0)
+    away = info(tray, HOME, B.OPEN, False)
+    assert _sync_task(t, away, 2) == (8, 0) and _sync_task(t, away, 9) == (9, 3)
+    after = info(tray, (*pads.BUTTON, 0.09), B.CLOSED, True)
+    assert _sync_task(t, after, 9) == (9, 3) and _sync_task(t, after, 8) == (10, 0)
+    assert _sync_task(t, info(tray, HOME, B.OPEN, True), 3) == (11, 0)
+    held2 = info(carried, (*pads.PADS[1], B.SAFE_Z), B.CLOSED, True)
+    assert _sync_task(t, held2, 12) == (14, 0) and _sync_task(t, held2, 16) == (16, 3)
+    back = info(pad, (*pads.PADS[1], 0.1), B.OPEN, True)
+    assert _sync_task(t, back, 17) == (17, 3) and _sync_task(t, back, 5) == (11, 0)

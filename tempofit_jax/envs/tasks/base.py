@@ -174,6 +174,26 @@ def resting_at(pos, xy, tol, z_rest=S.CUBE_HALF, z_tol=0.006) -> jax.Array:
     return (jnp.linalg.norm(pos[:2] - xy) < tol) & (pos[2] < z_rest + z_tol)
 
 
+def holding(info, pos, depth, xy_tol: float = 0.025, z_tol: float = 0.025) -> jax.Array:
+    """The object at ``pos`` [3] is between closed fingers: the last gripper command closed, the
+    object under the hand axis within ``xy_tol`` and its centre ``depth`` below the hand origin
+    within ``z_tol`` (the depth at which the expert grasps it)."""
+    under = jnp.linalg.norm(pos[:2] - info["hand"][:2]) < xy_tol
+    return under & (jnp.abs(info["hand"][2] - pos[2] - depth) < z_tol) & (info["grip"] > 0)
+
+
+def near_xy(info, xy, tol: float = 0.03) -> jax.Array:
+    """The hand axis is within ``tol`` of ``xy`` [2]."""
+    return jnp.linalg.norm(info["hand"][:2] - jnp.asarray(xy)) < tol
+
+
+def keep_or(idx, count, ok, to):
+    """``Task.resync``'s answer: the plan position if it agrees with the state (``ok``), else
+    waypoint ``to`` with a fresh hold count."""
+    return jnp.where(ok, idx, to).astype(jnp.asarray(idx).dtype), jnp.where(ok, count, 0).astype(
+        jnp.asarray(count).dtype)
+
+
 def released(info) -> jax.Array:
     """Gripper commanded open and fingers apart."""
     return (info["grip"] < 0) & (jnp.min(info["fingers"]) > 0.03)

@@ -25,11 +25,7 @@ BIN_HALF = 0.06
 DONE = np.array([-0.19, -0.08], np.float32)
 PARKED = np.array([0.0, -2.5], np.float32)
 BIN_RGBA = (0.3, 0.3, 0.33, 1)
-# a cube between closed fingers: under the hand within GRASP_XY_TOL, its centre GRASP_DEPTH
-# below the hand origin within GRASP_Z_TOL (at the grasp height: GRASP_Z - CUBE_HALF)
-GRASP_XY_TOL = 0.025
-GRASP_DEPTH = B.GRASP_Z - S.CUBE_HALF
-GRASP_Z_TOL = 0.025
+GRASP_DEPTH = B.GRASP_Z - S.CUBE_HALF  # a grasped cube's centre below the hand origin
 LIFTED = 0.01  # a cube this far above its resting height is off the table
 
 
@@ -118,10 +114,7 @@ class PutTwoInBin(B.Task):
     def grasped(self, info):
         """bool [2]: cube 0 / 1 is between the closed fingers (the last gripper command closed,
         the cube under the hand at grasp depth)."""
-        objs, hand = info["objects"][:2], info["hand"]
-        under = jnp.linalg.norm(objs[:, :2] - hand[:2], axis=-1) < GRASP_XY_TOL
-        depth = jnp.abs(hand[2] - objs[:, 2] - GRASP_DEPTH) < GRASP_Z_TOL
-        return under & depth & (info["grip"] > 0)
+        return jax.vmap(lambda pos: B.holding(info, pos, GRASP_DEPTH))(info["objects"][:2])
 
     def resync(self, info, idx, count):
         """Continue the plan from the state: a grasped cube (0 or 1) is carried to the bin
@@ -144,5 +137,4 @@ class PutTwoInBin(B.Task):
         ok_free = jnp.where(pressing, first == 2,
                             jnp.where(over[jnp.minimum(seg, 1)], local == 5, (seg == first) & (local <= 2)))
         ok = jnp.where(grasped.any(), ok_grasped, ok_free)
-        to = jnp.where(grasped.any(), 6 * g + 3, 6 * first)
-        return jnp.where(ok, idx, to).astype(idx.dtype), jnp.where(ok, count, 0).astype(count.dtype)
+        return B.keep_or(idx, count, ok, jnp.where(grasped.any(), 6 * g + 3, 6 * first))

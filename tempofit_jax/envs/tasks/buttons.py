@@ -65,5 +65,18 @@ class ButtonSequence(B.Task):
         p = B.Plan()
         pos = jnp.asarray(POSITIONS)
         for j in range(3):
-            p.press(pos[info["order"][j]]).home(hold=3)
+            p.press(pos[info["order"][j]]).home(hold=3)  # 4j ... 4j + 3
         return p.stack()
+
+    def resync(self, info, idx, count):
+        """With ``progress`` = p buttons of the order pressed: the approach and descent onto
+        button p agree, and so do the descent, rise and trip home after button p - 1 (the press
+        registers on the way down). Otherwise: before any press, start at the first button (0);
+        after one, rise from the button just pressed (4(p-1) + 2) if the hand is still at it, else
+        go home (4(p-1) + 3), then on to the next."""
+        p = info["progress"]
+        seg, local = idx // 4, idx % 4
+        ok = ((seg == p) & (local <= 1)) | ((seg == p - 1) & (local >= 1))
+        last = jnp.asarray(POSITIONS)[info["order"][jnp.clip(p - 1, 0, 2)]]
+        to = jnp.where(p == 0, 0, 4 * (p - 1) + jnp.where(B.near_xy(info, last), 2, 3))
+        return B.keep_or(idx, count, ok, to)

@@ -24,6 +24,7 @@ KNOB_HALF = (0.012, 0.012, 0.014)
 KNOB_Z = CUP_H + KNOB_HALF[2]
 CUP_GRASP_Z = S.hand_z_for_finger_centre(KNOB_Z + 0.016)  # fingertips at the lid
 CUP_RGBA = (0.7, 0.55, 0.3, 1)
+LIFTED = 0.01  # an object this far above its resting height is off the table
 
 
 def cup_geoms(name):
@@ -90,9 +91,38 @@ class CupShellGame(B.Task):
         objs = info["objects"]
         cube = objs[0]
         p = B.Plan()
-        # cover: the spare cup is cup2 (starts at the parking spot)
+        # cover: the spare cup is cup2 (starts at the parking spot); waypoints 0 ... 8
         p.pick(objs[3, :2], z=CUP_GRASP_Z).place(cube[:2], z=CUP_GRASP_Z + 0.004).home(hold=4)
-        # uncover: the cup that now stands over the cube is cup2 again (privileged)
+        # uncover: the cup that now stands over the cube is cup2 again (privileged); 9 ... 16
         p.pick(objs[3, :2], z=CUP_GRASP_Z).place(PARK, z=CUP_GRASP_Z + 0.004)
-        p.pick(cube[:2]).place(PLATE).home()
+        p.pick(cube[:2]).place(PLATE).home()  # 17 ... 20, 21 ... 24, 25
         return p.stack()
+
+    def resync(self, info, idx, count):
+        """Not yet covered: a grasped cup2 is carried over the cube (from its lift, 3), else cup2
+        is picked (0). Covered, cup2 still over the cube: after the cover, rise (7) or go home
+        (8), then pick cup2 up again (up to its close, 11). Covered, cup2 away from the cube: a
+        grasped cup2 goes on to the parking spot (from its lift, 12); a grasped cube to the
+        plate (from its lift, 20); otherwise the cube is picked (17). Positions that agree are
+        kept, the last cup or cube release among them."""
+        cube, cup = info["objects"][0], info["objects"][3]
+        cup_held = B.holding(info, cup, CUP_GRASP_Z)
+        cube_held = B.holding(info, cube, B.GRASP_Z - S.CUBE_HALF)
+        covering = (jnp.linalg.norm(cup[:2] - cube[:2]) < 0.015) & (cup[2] < 0.005)
+        cup_lifted = cup[2] > LIFTED
+        cube_lifted = cube[2] > S.CUBE_HALF + LIFTED
+        at_plate = jnp.linalg.norm(cube[:2] - jnp.asarray(PLATE)) < 0.035
+        between = lambda lo, hi: (idx >= lo) & (idx <= hi)
+        one_of = lambda *v: jnp.any(jnp.stack([idx == x for x in v]))
+        ok_open = jnp.where(cup_held, between(3, 6) | ((idx == 2) & ~cup_lifted), between(0, 2))
+        to_open = jnp.where(cup_held, 3, 0)
+        ok_cov = jnp.where(cup_held, one_of(5, 6, 11, 12), between(6, 11))
+        to_cov = jnp.where(cup_held, 11, jnp.where(idx > 11, 9, jnp.where(B.near_xy(info, cube[:2]), 7, 8)))
+        ok_away = jnp.where(cup_held, between(11, 15),
+                            jnp.where(cube_held, between(20, 23) | ((idx == 19) & ~cube_lifted),
+                                      between(15, 19) | ((idx >= 23) & at_plate)))
+        to_away = jnp.where(cup_held, 12, jnp.where(cube_held, 20, 17))
+        covered = info["covered"]
+        ok = jnp.where(~covered, ok_open, jnp.where(covering, ok_cov, ok_away))
+        to = jnp.where(~covered, to_open, jnp.where(covering, to_cov, to_away))
+        return B.keep_or(idx, count, ok, to)

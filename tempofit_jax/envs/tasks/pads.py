@@ -17,6 +17,8 @@ from tempofit_jax.envs.tasks import base as B
 PADS = np.array([(-0.14, 0.15), (0.0, 0.15), (0.14, 0.15)], np.float32)
 TRAY = np.array([-0.17, -0.04], np.float32)
 BUTTON = np.array([0.17, -0.04], np.float32)
+GRASP_DEPTH = B.GRASP_Z - S.CUBE_HALF  # a grasped cube's centre below the hand origin
+LIFTED = 0.01  # the cube this far above its resting height is off the table
 
 
 class ReturnToPad(B.Task):
@@ -70,6 +72,29 @@ class ReturnToPad(B.Task):
     def waypoints(self, info):
         cube = info["objects"][0]
         p = B.Plan()
-        p.pick(cube[:2]).place(TRAY).press(BUTTON)
-        p.pick(cube[:2]).place(jnp.asarray(PADS)[info["start_pad"]]).home()
+        p.pick(cube[:2]).place(TRAY).press(BUTTON)  # 0 ... 3, 4 ... 7, 8 ... 10
+        p.pick(cube[:2]).place(jnp.asarray(PADS)[info["start_pad"]]).home()  # 11 ... 14, 15 ... 18, 19
         return p.stack()
+
+    def resync(self, info, idx, count):
+        """Before the press: a grasped cube goes to the tray (from the lift, 3); a cube on the
+        tray is followed by the press (rising from the tray first, 7, if the hand is there, else
+        8); otherwise the cube is picked (0). After it: a grasped cube goes to its pad (from
+        the lift, 14); a cube let go on its pad finishes the release; otherwise it is picked
+        again (11), rising from the button first (10) if the hand is still there. Positions
+        that agree are kept (the close of a cube still on the table among them)."""
+        cube = info["objects"][0]
+        pressed = info["button_count"][0] > 0
+        held = B.holding(info, cube, GRASP_DEPTH)
+        lifted = cube[2] > S.CUBE_HALF + LIFTED
+        on_tray = jnp.linalg.norm(cube[:2] - jnp.asarray(TRAY)) < 0.04
+        on_pad = jnp.linalg.norm(cube[:2] - jnp.asarray(PADS)[info["start_pad"]]) < 0.04
+        between = lambda lo, hi: (idx >= lo) & (idx <= hi)
+        ok_before = jnp.where(held, between(3, 6) | ((idx == 2) & ~lifted),
+                              jnp.where(on_tray, between(6, 9), between(0, 2)))
+        to_before = jnp.where(held, 3, jnp.where(on_tray, jnp.where(B.near_xy(info, TRAY), 7, 8), 0))
+        ok_after = jnp.where(held, between(14, 17) | ((idx == 13) & ~lifted),
+                             between(9, 13) | ((idx >= 17) & on_pad))
+        to_after = jnp.where(held, 14, jnp.where(B.near_xy(info, BUTTON) & (idx <= 9), 10, 11))
+        return B.keep_or(idx, count, jnp.where(pressed, ok_after, ok_before),
+                         jnp.where(pressed, to_after, to_before))

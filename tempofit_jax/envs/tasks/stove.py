@@ -19,6 +19,8 @@ SWITCH = np.array([-0.18, 0.02], np.float32)
 BURNER = np.array([0.14, 0.17], np.float32)
 POT_SLOTS = B.table_slots((-0.08, 0.0, 0.08), (0.08, 0.16))
 POT_HALF = (0.035, 0.025, 0.025)
+POT_GRASP_DEPTH = B.GRASP_Z + 0.01 - POT_HALF[2]  # a grasped pot's centre below the hand origin
+LIFTED = 0.01  # the pot this far above its resting height is off the table
 
 
 class StoveToggle(B.Task):
@@ -70,7 +72,28 @@ class StoveToggle(B.Task):
 
     def waypoints(self, info):
         p = B.Plan()
-        p.press(SWITCH).home(hold=4)
+        p.press(SWITCH).home(hold=4)  # 0 ... 3
         pot = info["objects"][0]
-        p.pick(pot[:2], z=B.GRASP_Z + 0.01).place(BURNER, z=B.GRASP_Z + 0.012).home()
+        p.pick(pot[:2], z=B.GRASP_Z + 0.01)  # 4 ... 7
+        p.place(BURNER, z=B.GRASP_Z + 0.012).home()  # 8 ... 11, 12
         return p.stack()
+
+    def resync(self, info, idx, count):
+        """Stove off: press the switch (from 0; the descent onto it agrees). Stove on: a grasped
+        pot is carried to the burner (from the lift, 7); a pot let go on the burner finishes its
+        release (10, 11); otherwise the pot is picked (from 4), after rising from a switch
+        pressed just now (2) and the trip home (3), which agree."""
+        pot = info["objects"][0]
+        on = info["stove_on"]
+        held = B.holding(info, pot, POT_GRASP_DEPTH)
+        lifted = pot[2] > POT_HALF[2] + LIFTED
+        at_burner = jnp.linalg.norm(pot[:2] - jnp.asarray(BURNER)) < 0.03
+        at_switch = B.near_xy(info, SWITCH)
+        ok_off = idx <= 1
+        ok_held = ((idx >= 7) & (idx <= 10)) | ((idx == 6) & ~lifted)
+        ok_free = jnp.where(at_burner & (idx >= 10), True,
+                            ((idx >= 2) & (idx <= 6)) | ((idx == 1) & at_switch))
+        ok = jnp.where(~on, ok_off, jnp.where(held, ok_held, ok_free))
+        to_free = jnp.where(at_burner & (idx >= 8), 10, jnp.where(at_switch & (idx <= 1), 2, 4))
+        to = jnp.where(~on, 0, jnp.where(held, jnp.where(lifted | (idx != 5), 7, 6), to_free))
+        return B.keep_or(idx, count, ok, to)
