@@ -41,7 +41,7 @@ class Args:
       move_tol: the expert "moves" above this (for the stall count).
       tempofit: the policy's memory config (default memoryless).
       resync: the labelling expert continues its plan from the state it finds (``Task.resync``;
-        the bin tasks); ``--no-resync``: from the last waypoint it saw reached, as the learner-first
+        all tasks but two_drawers); ``--no-resync``: from the last waypoint it saw reached, as the learner-first
         demos of stage 5 did.
     """
 
