@@ -1,22 +1,15 @@
 """On-policy action agreement (``eval.agreement``): the statistics against a per-step float64
-re-derivation and their limiting cases, the refusals, and the closed-loop run: with a switch
-step past the episode's end the executed actions are exactly the policy's own rollout (the
-evaluation's episodes), and the labels are the expert's."""
+re-derivation and their limiting cases, and the refusals. The closed-loop run itself is tested
+in tests/test_eval_harness.py, against the harness's own compiled rollout."""
 
 from __future__ import annotations
 
 import math
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eval_common import bundle  # noqa: F401 (fixture)
-from tempofit_jax.config import MEMORYLESS
-from tempofit_jax.eval.agreement import METRICS, agreement_stats, make_agreement_run, markdown
-
-TASK = "stove_toggle"
+from tempofit_jax.eval.agreement import METRICS, agreement_stats, markdown
 
 
 def _reference(e, p, valid, lo, hi, stop_tol, move_tol):
@@ -100,44 +93,3 @@ def test_bad_windows_and_tolerances_are_refused():
             agreement_stats(a, a, v, windows=w)
     with pytest.raises(ValueError, match="stop_tol < move_tol"):
         agreement_stats(a, a, v, stop_tol=0.5, move_tol=0.5)
-
-
-def test_the_run_is_the_policys_own_closed_loop(bundle):
-    """Executed actions = the policy's rollout from the same reset and policy keys (no expert
-    action is ever executed); labels = the expert's; the run is reproducible."""
-    from tempofit_jax.envs.expert import make_expert
-    from tempofit_jax.envs.rollout import make_rollout
-    from tempofit_jax.envs.tasks import TASKS
-    from tempofit_jax.eval.harness import policy_fns
-
-    scale = 12 / TASKS[TASK]().default_max_steps  # 12 control steps = 6 policy calls
-    go = make_agreement_run(bundle, TASK, 2, replan_every=2, num_flow_steps=2, max_steps_scale=scale)
-    r = go(7)
-    assert r.policy.shape == r.expert.shape == (12, 2, 4) and r.valid.shape == (12, 2)
-    assert r.valid[0].all()
-
-    env = bundle.make_env(TASK, max_steps=12)
-    policy, pfn, _ = policy_fns(bundle, MEMORYLESS, num_steps=2)
-    alone = make_rollout(env, pfn, 2, replan_every=2, record=True)
-    base = jax.random.key(7)
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(2))
-    ps = (bundle.params, policy.init_state(2, jax.random.fold_in(base, 1_000_003)), jnp.zeros((2,), bool))
-    ref = jax.device_get(alone(ps, keys))
-    np.testing.assert_array_equal(r.valid, ~np.asarray(ref.done))
-    np.testing.assert_allclose(r.policy[r.valid], np.asarray(ref.actions)[r.valid], rtol=0, atol=1e-6)
-    np.testing.assert_array_equal(r.length, np.asarray(ref.length))
-
-    # the labels are the expert's: at the reset state, its planner's first action; throughout,
-    # gripper commands in {-1, 1} and translations within max_delta units
-    from tempofit_jax.envs.expert import expert_state
-
-    efn, _ = make_expert(env, horizon=1, advance=1)
-    states = jax.vmap(env.reset)(keys)
-    first, _ = efn(expert_state(2), dict(states.obs, info=states.info))
-    np.testing.assert_allclose(r.expert[0], np.asarray(first)[:, 0], rtol=0, atol=1e-6)
-    assert set(np.unique(r.expert[..., 3][r.valid])) <= {-1.0, 1.0}
-    assert np.abs(r.expert[..., :3][r.valid]).max() <= 1.0 + 1e-6
-    assert not np.allclose(r.expert[r.valid], r.policy[r.valid])  # random weights: not the expert
-    again = go(7)
-    np.testing.assert_array_equal(again.policy, r.policy)
-    np.testing.assert_array_equal(again.expert, r.expert)

@@ -163,3 +163,40 @@ def test_one_replanning_protocol_everywhere():
 
     assert (EvalConfig().replan_every == EvaluateArgs().replan_every == DemoArgs().replan_every
             == DataConfig().takeover_replan_every == EVAL_REPLAN_EVERY)
+
+
+def test_agreement_run_labels_the_evaluations_own_episodes(bundle, env, cache):
+    """``eval.agreement``: with the evaluation's reset and noise keys, the policy that drives is
+    exactly the evaluation's rollout (no expert action is ever executed), and the labels are
+    the expert's (at the reset state, its planner's first action); a run is reproducible."""
+    from tempofit_jax.envs.expert import expert_state, make_expert
+    from tempofit_jax.envs.tasks import TASKS
+    from tempofit_jax.eval.agreement import make_agreement_run
+    from tempofit_jax.eval.harness import episode_keys
+
+    runner = cache.get(bundle, env, MEMORYLESS, CFG)
+    (k_env, k_pol), = episode_keys(CFG.seed, TASK, 1)
+    ps = (bundle.params, runner.policy.init_state(2, k_pol), jax.numpy.zeros((2,), bool))
+    ref = jax.device_get(runner._run_fn(True)(ps, k_env))
+    go = make_agreement_run(bundle, TASK, 2, replan_every=CFG.replan_every, num_flow_steps=CFG.num_flow_steps,
+                            max_steps_scale=CFG.max_steps / TASKS[TASK]().default_max_steps)
+    keys = jax.random.split(k_env, 2)  # how the rollout splits one key into the episodes' keys
+    r = go(reset_keys=keys, policy_key=k_pol)
+    assert r.policy.shape == r.expert.shape == (CFG.max_steps, 2, 4)
+    np.testing.assert_array_equal(r.valid, ~np.asarray(ref.done))
+    np.testing.assert_allclose(r.policy[r.valid], np.asarray(ref.actions)[r.valid], rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(r.length, np.asarray(ref.length))
+    efn, _ = make_expert(env, horizon=1, advance=1)
+    states = jax.vmap(env.reset)(keys)
+    first, _ = efn(expert_state(2), dict(states.obs, info=states.info))
+    np.testing.assert_allclose(r.expert[0], np.asarray(first)[:, 0], rtol=0, atol=1e-6)
+    assert set(np.unique(r.expert[..., 3][r.valid])) <= {-1.0, 1.0}
+    assert np.abs(r.expert[..., :3][r.valid]).max() <= 1.0 + 1e-6
+    assert not np.allclose(r.expert[r.valid], r.policy[r.valid])  # random weights: not the expert
+    again = go(reset_keys=keys, policy_key=k_pol)
+    np.testing.assert_array_equal(again.policy, r.policy)
+    np.testing.assert_array_equal(again.expert, r.expert)
+    with pytest.raises(ValueError, match="give seed, or"):
+        go(7, reset_keys=keys, policy_key=k_pol)
+    with pytest.raises(ValueError, match="go together"):
+        go(reset_keys=keys)

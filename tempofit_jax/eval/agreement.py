@@ -109,7 +109,7 @@ class AgreementRun:
 def make_agreement_run(bundle, task: str, n_episodes: int, *, tempofit=None, replan_every: int = 2,
                        num_flow_steps: int = 10, noise_scale: float = 1.0,
                        max_steps_scale: float = 1.0, resync: bool = True):
-    """``run(seed) -> AgreementRun`` for ``task`` (compiled once; the policy's memory config
+    """``go(seed) -> AgreementRun`` for ``task`` (compiled once; the policy's memory config
     ``tempofit`` defaults to memoryless). Episode ``e`` of seed ``s`` starts from the reset key
     ``fold_in(key(s), e)``, so a run is reproducible and its episodes do not depend on the batch.
     ``max_steps_scale``: the episode limit is the task's default times this (as ``evaluate.py
@@ -137,11 +137,20 @@ def make_agreement_run(bundle, task: str, n_episodes: int, *, tempofit=None, rep
                        record=True,
                        takeover=Takeover(pfn, replan_every=replan_every, max_switch=_NEVER))
 
-    def go(seed: int) -> AgreementRun:
-        base = jax.random.key(seed)
-        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_episodes))
-        ds = (bundle.params, policy.init_state(n_episodes, jax.random.fold_in(base, 1_000_003)),
-              jnp.zeros((n_episodes,), bool))
+    def go(seed: int | None = None, *, reset_keys=None, policy_key=None) -> AgreementRun:
+        """``seed``, or the episodes' ``reset_keys`` [B] and the policy's noise key explicitly
+        (e.g. an evaluation's, to label exactly its episodes)."""
+        if (seed is None) == (reset_keys is None and policy_key is None):
+            raise ValueError("agreement run: give seed, or reset_keys and policy_key")
+        if seed is None:
+            if reset_keys is None or policy_key is None:
+                raise ValueError("agreement run: reset_keys and policy_key go together")
+            keys, pkey = reset_keys, policy_key
+        else:
+            base = jax.random.key(seed)
+            keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_episodes))
+            pkey = jax.random.fold_in(base, 1_000_003)
+        ds = (bundle.params, policy.init_state(n_episodes, pkey), jnp.zeros((n_episodes,), bool))
         r = jax.device_get(run((expert_state(n_episodes), ds), keys))
         valid = np.asarray(r.driven) & ~np.asarray(r.done)
         return AgreementRun(task, np.asarray(r.actions), np.asarray(r.executed), valid,
