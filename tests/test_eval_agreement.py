@@ -93,3 +93,40 @@ def test_bad_windows_and_tolerances_are_refused():
             agreement_stats(a, a, v, windows=w)
     with pytest.raises(ValueError, match="stop_tol < move_tol"):
         agreement_stats(a, a, v, stop_tol=0.5, move_tol=0.5)
+
+
+def test_bin_stall_state_classes():
+    """scripts/probe_stalls_bin.py's state classes on hand-built states: holding (closed
+    fingers around cube 0 or 1 at grasp depth) wins over the hand's height and place."""
+    import importlib.util
+    from pathlib import Path
+
+    from tempofit_jax.envs import scene as S
+    from tempofit_jax.envs.tasks import base as B
+    from tempofit_jax.envs.tasks import bin as binmod
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "probe_stalls_bin.py"
+    spec = importlib.util.spec_from_file_location("probe_stalls_bin", path)
+    mod = importlib.util.module_from_spec(spec)
+    import sys
+
+    sys.modules[spec.name] = mod  # the script's dataclass resolves its module by name
+    spec.loader.exec_module(mod)
+    cube = lambda x, y, z: [x, y, z]
+    table = [cube(-0.17, 0.03, S.CUBE_HALF), cube(-0.06, 0.03, S.CUBE_HALF), cube(0.0, -2.5, S.CUBE_HALF),
+             cube(0.1, -2.5, S.CUBE_HALF)]
+    bx, by = binmod.BIN
+    states = [  # (hand, grip, cubes, class)
+        ((-0.17, 0.03, B.SAFE_Z), B.CLOSED, [cube(-0.17, 0.03, B.SAFE_Z - binmod.GRASP_DEPTH)] + table[1:], 0),
+        ((-0.17, 0.03, B.GRASP_Z), B.OPEN, table, 1),  # at grasp height, open: not holding
+        ((bx, by, B.SAFE_Z), B.OPEN, table, 2),
+        ((bx, by, B.SAFE_Z), B.CLOSED, [cube(bx, by, B.SAFE_Z - binmod.GRASP_DEPTH)] + table[1:], 0),
+        (S.HAND_HOME, B.OPEN, table, 3),
+        ((0.0, -2.5, B.GRASP_Z + 0.05), B.CLOSED, table, 3),  # cube 2 is not one the task picks
+    ]
+    info = {"hand": np.asarray([[s[0]] for s in states], np.float32),
+            "grip": np.asarray([[s[1]] for s in states], np.float32),
+            "objects": np.asarray([[s[2]] for s in states], np.float32)}
+    np.testing.assert_array_equal(mod.state_classes(info)[:, 0], [s[3] for s in states])
+    got = mod.shares(mod.state_classes(info), np.ones((len(states), 1), bool))
+    assert got["n"] == 6 and got["holding a cube"] == pytest.approx(2 / 6) and got["elsewhere"] == pytest.approx(2 / 6)
