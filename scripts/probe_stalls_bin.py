@@ -74,37 +74,30 @@ def main(a: Args) -> None:
     import jax
     import jax.numpy as jnp
 
-    from tempofit_jax.config import MEMORYLESS
     from tempofit_jax.envs.expert import expert_state, make_expert
-    from tempofit_jax.envs.rollout import Takeover, make_rollout
+    from tempofit_jax.envs.rollout import make_rollout
+    from tempofit_jax.eval.agreement import make_agreement_run
     from tempofit_jax.eval.bundle import load_bundle
-    from tempofit_jax.eval.harness import policy_fns
     from tempofit_jax.train.runinfo import write_json
 
     if a.task not in ("two_in_bin", "two_in_bin_open"):
         raise ValueError(f"Args.task must be two_in_bin or two_in_bin_open, got {a.task!r}")
     b = load_bundle(a.policy)
-    env = b.make_env(a.task)
-    policy, pfn, _ = policy_fns(b, MEMORYLESS, num_steps=10)
-    efn, er = make_expert(env, horizon=1, advance=1, resync=True)
-    n = a.episodes
-    base = jax.random.key(a.seed)
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
-    driven = make_rollout(env, efn, n, replan_every=1, reset_fn=er, privileged=True, record=True,
-                          takeover=Takeover(pfn, replan_every=a.replan_every, max_switch=2 ** 30))
-    ps = (expert_state(n), (b.params, policy.init_state(n, jax.random.fold_in(base, 1_000_003)),
-                            jnp.zeros((n,), bool)))
-    r = jax.device_get(driven(ps, keys))
-    valid = np.asarray(r.driven) & ~np.asarray(r.done)
-    npol = np.linalg.norm(np.asarray(r.executed)[..., :3], axis=-1)
-    nexp = np.linalg.norm(np.asarray(r.actions)[..., :3], axis=-1)
+    r = make_agreement_run(b, a.task, a.episodes, replan_every=a.replan_every)(a.seed)
+    npol = np.linalg.norm(r.policy[..., :3], axis=-1)
+    nexp = np.linalg.norm(r.expert[..., :3], axis=-1)
     cls = state_classes(r.info)
-    own = jax.device_get(make_rollout(env, efn, n, replan_every=1, reset_fn=er, privileged=True,
-                                      record=True)(expert_state(n), keys))
+    # the expert's own episodes from the same reset keys (the agreement run's convention)
+    env = b.make_env(a.task)
+    efn, er = make_expert(env, horizon=1, advance=1)
+    base = jax.random.key(a.seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(a.episodes))
+    own = jax.device_get(make_rollout(env, efn, a.episodes, replan_every=1, reset_fn=er, privileged=True,
+                                      record=True)(expert_state(a.episodes), keys))
     ovalid = ~np.asarray(own.done)
     ostop = ovalid & (np.linalg.norm(np.asarray(own.actions)[..., :3], axis=-1) < a.stop_tol)
-    out = {"policy stalls": shares(cls, valid & (npol < a.stop_tol) & (nexp > a.move_tol)),
-           "all policy-driven steps": shares(cls, valid),
+    out = {"policy stalls": shares(cls, r.valid & (npol < a.stop_tol) & (nexp > a.move_tol)),
+           "all policy-driven steps": shares(cls, r.valid),
            "expert's own stops": shares(state_classes(own.info), ostop),
            "expert's own steps": shares(state_classes(own.info), ovalid)}
     print("| steps | n | " + " | ".join(CLASSES) + " |\n|" + "---|" * (len(CLASSES) + 2))
@@ -112,7 +105,7 @@ def main(a: Args) -> None:
         print(f"| {k} | {v['n']} | " + " | ".join(f"{v[c]:.2f}" for c in CLASSES) + " |")
     a.out_dir.mkdir(parents=True, exist_ok=True)
     write_json({"policy": str(a.policy), "args": dataclasses.asdict(a), "shares": out,
-                "policy_successes": int(np.asarray(r.success).sum())}, a.out_dir / "stalls.json")
+                "policy_successes": int(r.success.sum())}, a.out_dir / "stalls.json")
 
 
 if __name__ == "__main__":

@@ -104,6 +104,7 @@ class AgreementRun:
     valid: np.ndarray      # [T, B] step taken before the episode ended
     success: np.ndarray    # [B]
     length: np.ndarray     # [B]
+    info: dict = None      # the privileged state before every step ({key: [T, B, ...]})
 
 
 def make_agreement_run(bundle, task: str, n_episodes: int, *, tempofit=None, replan_every: int = 2,
@@ -154,7 +155,8 @@ def make_agreement_run(bundle, task: str, n_episodes: int, *, tempofit=None, rep
         r = jax.device_get(run((expert_state(n_episodes), ds), keys))
         valid = np.asarray(r.driven) & ~np.asarray(r.done)
         return AgreementRun(task, np.asarray(r.actions), np.asarray(r.executed), valid,
-                            np.asarray(r.success), np.asarray(r.length))
+                            np.asarray(r.success), np.asarray(r.length),
+                            {k: np.asarray(v) for k, v in r.info.items()})
 
     return go
 
