@@ -1,4 +1,4 @@
-"""``Task.resync`` on hand-built states (no simulation): bin tasks, stove, buttons, pads. Where
+"""``Task.resync`` on hand-built states (no simulation): bin tasks, stove, buttons, pads, cups. Where
 a learner left the scene, the plan continues from the waypoint the state calls for, and a plan
 position that agrees with the state is kept. (That the expert's own episodes are a fixed point is checked on
 recorded episodes in tests/test_envs_experts.py.)"""
@@ -97,8 +97,7 @@ def test_a_dropped_cube_is_picked_again():
 def test_resync_is_the_default_identity_elsewhere():
     from tempofit_jax.envs.tasks import TASKS
 
-    for name in ("cup_shell_game", "two_drawers"):  # no phase inference (yet)
-        assert TASKS[name]().resync({}, 7, 2) == (7, 2), name
+    assert TASKS["two_drawers"]().resync({}, 7, 2) == (7, 2)  # no phase inference (yet)
 
 
 def _sync_task(task, info, idx, count=3):
@@ -175,3 +174,37 @@ def test_pad_phases():
     assert _sync_task(t, held2, 12) == (14, 0) and _sync_task(t, held2, 16) == (16, 3)
     back = info(pad, (*pads.PADS[1], 0.1), B.OPEN, True)
     assert _sync_task(t, back, 17) == (17, 3) and _sync_task(t, back, 5) == (11, 0)
+
+
+def test_cup_phases():
+    from tempofit_jax.envs.tasks import cups
+
+    t = cups.CupShellGame()
+    cube = [*cups.SLOTS[1], S.CUBE_HALF]
+    others = [[*cups.SLOTS[0], 0.0], [*cups.SLOTS[2], 0.0]]
+    info = lambda cup2, hand, grip, covered, c=cube: {
+        "objects": jnp.asarray([c, *others, cup2], jnp.float32), "hand": jnp.asarray(hand, jnp.float32),
+        "grip": jnp.float32(grip), "covered": jnp.bool_(covered)}
+    parked = [*cups.PARK, 0.0]
+    start = info(parked, HOME, B.OPEN, False)
+    assert [_sync_task(t, start, i)[0] for i in (0, 1, 2, 5, 12)] == [0, 1, 2, 0, 0]
+    carried = [*cups.PARK, B.SAFE_Z - cups.CUP_GRASP_Z]
+    held = info(carried, (*cups.PARK, B.SAFE_Z), B.CLOSED, False)
+    assert _sync_task(t, held, 0) == (3, 0) and _sync_task(t, held, 4) == (4, 3)
+    over = [*cube[:2], 0.0]  # cup2 standing over the cube
+    home = info(over, HOME, B.OPEN, True)
+    assert [_sync_task(t, home, i)[0] for i in (6, 8, 10)] == [6, 8, 10]
+    assert _sync_task(t, home, 3) == (8, 0) and _sync_task(t, home, 14) == (9, 0)
+    assert _sync_task(t, info(over, (*cube[:2], 0.15), B.OPEN, True), 3) == (7, 0)
+    gripping = info(over, (*cube[:2], cups.CUP_GRASP_Z), B.CLOSED, True)
+    assert _sync_task(t, gripping, 11) == (11, 3) and _sync_task(t, gripping, 9) == (11, 0)
+    lifted = [*cube[:2], B.SAFE_Z - cups.CUP_GRASP_Z]
+    away = info(lifted, (*cube[:2], B.SAFE_Z), B.CLOSED, True)
+    assert _sync_task(t, away, 9) == (12, 0) and _sync_task(t, away, 13) == (13, 3)
+    uncovered = info(parked, HOME, B.OPEN, True)
+    assert _sync_task(t, uncovered, 17) == (17, 3) and _sync_task(t, uncovered, 10) == (17, 0)
+    cube_up = [*cube[:2], B.SAFE_Z - (B.GRASP_Z - S.CUBE_HALF)]
+    cube_held = info(parked, (*cube[:2], B.SAFE_Z), B.CLOSED, True, cube_up)
+    assert _sync_task(t, cube_held, 17) == (20, 0) and _sync_task(t, cube_held, 22) == (22, 3)
+    on_plate = info(parked, (*cups.PLATE, 0.1), B.OPEN, True, [*cups.PLATE, S.CUBE_HALF])
+    assert _sync_task(t, on_plate, 24) == (24, 3)
