@@ -50,15 +50,15 @@ class Args:
 
 def state_classes(info: dict) -> np.ndarray:
     """int [T, B]: the index in CLASSES of every recorded state (bin-task info, numpy)."""
+    import jax
+
     from tempofit_jax.envs.tasks import base as B
     from tempofit_jax.envs.tasks import bin as binmod
 
-    hand, objs, grip = np.asarray(info["hand"]), np.asarray(info["objects"]), np.asarray(info["grip"])
-    held = np.zeros(hand.shape[:2], bool)
-    for i in range(2):
-        under = np.linalg.norm(objs[:, :, i, :2] - hand[..., :2], axis=-1) < 0.025
-        depth = np.abs(hand[..., 2] - objs[:, :, i, 2] - binmod.GRASP_DEPTH) < 0.025
-        held |= under & depth & (grip > 0)
+    hand = np.asarray(info["hand"])
+    state = {k: np.asarray(info[k]) for k in ("hand", "objects", "grip")}
+    grasped = jax.vmap(jax.vmap(binmod.PutTwoInBin().grasped))(state)  # the task's own test
+    held = np.asarray(grasped).any(-1)
     low = hand[..., 2] < B.GRASP_Z + 0.02
     over = np.all(np.abs(hand[..., :2] - binmod.BIN) < binmod.BIN_HALF, axis=-1)
     return np.select([held, low, over], [0, 1, 2], 3)
@@ -72,11 +72,10 @@ def shares(classes: np.ndarray, mask: np.ndarray) -> dict:
 
 def main(a: Args) -> None:
     import jax
-    import jax.numpy as jnp
 
     from tempofit_jax.envs.expert import expert_state, make_expert
     from tempofit_jax.envs.rollout import make_rollout
-    from tempofit_jax.eval.agreement import make_agreement_run
+    from tempofit_jax.eval.agreement import episode_keys, make_agreement_run
     from tempofit_jax.eval.bundle import load_bundle
     from tempofit_jax.train.runinfo import write_json
 
@@ -87,11 +86,10 @@ def main(a: Args) -> None:
     npol = np.linalg.norm(r.policy[..., :3], axis=-1)
     nexp = np.linalg.norm(r.expert[..., :3], axis=-1)
     cls = state_classes(r.info)
-    # the expert's own episodes from the same reset keys (the agreement run's convention)
+    # the expert's own episodes from the same reset keys
     env = b.make_env(a.task)
     efn, er = make_expert(env, horizon=1, advance=1)
-    base = jax.random.key(a.seed)
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(a.episodes))
+    keys, _ = episode_keys(a.seed, a.episodes)
     own = jax.device_get(make_rollout(env, efn, a.episodes, replan_every=1, reset_fn=er, privileged=True,
                                       record=True)(expert_state(a.episodes), keys))
     ovalid = ~np.asarray(own.done)

@@ -30,7 +30,7 @@ def _table():
 def _held(cubes, i, z_hand):
     """Cube i between the fingers of a hand at height z_hand."""
     x, y = cubes[i][:2]
-    cubes[i] = [x, y, z_hand - binmod.GRASP_DEPTH]
+    cubes[i] = [x, y, z_hand - B.CUBE_GRASP_DEPTH]
     return cubes, (x, y, z_hand)
 
 
@@ -159,7 +159,7 @@ def test_pad_phases():
         "start_pad": start}
     s0 = info(pad, HOME, B.OPEN, False)
     assert [_sync_task(t, s0, i)[0] for i in (0, 1, 2, 3, 8, 12)] == [0, 1, 2, 0, 0, 0]
-    carried = [*pads.PADS[1], B.SAFE_Z - pads.GRASP_DEPTH]
+    carried = [*pads.PADS[1], B.SAFE_Z - B.CUBE_GRASP_DEPTH]
     held = info(carried, (*pads.PADS[1], B.SAFE_Z), B.CLOSED, False)
     assert _sync_task(t, held, 1) == (3, 0) and _sync_task(t, held, 5) == (5, 3)
     tray = [*pads.TRAY, S.CUBE_HALF]

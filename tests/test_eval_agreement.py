@@ -117,10 +117,10 @@ def test_bin_stall_state_classes():
              cube(0.1, -2.5, S.CUBE_HALF)]
     bx, by = binmod.BIN
     states = [  # (hand, grip, cubes, class)
-        ((-0.17, 0.03, B.SAFE_Z), B.CLOSED, [cube(-0.17, 0.03, B.SAFE_Z - binmod.GRASP_DEPTH)] + table[1:], 0),
+        ((-0.17, 0.03, B.SAFE_Z), B.CLOSED, [cube(-0.17, 0.03, B.SAFE_Z - B.CUBE_GRASP_DEPTH)] + table[1:], 0),
         ((-0.17, 0.03, B.GRASP_Z), B.OPEN, table, 1),  # at grasp height, open: not holding
         ((bx, by, B.SAFE_Z), B.OPEN, table, 2),
-        ((bx, by, B.SAFE_Z), B.CLOSED, [cube(bx, by, B.SAFE_Z - binmod.GRASP_DEPTH)] + table[1:], 0),
+        ((bx, by, B.SAFE_Z), B.CLOSED, [cube(bx, by, B.SAFE_Z - B.CUBE_GRASP_DEPTH)] + table[1:], 0),
         (S.HAND_HOME, B.OPEN, table, 3),
         ((0.0, -2.5, B.GRASP_Z + 0.05), B.CLOSED, table, 3),  # cube 2 is not one the task picks
     ]

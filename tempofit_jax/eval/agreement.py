@@ -66,6 +66,11 @@ def agreement_stats(expert: np.ndarray, policy: np.ndarray, valid: np.ndarray, *
     ne = np.linalg.norm(e[..., :3], axis=-1)
     npl = np.linalg.norm(p[..., :3], axis=-1)
     dot = (e[..., :3] * p[..., :3]).sum(-1)
+    moving = (ne > 1e-6) & (npl > 1e-6)
+    cos_all = np.where(moving, dot / np.maximum(ne * npl, 1e-12), np.nan)
+    along = np.where(ne > 1e-6, dot / np.maximum(ne, 1e-12), 0.0)  # policy displacement along the expert's
+    stall = (npl < stop_tol) & (ne > move_tol)
+    grip = np.sign(e[..., 3]) == np.sign(p[..., 3])
     t = np.arange(e.shape[0])[:, None]
     out = []
     for lo, hi in zip(w, w[1:]):
@@ -76,9 +81,7 @@ def agreement_stats(expert: np.ndarray, policy: np.ndarray, valid: np.ndarray, *
             row.update({k: float("nan") for k in METRICS})
             out.append(row)
             continue
-        both = m & (ne > 1e-6) & (npl > 1e-6)
-        cos = dot[both] / (ne[both] * npl[both])
-        along = np.where(ne > 1e-6, dot / np.maximum(ne, 1e-12), 0.0)
+        cos = cos_all[m & moving]
         row.update({
             "speed_expert": float(ne[m].mean()),
             "speed_policy": float(npl[m].mean()),
@@ -87,8 +90,8 @@ def agreement_stats(expert: np.ndarray, policy: np.ndarray, valid: np.ndarray, *
             "progress": float(along[m].sum() / ne[m].sum()) if ne[m].sum() > 0 else float("nan"),
             "stop_policy": float((npl[m] < stop_tol).mean()),
             "stop_expert": float((ne[m] < stop_tol).mean()),
-            "stall": float(((npl < stop_tol) & (ne > move_tol))[m].mean()),
-            "grip_agree": float((np.sign(e[..., 3]) == np.sign(p[..., 3]))[m].mean()),
+            "stall": float(stall[m].mean()),
+            "grip_agree": float(grip[m].mean()),
         })
         out.append(row)
     return out
@@ -107,12 +110,23 @@ class AgreementRun:
     info: dict = None      # the privileged state before every step ({key: [T, B, ...]})
 
 
+def episode_keys(seed: int, n_episodes: int):
+    """(reset keys [B], policy noise key) of an agreement run's ``seed``: episode ``e`` starts
+    from ``fold_in(key(seed), e)``."""
+    import jax
+    import jax.numpy as jnp
+
+    base = jax.random.key(seed)
+    return (jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_episodes)),
+            jax.random.fold_in(base, 1_000_003))
+
+
 def make_agreement_run(bundle, task: str, n_episodes: int, *, tempofit=None, replan_every: int = 2,
                        num_flow_steps: int = 10, noise_scale: float = 1.0,
                        max_steps_scale: float = 1.0, resync: bool = True):
     """``go(seed) -> AgreementRun`` for ``task`` (compiled once; the policy's memory config
-    ``tempofit`` defaults to memoryless). Episode ``e`` of seed ``s`` starts from the reset key
-    ``fold_in(key(s), e)``, so a run is reproducible and its episodes do not depend on the batch.
+    ``tempofit`` defaults to memoryless). A seed's episodes come from :func:`episode_keys`, so
+    a run is reproducible and its episodes do not depend on the batch.
     ``max_steps_scale``: the episode limit is the task's default times this (as ``evaluate.py
     --max-steps-scale``). ``resync``: the labelling expert continues its plan from the state it
     finds (``Task.resync``), not from the last waypoint it saw reached; without it, its labels
@@ -141,16 +155,12 @@ def make_agreement_run(bundle, task: str, n_episodes: int, *, tempofit=None, rep
     def go(seed: int | None = None, *, reset_keys=None, policy_key=None) -> AgreementRun:
         """``seed``, or the episodes' ``reset_keys`` [B] and the policy's noise key explicitly
         (e.g. an evaluation's, to label exactly its episodes)."""
-        if (seed is None) == (reset_keys is None and policy_key is None):
+        given = (reset_keys is not None, policy_key is not None)
+        if (seed is None) != any(given):
             raise ValueError("agreement run: give seed, or reset_keys and policy_key")
-        if seed is None:
-            if reset_keys is None or policy_key is None:
-                raise ValueError("agreement run: reset_keys and policy_key go together")
-            keys, pkey = reset_keys, policy_key
-        else:
-            base = jax.random.key(seed)
-            keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n_episodes))
-            pkey = jax.random.fold_in(base, 1_000_003)
+        if not all(given) and any(given):
+            raise ValueError("agreement run: reset_keys and policy_key go together")
+        keys, pkey = episode_keys(seed, n_episodes) if seed is not None else (reset_keys, policy_key)
         ds = (bundle.params, policy.init_state(n_episodes, pkey), jnp.zeros((n_episodes,), bool))
         r = jax.device_get(run((expert_state(n_episodes), ds), keys))
         valid = np.asarray(r.driven) & ~np.asarray(r.done)

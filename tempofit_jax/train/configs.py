@@ -98,8 +98,8 @@ class DataConfig:
       takeover_replan_every: the learner's re-planning period while it drives (the evaluation's).
       takeover_resync: the labelling expert continues its plan from the state the learner left
         (``Task.resync``; every task but two_drawers infers it, that one keeps the expert's own
-        index). Off,
-        as in stage 5: after a learner skipped a waypoint, the labels keep steering back to it.
+        index). Off, as in stage 5: after a learner skipped a waypoint, the labels keep steering
+        back to it.
       supersample: the envs' anti-aliasing (``EnvConfig.supersample``); recorded in the bundle's
         ``train_config.json``, so the evaluation renders the same way.
     """

@@ -17,6 +17,8 @@ from tempofit_jax.envs.config import EnvConfig
 
 SAFE_Z = 0.22  # hand height for carrying things across the table
 GRASP_Z = S.HAND_LOW[2]  # hand height that grasps a table-level cube (fingertips 5 mm up)
+CUBE_GRASP_DEPTH = GRASP_Z - S.CUBE_HALF  # a grasped cube's centre below the hand origin
+LIFTED = 0.01  # an object this far above its resting height is off the table
 OPEN, CLOSED = -1.0, 1.0
 
 

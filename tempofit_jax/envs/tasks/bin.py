@@ -25,8 +25,6 @@ BIN_HALF = 0.06
 DONE = np.array([-0.19, -0.08], np.float32)
 PARKED = np.array([0.0, -2.5], np.float32)
 BIN_RGBA = (0.3, 0.3, 0.33, 1)
-GRASP_DEPTH = B.GRASP_Z - S.CUBE_HALF  # a grasped cube's centre below the hand origin
-LIFTED = 0.01  # a cube this far above its resting height is off the table
 
 
 class PutTwoInBin(B.Task):
@@ -114,7 +112,7 @@ class PutTwoInBin(B.Task):
     def grasped(self, info):
         """bool [2]: cube 0 / 1 is between the closed fingers (the last gripper command closed,
         the cube under the hand at grasp depth)."""
-        return jax.vmap(lambda pos: B.holding(info, pos, GRASP_DEPTH))(info["objects"][:2])
+        return jax.vmap(lambda pos: B.holding(info, pos, B.CUBE_GRASP_DEPTH))(info["objects"][:2])
 
     def resync(self, info, idx, count):
         """Continue the plan from the state: a grasped cube (0 or 1) is carried to the bin
@@ -130,7 +128,7 @@ class PutTwoInBin(B.Task):
         seg, local = idx // 6, idx % 6
         pressing = idx >= 12
         g = jnp.argmax(grasped)
-        lifted = info["objects"][g, 2] > S.CUBE_HALF + LIFTED
+        lifted = info["objects"][g, 2] > S.CUBE_HALF + B.LIFTED
         # the close (6i + 2) agrees only while the grasped cube is still on the table: once a
         # learner has lifted it, the plan goes on from the lift instead of back down
         ok_grasped = ~pressing & (seg == g) & ((local >= 3) | ((local == 2) & ~lifted))

@@ -24,7 +24,6 @@ KNOB_HALF = (0.012, 0.012, 0.014)
 KNOB_Z = CUP_H + KNOB_HALF[2]
 CUP_GRASP_Z = S.hand_z_for_finger_centre(KNOB_Z + 0.016)  # fingertips at the lid
 CUP_RGBA = (0.7, 0.55, 0.3, 1)
-LIFTED = 0.01  # an object this far above its resting height is off the table
 
 
 def cup_geoms(name):
@@ -107,16 +106,15 @@ class CupShellGame(B.Task):
         kept, the last cup or cube release among them."""
         cube, cup = info["objects"][0], info["objects"][3]
         cup_held = B.holding(info, cup, CUP_GRASP_Z)
-        cube_held = B.holding(info, cube, B.GRASP_Z - S.CUBE_HALF)
+        cube_held = B.holding(info, cube, B.CUBE_GRASP_DEPTH)
         covering = (jnp.linalg.norm(cup[:2] - cube[:2]) < 0.015) & (cup[2] < 0.005)
-        cup_lifted = cup[2] > LIFTED
-        cube_lifted = cube[2] > S.CUBE_HALF + LIFTED
+        cup_lifted = cup[2] > B.LIFTED
+        cube_lifted = cube[2] > S.CUBE_HALF + B.LIFTED
         at_plate = jnp.linalg.norm(cube[:2] - jnp.asarray(PLATE)) < 0.035
         between = lambda lo, hi: (idx >= lo) & (idx <= hi)
-        one_of = lambda *v: jnp.any(jnp.stack([idx == x for x in v]))
         ok_open = jnp.where(cup_held, between(3, 6) | ((idx == 2) & ~cup_lifted), between(0, 2))
         to_open = jnp.where(cup_held, 3, 0)
-        ok_cov = jnp.where(cup_held, one_of(5, 6, 11, 12), between(6, 11))
+        ok_cov = jnp.where(cup_held, jnp.isin(idx, jnp.asarray([5, 6, 11, 12])), between(6, 11))
         to_cov = jnp.where(cup_held, 11, jnp.where(idx > 11, 9, jnp.where(B.near_xy(info, cube[:2]), 7, 8)))
         ok_away = jnp.where(cup_held, between(11, 15),
                             jnp.where(cube_held, between(20, 23) | ((idx == 19) & ~cube_lifted),

@@ -17,8 +17,6 @@ from tempofit_jax.envs.tasks import base as B
 PADS = np.array([(-0.14, 0.15), (0.0, 0.15), (0.14, 0.15)], np.float32)
 TRAY = np.array([-0.17, -0.04], np.float32)
 BUTTON = np.array([0.17, -0.04], np.float32)
-GRASP_DEPTH = B.GRASP_Z - S.CUBE_HALF  # a grasped cube's centre below the hand origin
-LIFTED = 0.01  # the cube this far above its resting height is off the table
 
 
 class ReturnToPad(B.Task):
@@ -85,8 +83,8 @@ class ReturnToPad(B.Task):
         that agree are kept (the close of a cube still on the table among them)."""
         cube = info["objects"][0]
         pressed = info["button_count"][0] > 0
-        held = B.holding(info, cube, GRASP_DEPTH)
-        lifted = cube[2] > S.CUBE_HALF + LIFTED
+        held = B.holding(info, cube, B.CUBE_GRASP_DEPTH)
+        lifted = cube[2] > S.CUBE_HALF + B.LIFTED
         on_tray = jnp.linalg.norm(cube[:2] - jnp.asarray(TRAY)) < 0.04
         on_pad = jnp.linalg.norm(cube[:2] - jnp.asarray(PADS)[info["start_pad"]]) < 0.04
         between = lambda lo, hi: (idx >= lo) & (idx <= hi)

@@ -20,7 +20,6 @@ BURNER = np.array([0.14, 0.17], np.float32)
 POT_SLOTS = B.table_slots((-0.08, 0.0, 0.08), (0.08, 0.16))
 POT_HALF = (0.035, 0.025, 0.025)
 POT_GRASP_DEPTH = B.GRASP_Z + 0.01 - POT_HALF[2]  # a grasped pot's centre below the hand origin
-LIFTED = 0.01  # the pot this far above its resting height is off the table
 
 
 class StoveToggle(B.Task):
@@ -86,7 +85,7 @@ class StoveToggle(B.Task):
         pot = info["objects"][0]
         on = info["stove_on"]
         held = B.holding(info, pot, POT_GRASP_DEPTH)
-        lifted = pot[2] > POT_HALF[2] + LIFTED
+        lifted = pot[2] > POT_HALF[2] + B.LIFTED
         at_burner = jnp.linalg.norm(pot[:2] - jnp.asarray(BURNER)) < 0.03
         at_switch = B.near_xy(info, SWITCH)
         ok_off = idx <= 1
