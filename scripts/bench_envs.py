@@ -17,12 +17,12 @@ import statistics
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import tyro
 
 from tempofit_jax.envs import TASK_NAMES, EnvConfig, make_env
 from tempofit_jax.envs.expert import expert_state, make_expert
+from tempofit_jax.envs.render import no_renderer
 from tempofit_jax.envs.rollout import make_rollout
 from tempofit_jax.train.runinfo import write_json
 
@@ -49,16 +49,11 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', '')} ({platform.processor() or platform.machine()})"
 
 
-def _no_render(m, cams, h, w, **kw):
-    """Physics-only timing: no image (the renderer is timed separately)."""
-    return lambda d: jnp.zeros((len(cams), 1, 1, 3), jnp.uint8)
-
-
 def bench_steps(task: str, batch: int, steps: int, image_size: int, render: bool, repeats: int = 3,
                 supersample: int = 1) -> float:
     """env-steps/s: the median of ``repeats`` timed runs of ``steps`` vmapped steps (after a warm-up)."""
     cfg = EnvConfig(task=task, image_size=image_size, supersample=supersample)
-    env = make_env(cfg, renderer_factory=None if render else _no_render)
+    env = make_env(cfg, renderer_factory=None if render else no_renderer)
     reset = jax.jit(jax.vmap(env.reset))
     step = jax.jit(jax.vmap(env.step))
 
@@ -79,7 +74,7 @@ def bench_steps(task: str, batch: int, steps: int, image_size: int, render: bool
 
 def expert_success(task: str, episodes: int, batch: int, seed: int, image_size: int) -> dict:
     # the expert reads privileged state only, so its statistics need no images
-    env = make_env(EnvConfig(task=task, image_size=image_size), renderer_factory=_no_render)
+    env = make_env(EnvConfig(task=task, image_size=image_size), renderer_factory=no_renderer)
     b = min(batch, episodes)
     pf, rf = make_expert(env, 5)
     run = make_rollout(env, pf, b, reset_fn=rf, privileged=True)

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 import tyro
 
@@ -26,6 +27,7 @@ class Args:
     perturb_prob: float = 0.0  # DART-style bursts (envs.rollout.ActionPerturbation); needs --replan-every 1
     perturb_max_len: int = 4
     perturb_scale: float = 1.0
+    holds: Literal["count", "visible"] = "count"  # the expert's waits (envs.expert); visible needs --replan-every 1
     media_dir: str = ""  # also write one expert GIF + contact sheet per task here (docs/media)
 
 
@@ -49,7 +51,7 @@ def main(args: Args) -> None:
         perturb = ActionPerturbation(args.perturb_prob, args.perturb_max_len, args.perturb_scale)
     meta = write_demos(args.out_dir, configs, args.episodes_per_task, batch_size=args.batch_size,
                        seed=args.seed, replan_every=args.replan_every,
-                       keep_failures=args.keep_failures, perturb=perturb)
+                       keep_failures=args.keep_failures, perturb=perturb, holds=args.holds)
     for name, t in meta["tasks"].items():
         print(f"{name:18s} kept {t['kept']}/{t['simulated']} episodes")
     print(f"{sum(c['frames'] for c in meta['chunks'])} frames in {len(meta['chunks'])} chunks "

@@ -13,8 +13,10 @@ Episodes from ``--seed`` (default 4242, not a training or evaluation seed); trai
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -43,6 +45,8 @@ class Args:
       resync: the labelling expert continues its plan from the state it finds (``Task.resync``;
         all tasks but two_drawers); ``--no-resync``: from the last waypoint it saw reached, as the learner-first
         demos of stage 5 did.
+      holds: how the labelling expert ends its waits (``envs.expert``: "count" or "visible");
+        default: the setting of the policy's own demos (``train_config.json``, else "count").
     """
 
     policy: Path = BUNDLED_POLICY
@@ -59,6 +63,14 @@ class Args:
     move_tol: float = 0.5
     tempofit: TempoFitConfig = MEMORYLESS
     resync: bool = True
+    holds: Literal["count", "visible"] | None = None
+
+
+def demo_holds(policy: Path) -> str:
+    """The ``DataConfig.expert_holds`` a bundle's demos were made with ("count" before it existed)."""
+    tc = Path(policy) / "train_config.json"
+    data = json.loads(tc.read_text()).get("data", {}) if tc.exists() else {}
+    return data.get("expert_holds", "count")
 
 
 def main(a: Args) -> None:
@@ -70,13 +82,15 @@ def main(a: Args) -> None:
     if unknown:
         raise ValueError(f"Args.tasks: unknown task(s) {unknown}; the suite's are {list(TASK_NAMES)}")
     b = load_bundle(a.policy)
+    holds = a.holds or demo_holds(a.policy)
+    print(f"labels: expert with {holds} holds, resync {'on' if a.resync else 'off'}", flush=True)
     report = {}
     a.out_dir.mkdir(parents=True, exist_ok=True)
     for task in a.tasks:
         t0 = time.time()
         go = make_agreement_run(b, task, a.episodes, tempofit=a.tempofit, replan_every=a.replan_every,
                                 num_flow_steps=a.num_flow_steps, noise_scale=a.noise_scale,
-                                max_steps_scale=a.max_steps_scale, resync=a.resync)
+                                max_steps_scale=a.max_steps_scale, resync=a.resync, holds=holds)
         r = go(a.seed)
         rows = agreement_stats(r.expert, r.policy, r.valid, windows=a.windows, stop_tol=a.stop_tol,
                                move_tol=a.move_tol)
@@ -87,7 +101,7 @@ def main(a: Args) -> None:
                         "rows": [x for x in rows if x["n"] > 0], "all": overall,
                         "seconds": round(time.time() - t0, 1)}
         print(markdown({task: report[task]}), flush=True)
-        write_json({"policy": str(a.policy), "args": dataclasses.asdict(a), "tasks": report},
+        write_json({"policy": str(a.policy), "args": dataclasses.asdict(a), "holds": holds, "tasks": report},
                    a.out_dir / "action_agreement.json")
     (a.out_dir / "action_agreement.md").write_text(markdown(report) + "\n")
 

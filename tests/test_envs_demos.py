@@ -88,6 +88,11 @@ def test_perturbed_dataset(tmp_path):
                        3, batch_size=3, seed=1, replan_every=1, tokenizer=_tok, progress=False,
                        keep_failures=True, perturb=pert)
     assert meta["perturb"] == {"prob": 0.2, "max_len": 3, "scale": 1.0, "grip_close": 0.0}
+    assert meta["holds"] == "count"
+    with pytest.raises(ValueError, match="write_demos: holds='visible'"):
+        write_demos(str(tmp_path / "bad_holds"), [EnvConfig(task="button_sequence", image_size=RES)], 2,
+                    tokenizer=_tok, progress=False, holds="visible")
+    assert not (tmp_path / "bad_holds").exists()  # refused before anything is written
     (c,) = list(iter_chunks(str(tmp_path / "p")))
     v = c["valid"]
     diff = np.any(c["executed"] != c["actions"], -1)

@@ -19,7 +19,7 @@ import numpy as np
 
 from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.envs.config import EnvConfig
-from tempofit_jax.envs.expert import expert_state, make_expert
+from tempofit_jax.envs.expert import check_holds, expert_state, make_expert
 from tempofit_jax.envs.rollout import check_demo_perturbation, make_rollout
 
 FORMAT_VERSION = 1
@@ -113,8 +113,11 @@ def iter_chunks(out_dir: str) -> Iterator[dict]:
 def write_demos(out_dir: str, configs: list[EnvConfig], episodes_per_task: int, *,
                 batch_size: int = 32, seed: int = 0, replan_every: int = 5, tokenizer=None,
                 keep_failures: bool = False, renderer_factory=None, progress: bool = True,
-                perturb=None) -> dict:
+                perturb=None, holds: str = "count") -> dict:
     """Simulate and write expert demos of every task in ``configs``; returns the meta dict.
+
+    ``holds``: how the expert ends its waits (``envs.expert``: "count", or "visible", which
+    needs ``replan_every=1``); recorded in ``meta.json``.
 
     ``perturb``: an ``envs.rollout.ActionPerturbation`` for DART-style demos (needs
     ``replan_every=1``; ``actions`` stay the expert's labels, ``executed`` holds what was applied).
@@ -130,16 +133,17 @@ def write_demos(out_dir: str, configs: list[EnvConfig], episodes_per_task: int, 
         raise ValueError(f"write_demos: episodes_per_task and batch_size must be >= 1, got "
                          f"{episodes_per_task}, {batch_size}")
     check_demo_perturbation(perturb, replan_every, "write_demos")
+    check_holds(holds, replan_every, "write_demos")
     os.makedirs(out_dir, exist_ok=True)
     meta = {"format_version": FORMAT_VERSION, "cameras": list(CAMERAS), "seed": seed,
             "replan_every": replan_every, "tasks": {}, "chunks": [],
-            "perturb": None if perturb is None else perturb._asdict()}
+            "perturb": None if perturb is None else perturb._asdict(), "holds": holds}
     bar = tqdm(total=episodes_per_task * len(configs), desc="demos", unit="ep",
                disable=not progress)
     for i, cfg in enumerate(configs):
         env = make_env(cfg, tokenizer=tokenizer, renderer_factory=renderer_factory)
         b = min(batch_size, episodes_per_task)
-        policy_fn, reset_fn = make_expert(env, replan_every)
+        policy_fn, reset_fn = make_expert(env, replan_every, holds=holds)
         run = make_rollout(env, policy_fn, b, replan_every=replan_every, reset_fn=reset_fn,
                            privileged=True, record=True, perturb=perturb)
         meta["tasks"][cfg.task] = {"task_id": env.task_id, "instructions": list(env.instructions),

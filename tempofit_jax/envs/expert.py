@@ -1,34 +1,94 @@
 """Scripted experts as rollout policies: waypoint following from privileged state.
 
-``make_expert(env, horizon, advance)`` returns ``(policy_fn, init_state)`` with
+``make_expert(env, horizon, advance)`` returns ``(policy_fn, reset_fn)`` with
 ``policy_fn(state, obs_batch) -> (actions [B, horizon, 4], state)``. The expert reads
 ``obs_batch["info"]`` (privileged; ``rollout(..., privileged=True)`` adds it), recomputes its
 waypoint plan from the current object positions, and simulates its own target integrator
 ``horizon`` steps ahead (straight lines between waypoints, the largest axis at full speed);
-its state (waypoint index and hold counter, int32 [B]) advances by the
-``advance`` steps that the rollout executes (= ``replan_every``).
+its state (waypoint index and hold counter, int32 [B], and the hand and fingers it last saw,
+float32 [B, 5]) advances by the ``advance`` steps that the rollout executes (= ``replan_every``).
+
+Holds. At a waypoint with ``hold > 0`` (a grasp closing, a release, a press at the bottom, the
+hand at home) the expert waits. ``holds="count"`` waits a fixed number of control steps after
+its target arrived, a counter that no frame shows: in the expert's own episodes of the control
+task more than half of its waits come after the hand and fingers have settled, and most of
+its restarts happen from a settled, unchanging view (``scripts/probe_holds.py``).
+``holds="visible"`` ends a hold as soon as the state shows the waypoint's work done: the last
+executed gripper command is the waypoint's, and the hand and both fingers moved less than
+``SETTLE_TOL`` in the last control step (the hand at its target or against what it presses,
+the fingers fully open, fully closed or against what they grasp: a view a single frame shows).
+The counter remains only as a fallback (``fallback_hold``) for a state that never settles.
+Visible holds need the expert to re-plan every control step (``advance == horizon == 1``): the
+later steps of a longer plan could not see the state.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from tempofit_jax.envs import scene as S
 
 REACH_TOL = 1e-5
+HOLDS = ("count", "visible")
+SETTLE_TOL = 1e-3  # m per control step: hand and fingers at rest (5 % of a full-speed step)
+
+
+def check_holds(holds: str, replan_every: int, where: str) -> None:
+    """Refuse an unknown hold mode, or visible holds with a plan longer than one step (the
+    expert reads the state before every action it ends a hold on)."""
+    if holds not in HOLDS:
+        raise ValueError(f"{where}: holds must be one of {HOLDS}, got {holds!r}")
+    if holds == "visible" and replan_every != 1:
+        raise ValueError(f"{where}: holds='visible' reads the state before every action, so it needs "
+                         f"re-planning every control step (horizon == advance == replan_every == 1), "
+                         f"got {replan_every}")
+
+
+def fallback_hold(hold):
+    """Control steps after which a visible hold ends even if the state never settled."""
+    return 4 * hold + 8
 
 
 def expert_state(batch_size: int) -> dict:
-    """Initial expert state: {"idx", "count"} int32 [B]."""
-    return {"idx": jnp.zeros((batch_size,), jnp.int32), "count": jnp.zeros((batch_size,), jnp.int32)}
+    """Initial expert state: {"idx", "count"} int32 [B] and {"prev"} float32 [B, 5] (hand xyz
+    and fingers seen at the last call; zeros = nothing seen yet)."""
+    return {"idx": jnp.zeros((batch_size,), jnp.int32), "count": jnp.zeros((batch_size,), jnp.int32),
+            "prev": jnp.zeros((batch_size, 5), jnp.float32)}
 
 
-def _plan_one(task, max_delta, horizon, advance, resync, info, idx, count):
+def seen(info) -> jax.Array:
+    """float32 [5]: the hand position and the two finger offsets in ``info``."""
+    return jnp.concatenate([info["hand"], info["fingers"]]).astype(jnp.float32)
+
+
+def settled(info, prev, grip_cmd) -> jax.Array:
+    """The hold's work is done: the last executed gripper command is ``grip_cmd`` and hand and
+    fingers moved less than ``SETTLE_TOL`` since ``prev`` (``seen`` one control step earlier).
+    (Asking the hand to be at the waypoint as well loses episodes: a drawer pushed by a
+    perturbation moves its handle off the planned waypoint, and the hold then runs to its
+    fallback; measured with ``scripts/probe_holds.py --perturb``.)"""
+    still = jnp.max(jnp.abs(seen(info) - prev)) < SETTLE_TOL
+    return still & (jnp.sign(info["grip"]) == jnp.sign(grip_cmd))
+
+
+def _plan_one(task, max_delta, horizon, advance, resync, info, idx, count, holds="count", prev=None):
     if resync:
         idx, count = task.resync(info, idx, count)
     pos, grip, hold = task.waypoints(info)
     n = pos.shape[0]
+    visible = holds == "visible"
+    if visible:
+        # a hold whose work the state shows done ends before this step's action: the
+        # expert leaves the waypoint from the first settled view, not some steps later
+        j0 = jnp.minimum(idx, n - 1)
+        done_now = (idx < n) & (hold[j0] > 0) & (count >= 1) & settled(info, prev, grip[j0])
+        idx = jnp.where(done_now, idx + 1, idx)
+        count = jnp.where(done_now, 0, count)
+        wait = jnp.where(hold > 0, fallback_hold(hold), 0)
+    else:
+        wait = hold
     lo, hi = jnp.asarray(S.HAND_LOW, jnp.float32), jnp.asarray(S.HAND_HIGH, jnp.float32)
 
     def tick(carry, _):
@@ -42,7 +102,7 @@ def _plan_one(task, max_delta, horizon, advance, resync, info, idx, count):
         new_target = jnp.clip(target + delta * max_delta, lo, hi)
         reached = jnp.max(jnp.abs(pos[j] - new_target)) < REACH_TOL
         count = jnp.where(reached & ~done, count + 1, count)
-        adv = reached & (count > hold[j]) & ~done
+        adv = reached & (count > wait[j]) & ~done
         idx = jnp.where(adv, idx + 1, idx)
         count = jnp.where(adv, 0, count)
         action = jnp.concatenate([delta, g[None]])
@@ -53,26 +113,72 @@ def _plan_one(task, max_delta, horizon, advance, resync, info, idx, count):
     return actions, idxs[advance - 1], counts[advance - 1]
 
 
-def make_expert(env, horizon: int = 5, advance: int | None = None, resync: bool = False):
-    """The task's scripted expert as a rollout policy. Returns (policy_fn, init_state_fn).
+def make_expert(env, horizon: int = 5, advance: int | None = None, resync: bool = False,
+                holds: str = "count"):
+    """The task's scripted expert as a rollout policy. Returns (policy_fn, reset_fn).
 
     ``resync``: before each plan, move the expert's plan position to where the state says it
     is (``Task.resync``; for labelling states a learner drove to). A no-op on the expert's own
-    episodes; tasks without phase inference keep their index."""
+    episodes; tasks without phase inference keep their index.
+    ``holds``: ``"count"`` (fixed waits) or ``"visible"`` (waits that end when the state has
+    settled; needs ``horizon == advance == 1``), see the module docstring."""
     advance = horizon if advance is None else advance
     if not 1 <= advance <= horizon:
         raise ValueError(f"make_expert: need 1 <= advance <= horizon, got {advance}, {horizon}")
+    check_holds(holds, horizon, "make_expert")
     task, max_delta = env.task, env.config.max_delta
 
     def policy_fn(state, obs):
         if "info" not in obs:
             raise ValueError("expert policy needs obs['info'] (call rollout(..., privileged=True))")
         actions, idx, count = jax.vmap(
-            lambda inf, i, c: _plan_one(task, max_delta, horizon, advance, resync, inf, i, c)
-        )(obs["info"], state["idx"], state["count"])
-        return actions, {"idx": idx, "count": count}
+            lambda inf, i, c, p: _plan_one(task, max_delta, horizon, advance, resync, inf, i, c,
+                                           holds, p)
+        )(obs["info"], state["idx"], state["count"], state["prev"])
+        return actions, {"idx": idx, "count": count, "prev": jax.vmap(seen)(obs["info"])}
 
     def reset_fn(state, done_mask):
-        return jax.tree.map(lambda x: jnp.where(done_mask, 0, x), state)
+        return jax.tree.map(lambda x: jnp.where(done_mask.reshape((-1,) + (1,) * (x.ndim - 1)), 0, x),
+                            state)
 
     return policy_fn, reset_fn
+
+
+def hold_statistics(info: dict, actions, valid, *, move_tol: float = 1e-6,
+                    settle_tol: float = SETTLE_TOL) -> dict:
+    """Host-side: how the expert waits in recorded episodes, and whether a frame could tell.
+
+    ``info``: the privileged info leaves [T, B, ...] of the states the actions answered
+    (``rollout(..., privileged=True, record=True)``; ``hand`` [T, B, 3], ``fingers`` [T, B, 2],
+    ``grip`` [T, B]); ``actions`` [T, B, 4]; ``valid`` bool [T, B] (the step was taken).
+
+    A step is a *wait* when its action changes nothing: no translation (every |d| <= ``move_tol``)
+    and the gripper command the state already has. Its view is *at rest* when hand and fingers
+    moved less than ``settle_tol`` (every coordinate) since the step before (never at t = 0). A
+    wait at rest is one whose frame shows the motion finished, so only a clock can say when it
+    ends; a *restart from rest* is a move after a wait, made from a view that was at rest at the
+    wait too (the frame it moves from is the one it waited at). Shares are of the valid steps.
+    """
+    a = np.asarray(actions, np.float64)
+    valid = np.asarray(valid, bool)
+    seen_ = np.concatenate([np.asarray(info["hand"], np.float64), np.asarray(info["fingers"], np.float64)], -1)
+    grip = np.asarray(info["grip"], np.float64)
+    wait = (np.max(np.abs(a[..., :3]), -1) <= move_tol) & (np.sign(a[..., 3]) == np.sign(grip)) & valid
+    rest = np.zeros_like(valid)
+    rest[1:] = np.max(np.abs(seen_[1:] - seen_[:-1]), -1) < settle_tol
+    rest &= valid
+    move = valid & ~wait
+    restart = np.zeros_like(valid)
+    restart[1:] = move[1:] & wait[:-1]
+    blind = np.zeros_like(valid)
+    blind[1:] = restart[1:] & rest[1:] & rest[:-1]
+    longest = 0
+    for b in range(valid.shape[1]):
+        run = 0
+        for w in wait[:, b]:
+            run = run + 1 if w else 0
+            longest = max(longest, run)
+    n = max(int(valid.sum()), 1)
+    return {"steps": int(valid.sum()), "wait": float(wait.sum() / n),
+            "wait_at_rest": float((wait & rest).sum() / n), "restarts": int(restart.sum()),
+            "restarts_from_rest": int(blind.sum()), "longest_wait": int(longest)}

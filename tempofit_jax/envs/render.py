@@ -695,3 +695,10 @@ def _make_warp_renderer(m, cam_ids, height, width, shadows, background, geom_gro
         return jnp.round(jnp.clip(img, 0.0, 1.0) * 255.0).astype(jnp.uint8)
 
     return render
+
+
+def no_renderer(mj_model: mujoco.MjModel, cameras: Sequence[str], height: int, width: int, **_):
+    """A ``renderer_factory`` for physics-only runs (the scripted expert reads privileged state):
+    every camera shows one black pixel, uint8 [n_cams, 1, 1, 3], whatever ``height``/``width``."""
+    n = len(cameras)
+    return lambda data: jnp.zeros((n, 1, 1, 3), jnp.uint8)

@@ -123,14 +123,15 @@ def episode_keys(seed: int, n_episodes: int):
 
 def make_agreement_run(bundle, task: str, n_episodes: int, *, tempofit=None, replan_every: int = 2,
                        num_flow_steps: int = 10, noise_scale: float = 1.0,
-                       max_steps_scale: float = 1.0, resync: bool = True):
+                       max_steps_scale: float = 1.0, resync: bool = True, holds: str = "count"):
     """``go(seed) -> AgreementRun`` for ``task`` (compiled once; the policy's memory config
     ``tempofit`` defaults to memoryless). A seed's episodes come from :func:`episode_keys`, so
     a run is reproducible and its episodes do not depend on the batch.
     ``max_steps_scale``: the episode limit is the task's default times this (as ``evaluate.py
     --max-steps-scale``). ``resync``: the labelling expert continues its plan from the state it
     finds (``Task.resync``), not from the last waypoint it saw reached; without it, its labels
-    keep pointing back to any waypoint the policy skipped."""
+    keep pointing back to any waypoint the policy skipped. ``holds``: how the labelling expert
+    ends its waits (``envs.expert``; label with the one the policy's demos used)."""
     import jax
     import jax.numpy as jnp
 
@@ -147,7 +148,7 @@ def make_agreement_run(bundle, task: str, n_episodes: int, *, tempofit=None, rep
     env = bundle.make_env(task, max_steps=max(1, round(max_steps_scale * TASKS[task]().default_max_steps)))
     policy, pfn, _ = policy_fns(bundle, MEMORYLESS if tempofit is None else tempofit,
                                 num_steps=num_flow_steps, noise_scale=noise_scale)
-    efn, ereset = make_expert(env, horizon=1, advance=1, resync=resync)
+    efn, ereset = make_expert(env, horizon=1, advance=1, resync=resync, holds=holds)
     run = make_rollout(env, efn, n_episodes, replan_every=1, reset_fn=ereset, privileged=True,
                        record=True,
                        takeover=Takeover(pfn, replan_every=replan_every, max_switch=_NEVER))

@@ -100,6 +100,10 @@ class DataConfig:
         (``Task.resync``; every task but two_drawers infers it, that one keeps the expert's own
         index). Off, as in stage 5: after a learner skipped a waypoint, the labels keep steering
         back to it.
+      expert_holds: how the expert ends its waits at a grasp, release, press or home
+        (``envs.expert``): ``"count"`` (stages 1-5) after a fixed number of steps, which no frame
+        shows; ``"visible"`` as soon as hand and fingers have come to rest under the waypoint's
+        gripper command, a state a single frame shows. Needs ``replan_every = 1``.
       supersample: the envs' anti-aliasing (``EnvConfig.supersample``); recorded in the bundle's
         ``train_config.json``, so the evaluation renders the same way.
     """
@@ -121,6 +125,7 @@ class DataConfig:
     takeover_max_frac: float = 0.5
     takeover_replan_every: int = EVAL_REPLAN_EVERY
     takeover_resync: bool = True
+    expert_holds: Literal["count", "visible"] = "count"
     supersample: int = 1
 
     def __post_init__(self):
@@ -148,6 +153,10 @@ class DataConfig:
                              "the learner reaches")
         if not 0.0 <= self.takeover_max_frac <= 1.0:
             raise ValueError(f"DataConfig.takeover_max_frac must be in [0, 1], got {self.takeover_max_frac}")
+        if self.expert_holds != "count":  # (the check imports the envs; the default needs none)
+            from tempofit_jax.envs.expert import check_holds
+
+            check_holds(self.expert_holds, self.replan_every, "DataConfig.expert_holds")
         if not 1 <= self.supersample <= 4:
             raise ValueError(f"DataConfig.supersample must be in [1, 4], got {self.supersample}")
         if self.takeover_replan_every < 1:

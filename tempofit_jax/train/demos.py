@@ -80,7 +80,7 @@ _TAKEOVER_SEED_SALT = 0x7A4E0
 
 def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int | None = None,
                   perturb: ActionPerturbation | None = None, takeover: Takeover | None = None,
-                  resync: bool = False):
+                  resync: bool = False, holds: str = "count"):
     """``record(rng) -> dict`` of one jitted batch of expert episodes (``envs.rollout`` with
     ``record=True``), device arrays:
 
@@ -99,11 +99,15 @@ def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int
 
     ``resync``: the expert continues its plan from the state it finds (``Task.resync``), for
     labelling the learner's states; the expert's own episodes are unchanged by it.
+
+    ``holds``: how the expert ends its waits (``envs.expert``): ``"count"`` after fixed step
+    counts, ``"visible"`` once the state has settled (needs ``replan_every == 1``).
     """
     check_demo_perturbation(perturb, replan_every, "make_recorder")
     if env.token_table is None:
         raise ValueError("make_recorder: the env has no tokenizer; build it with tokenizer=task_tokenizer(...)")
-    policy_fn, reset_fn = make_expert(env, horizon=replan_every, advance=replan_every, resync=resync)
+    policy_fn, reset_fn = make_expert(env, horizon=replan_every, advance=replan_every, resync=resync,
+                                      holds=holds)
     run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
                        max_steps=max_steps, privileged=True, record=True, jit=False, perturb=perturb,
                        takeover=takeover)
@@ -166,18 +170,20 @@ def concat_demos(parts: list[dict]) -> FrameData:
 
 def compile_recorders(envs: dict, n_episodes: int, *, replan_every: int = 5, workers: int = 1,
                       perturb: ActionPerturbation | None = None,
-                      takeover: LearnerTakeover | None = None) -> list:
-    """One compiled :func:`make_recorder` per env, ahead of time; ``workers > 1`` compiles them
+                      takeover: LearnerTakeover | None = None, holds: str = "count") -> list:
+    """One compiled :func:`make_recorder` per env (``holds``: the expert's, see there), ahead of time; ``workers > 1`` compiles them
     in that many threads at once (XLA compiles outside the GIL: on a many-core host the
     seven suite tasks then compile in about the time of the slowest one). With ``takeover``:
     the takeover recorders (``record(rng, driver_state)``)."""
     key = jax.random.key(0)
     if takeover is None:
-        recs = [make_recorder(env, n_episodes, replan_every=replan_every, perturb=perturb) for env in envs.values()]
+        recs = [make_recorder(env, n_episodes, replan_every=replan_every, perturb=perturb, holds=holds)
+                for env in envs.values()]
         compile_one = lambda r: r.lower(key).compile()
     else:
         recs = [make_recorder(env, n_episodes, replan_every=replan_every, perturb=perturb,
-                              takeover=takeover.for_env(env), resync=takeover.resync) for env in envs.values()]
+                              takeover=takeover.for_env(env), resync=takeover.resync, holds=holds)
+                for env in envs.values()]
         example = takeover.init_state(n_episodes, key)
         compile_one = lambda r: r.lower(key, example).compile()
     if workers <= 1 or len(recs) == 1:
@@ -191,7 +197,8 @@ def compile_recorders(envs: dict, n_episodes: int, *, replan_every: int = 5, wor
 def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed: int, *,
                    replan_every: int = 5, progress=None, only_successful: bool = True,
                    compile_workers: int = 1, perturb: ActionPerturbation | None = None,
-                   takeover: LearnerTakeover | None = None) -> tuple[FrameData, list[DemoStats]]:
+                   takeover: LearnerTakeover | None = None,
+                   holds: str = "count") -> tuple[FrameData, list[DemoStats]]:
     """Expert demos of every env in ``envs`` (task name -> Env, in task-index order).
 
     Returns the frames and per-task statistics. ``progress``: optional ``callable(n)`` called
@@ -200,15 +207,17 @@ def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed
     demonstrations (:func:`make_recorder`). ``takeover``: after each task's expert episodes,
     ``takeover.episodes_per_task`` learner-first episodes in batches of ``envs_per_batch``, from
     ``fold_in(key(seed ^ 0x7A4E0), i)`` (their own stream; the expert episodes are unchanged).
+    ``holds``: how the expert ends its waits (:func:`make_recorder`), for both kinds of episode.
     """
     parts, stats, offset = [], [], 0
     b = min(envs_per_batch, episodes_per_task)
-    recorders = compile_recorders(envs, b, replan_every=replan_every, workers=compile_workers, perturb=perturb)
+    recorders = compile_recorders(envs, b, replan_every=replan_every, workers=compile_workers, perturb=perturb,
+                                  holds=holds)
     jobs = [("expert", recorders, episodes_per_task, b, seed)]
     if takeover is not None:
         bt = min(envs_per_batch, takeover.episodes_per_task)
         trecs = compile_recorders(envs, bt, replan_every=replan_every, workers=compile_workers, perturb=perturb,
-                                  takeover=takeover)
+                                  takeover=takeover, holds=holds)
         jobs.append(("takeover", trecs, takeover.episodes_per_task, bt, seed ^ _TAKEOVER_SEED_SALT))
     for i, name in enumerate(envs):
         for kind, recs, n_eps, bk, sd in jobs:

@@ -243,7 +243,8 @@ def run(args: TrainArgs, echo=print) -> Path:
         data, demo_stats = generate_demos(envs, cfg.data.episodes_per_task, cfg.data.envs_per_batch,
                                           cfg.data.seed, replan_every=cfg.data.replan_every, progress=bar.update,
                                           only_successful=cfg.data.only_successful, compile_workers=workers,
-                                          perturb=cfg.data.perturbation(), takeover=takeover)
+                                          perturb=cfg.data.perturbation(), takeover=takeover,
+                                          holds=cfg.data.expert_holds)
         bar.close()
         for s in demo_stats:
             drove = f" ({s.driven_frames} driven by the learner)" if s.kind == "takeover" else ""
