@@ -13,7 +13,6 @@ Episodes from ``--seed`` (default 4242, not a training or evaluation seed); trai
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import Literal
@@ -28,7 +27,9 @@ from tempofit_jax.eval.demo import BUNDLED_POLICY
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    """Attributes:
+    """Command-line arguments.
+
+    Attributes:
       policy: policy bundle directory.
       out_dir: where the JSON and markdown go.
       tasks: suite tasks.
@@ -42,11 +43,11 @@ class Args:
       stop_tol: a translation norm below this counts as a stop (env units, max_delta per step).
       move_tol: the expert "moves" above this (for the stall count).
       tempofit: the policy's memory config (default memoryless).
-      resync: the labelling expert continues its plan from the state it finds (``Task.resync``;
-        all tasks but two_drawers); ``--no-resync``: from the last waypoint it saw reached, as the learner-first
-        demos of stage 5 did.
-      holds: how the labelling expert ends its waits (``envs.expert``: "count" or "visible");
-        default: the setting of the policy's own demos (``train_config.json``, else "count").
+      resync: the labelling expert continues its plan from the state it finds (``Task.resync``,
+        all tasks but two_drawers); off (``--no-resync``), it continues from the last waypoint
+        it saw reached, as the learner-first demos of stage 5 did.
+      holds: how the labelling expert ends its waits (``envs.expert``, count or visible);
+        None means the setting of the policy's own demos (its train_config.json, else count).
     """
 
     policy: Path = BUNDLED_POLICY
@@ -66,16 +67,9 @@ class Args:
     holds: Literal["count", "visible"] | None = None
 
 
-def demo_holds(policy: Path) -> str:
-    """The ``DataConfig.expert_holds`` a bundle's demos were made with ("count" before it existed)."""
-    tc = Path(policy) / "train_config.json"
-    data = json.loads(tc.read_text()).get("data", {}) if tc.exists() else {}
-    return data.get("expert_holds", "count")
-
-
 def main(a: Args) -> None:
     from tempofit_jax.eval.agreement import agreement_stats, make_agreement_run, markdown
-    from tempofit_jax.eval.bundle import load_bundle
+    from tempofit_jax.eval.bundle import demo_holds, load_bundle
     from tempofit_jax.train.runinfo import write_json
 
     unknown = [t for t in a.tasks if t not in TASK_NAMES]

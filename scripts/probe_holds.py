@@ -34,7 +34,9 @@ from tempofit_jax.train.runinfo import write_json
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    """Attributes:
+    """Command-line arguments.
+
+    Attributes:
       tasks: suite tasks.
       holds: the hold modes to compare (``envs.expert``).
       episodes: episodes per task and mode (one batch; the same reset keys for every mode).

@@ -23,7 +23,9 @@ from tempofit_jax.eval.demo import BUNDLED_POLICY
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    """Attributes:
+    """Command-line arguments.
+
+    Attributes:
       policy: policy bundle directory.
       out_dir: where the JSON and markdown go.
       tasks: suite tasks.

@@ -28,7 +28,9 @@ CLASSES = ("holding a cube", "hand at grasp height", "hand over the bin", "elsew
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    """Attributes:
+    """Command-line arguments.
+
+    Attributes:
       policy: policy bundle directory.
       task: two_in_bin or two_in_bin_open.
       episodes: closed-loop episodes (one batch).

@@ -209,3 +209,20 @@ def test_resync_keeps_the_visible_experts_own_plan(episodes):
                                    err_msg=f"replayed plan differs at step {t}")
     assert moved == 0, f"resync moved the visible expert's own plan {moved} times"
     assert np.all(np.asarray(r.info["hand"])[0] == np.asarray(S.HAND_HOME, np.float32))
+
+
+def test_demo_holds_of_a_bundle(tmp_path):
+    """The hold mode a bundle's demos used, from its train_config.json (probe_actions labels with it)."""
+    import json
+
+    from tempofit_jax.eval.bundle import demo_holds
+    from tempofit_jax.eval.demo import BUNDLED_POLICY
+
+    assert demo_holds(BUNDLED_POLICY) == "count"  # stage 5 predates the field
+    assert demo_holds(tmp_path) == "count"  # no train_config.json
+    for value in ("visible", "count"):
+        (tmp_path / "train_config.json").write_text(json.dumps({"data": {"expert_holds": value}}))
+        assert demo_holds(tmp_path) == value
+    (tmp_path / "train_config.json").write_text(json.dumps({"data": {"expert_holds": "timer"}}))
+    with pytest.raises(ValueError, match="train_config.json: data.expert_holds must be one of"):
+        demo_holds(tmp_path)

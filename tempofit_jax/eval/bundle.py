@@ -14,6 +14,7 @@ from pathlib import Path
 
 from tempofit_jax.config import Pi0Config
 from tempofit_jax.envs import EnvConfig, make_env
+from tempofit_jax.envs.expert import HOLDS
 from tempofit_jax.eval.adapter import Adapter, StatePromptTable, task_tokenizer
 from tempofit_jax.train.checkpoint import load_params
 from tempofit_jax.train.normalize import NormStats, load_norm_stats
@@ -66,6 +67,19 @@ def env_defaults_from_train_config(train_config: dict) -> dict:
     fields of :data:`ENV_FIELDS_FROM_TRAINING` that it holds (older runs hold none)."""
     data = train_config.get("data", {})
     return {k: data[k] for k in ENV_FIELDS_FROM_TRAINING if k in data}
+
+
+def demo_holds(path: str | os.PathLike) -> str:
+    """The expert hold mode (``DataConfig.expert_holds``, see ``envs.expert``) of the demos a
+    bundle or run directory was trained on, from its ``train_config.json``: ``"count"`` for
+    runs older than the field (or without the file). A value that is no mode is an error
+    naming the file."""
+    tc = Path(path) / "train_config.json"
+    data = json.loads(tc.read_text()).get("data", {}) if tc.exists() else {}
+    holds = data.get("expert_holds", "count")
+    if holds not in HOLDS:
+        raise ValueError(f"{tc}: data.expert_holds must be one of {HOLDS}, got {holds!r}")
+    return holds
 
 
 def make_bundle(params: dict, model: Pi0Config, norm: NormStats, tokenizer: SuiteTokenizer,
