@@ -19,6 +19,8 @@ from tempofit_jax.envs.rollout import make_rollout
 from tempofit_jax.envs.tasks import bin as binmod
 from tempofit_jax.envs.tasks import drawers, pads
 
+from expert_common import replay_expert_plan
+
 B = 8
 RES = 32
 SAME = 1.5  # mean |diff| (0-255) below which two images count as the same view
@@ -110,24 +112,8 @@ def test_resync_is_a_fixed_point_of_the_experts_own_plan(run):
     integrator is the env's, up to float rounding of the targets at a held waypoint), and at every step ``Task.resync`` keeps the plan position it had
     reached: resyncing never changes the expert's own episodes (it acts only on states a
     learner drove to)."""
-    from tempofit_jax.envs.expert import _plan_one
-
     env, res = run
-    task = env.task
-    plan = jax.jit(jax.vmap(lambda inf, i, c: _plan_one(task, env.config.max_delta, 1, 1, False, inf, i, c)))
-    sync = jax.jit(jax.vmap(task.resync))
-    idx = count = jnp.zeros((B,), jnp.int32)
-    moved = 0
-    for t in range(res.actions.shape[0]):
-        live = ~np.asarray(res.done[t])
-        if not live.any():
-            break
-        info = jax.tree.map(lambda x: jnp.asarray(x[t]), res.info)
-        i2, c2 = jax.device_get(sync(info, idx, count))
-        moved += int(((i2 != np.asarray(idx)) | (c2 != np.asarray(count)))[live].sum())
-        a, idx, count = plan(info, idx, count)
-        np.testing.assert_allclose(np.asarray(a)[:, 0][live], res.actions[t][live], atol=1e-3,
-                                   err_msg=f"replayed plan differs at step {t}")
+    moved = replay_expert_plan(env, res)
     assert moved == 0, f"{env.config.task}: resync moved the expert's own plan {moved} times"
 
 

@@ -17,6 +17,8 @@ from tempofit_jax.envs.expert import (SETTLE_TOL, _plan_one, expert_state, fallb
 from tempofit_jax.envs.render import no_renderer
 from tempofit_jax.envs.rollout import make_rollout
 
+from expert_common import replay_expert_plan
+
 TASK = "two_in_bin_open"
 B = 6
 MAX_DELTA = 0.02
@@ -189,24 +191,7 @@ def test_resync_keeps_the_visible_experts_own_plan(episodes):
     reproduces the recorded actions, and ``Task.resync`` never moves its plan."""
     env, res = episodes
     r = res["visible"]
-    task = env.task
-    plan = jax.jit(jax.vmap(lambda inf, i, c, p: _plan_one(task, env.config.max_delta, 1, 1, False, inf,
-                                                            i, c, "visible", p)))
-    sync = jax.jit(jax.vmap(task.resync))
-    state = expert_state(B)
-    idx, count, prev = state["idx"], state["count"], state["prev"]
-    moved = 0
-    for t in range(r.actions.shape[0]):
-        live = ~np.asarray(r.done[t])
-        if not live.any():
-            break
-        info = jax.tree.map(lambda x: jnp.asarray(x[t]), r.info)
-        i2, c2 = jax.device_get(sync(info, idx, count))
-        moved += int(((i2 != np.asarray(idx)) | (c2 != np.asarray(count)))[live].sum())
-        a, idx, count = plan(info, idx, count, prev)
-        prev = jax.vmap(seen)(info)
-        np.testing.assert_allclose(np.asarray(a)[:, 0][live], r.actions[t][live], atol=1e-3,
-                                   err_msg=f"replayed plan differs at step {t}")
+    moved = replay_expert_plan(env, r, holds="visible")
     assert moved == 0, f"resync moved the visible expert's own plan {moved} times"
     assert np.all(np.asarray(r.info["hand"])[0] == np.asarray(S.HAND_HOME, np.float32))
 

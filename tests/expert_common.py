@@ -1,0 +1,34 @@
+"""Shared by the expert tests: replay the expert's planner one step at a time on recorded states."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tempofit_jax.envs.expert import _plan_one, expert_state, seen
+
+
+def replay_expert_plan(env, res, holds: str = "count") -> int:
+    """Re-plan every recorded step of ``res`` (a privileged, recorded expert rollout of ``env``)
+    with a one-step planner, threading the plan position and the view one step back, and
+    assert that it reproduces every recorded action of the live episodes (up to float rounding
+    of targets at a held waypoint). Returns how often ``Task.resync`` would have moved the plan
+    position on the way (0: resync is a fixed point of the expert's own episodes)."""
+    task = env.task
+    plan = jax.jit(jax.vmap(lambda inf, i, c, p: _plan_one(task, env.config.max_delta, 1, 1, False, inf,
+                                                            i, c, holds, p)))
+    sync = jax.jit(jax.vmap(task.resync))
+    state = expert_state(res.actions.shape[1])
+    idx, count, prev = state["idx"], state["count"], state["prev"]
+    moved = 0
+    for t in range(res.actions.shape[0]):
+        live = ~np.asarray(res.done[t])
+        if not live.any():
+            break
+        info = jax.tree.map(lambda x: jnp.asarray(x[t]), res.info)
+        i2, c2 = jax.device_get(sync(info, idx, count))
+        moved += int(((i2 != np.asarray(idx)) | (c2 != np.asarray(count)))[live].sum())
+        a, idx, count = plan(info, idx, count, prev)
+        prev = jax.vmap(seen)(info)
+        np.testing.assert_allclose(np.asarray(a)[:, 0][live], res.actions[t][live], atol=1e-3,
+                                   err_msg=f"replayed plan differs at step {t}")
+    return moved
