@@ -8,7 +8,7 @@ clock ends them), the restarts after a wait and those made from a view that was 
 rest while it waited (``envs.expert.hold_statistics``). ``--perturb`` adds the demos'
 DART-style bursts (``DataConfig``'s ``perturb_prob 0.05``, ``perturb_grip_close 0.3``).
 
-    python scripts/probe_holds.py                      # all tasks, count vs visible (~6 min here)
+    python scripts/probe_holds.py                      # all tasks, count vs visible (≈ 5 min here)
     python scripts/probe_holds.py --perturb --episodes 64
 
 Prints a table; writes ``hold_stats.json`` under ``--out-dir``.
@@ -76,8 +76,8 @@ def main(a: Args) -> None:
         raise ValueError(f"Args.episodes must be >= 1, got {a.episodes}")
     a.out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
-    head = (f"| task | holds | success | length (limit) | waits | waits at rest | restarts | "
-            f"from rest | longest wait |\n|---|---|---|---|---|---|---|---|---|")
+    head = ("| task | holds | success | length (limit) | waits | waits at rest | restarts | "
+            "from rest | longest wait |\n|---|---|---|---|---|---|---|---|---|")
     print(head, flush=True)
     for task in a.tasks:
         for holds in a.holds:
