@@ -172,8 +172,9 @@ def compile_recorders(envs: dict, n_episodes: int, *, replan_every: int = 5, wor
                       perturb: ActionPerturbation | None = None,
                       takeover: LearnerTakeover | None = None, holds: str = "count") -> list:
     """One compiled :func:`make_recorder` per env (``holds``: the expert's, see there), ahead
-    of time; ``workers > 1`` compiles them in that many threads at once (XLA compiles outside the GIL: on a many-core host the
-    seven suite tasks then compile in about the time of the slowest one). With ``takeover``:
+    of time; ``workers > 1`` compiles them in that many threads at once (XLA compiles outside
+    the GIL: on a many-core host the seven suite tasks then compile in about the time of the
+    slowest one). With ``takeover``:
     the takeover recorders (``record(rng, driver_state)``)."""
     key = jax.random.key(0)
     if takeover is None:
