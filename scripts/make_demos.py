@@ -6,7 +6,6 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
 
 import tyro
 
@@ -27,7 +26,7 @@ class Args:
     perturb_prob: float = 0.0  # DART-style bursts (envs.rollout.ActionPerturbation); needs --replan-every 1
     perturb_max_len: int = 4
     perturb_scale: float = 1.0
-    holds: Literal["count", "visible"] = "count"  # the expert's waits (envs.expert); visible needs --replan-every 1
+    holds: str = "count"  # the expert's waits (envs.expert): count, visible or visible+m; visible needs --replan-every 1
     media_dir: str = ""  # also write one expert GIF + contact sheet per task here (docs/media)
 
 

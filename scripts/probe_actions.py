@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Literal
 
 import tyro
 
@@ -46,7 +45,7 @@ class Args:
       resync: the labelling expert continues its plan from the state it finds (``Task.resync``,
         all tasks but two_drawers); off (``--no-resync``), it continues from the last waypoint
         it saw reached, as the learner-first demos of stage 5 did.
-      holds: how the labelling expert ends its waits (``envs.expert``, count or visible);
+      holds: how the labelling expert ends its waits (``envs.expert``: count, visible, visible+m);
         None means the setting of the policy's own demos (its train_config.json, else count).
     """
 
@@ -64,7 +63,7 @@ class Args:
     move_tol: float = 0.5
     tempofit: TempoFitConfig = MEMORYLESS
     resync: bool = True
-    holds: Literal["count", "visible"] | None = None
+    holds: str | None = None
 
 
 def main(a: Args) -> None:

@@ -19,14 +19,13 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Literal
 
 import jax
 import numpy as np
 import tyro
 
 from tempofit_jax.envs import TASK_NAMES, EnvConfig, make_env
-from tempofit_jax.envs.expert import expert_state, hold_statistics, make_expert
+from tempofit_jax.envs.expert import check_holds, expert_state, hold_statistics, make_expert
 from tempofit_jax.envs.render import no_renderer
 from tempofit_jax.envs.rollout import ActionPerturbation, make_rollout
 from tempofit_jax.train.runinfo import write_json
@@ -38,7 +37,7 @@ class Args:
 
     Attributes:
       tasks: suite tasks.
-      holds: the hold modes to compare (``envs.expert``).
+      holds: the hold modes to compare (``envs.expert``: count, visible, visible+m).
       episodes: episodes per task and mode (one batch; the same reset keys for every mode).
       seed: their seed.
       perturb: the training demos' bursts in the executed actions (labels stay the expert's).
@@ -46,7 +45,7 @@ class Args:
     """
 
     tasks: tuple[str, ...] = TASK_NAMES
-    holds: tuple[Literal["count", "visible"], ...] = ("count", "visible")
+    holds: tuple[str, ...] = ("count", "visible")
     episodes: int = 32
     seed: int = 0
     perturb: bool = False
@@ -74,6 +73,8 @@ def main(a: Args) -> None:
         raise ValueError(f"Args.tasks: unknown task(s) {unknown}; the suite's are {list(TASK_NAMES)}")
     if a.episodes < 1:
         raise ValueError(f"Args.episodes must be >= 1, got {a.episodes}")
+    for h in a.holds:
+        check_holds(h, 1, "Args.holds")
     a.out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     head = ("| task | holds | success | length (limit) | waits | waits at rest | restarts | "

@@ -14,11 +14,11 @@ def replay_expert_plan(env, res, holds: str = "count") -> int:
     of targets at a held waypoint). Returns how often ``Task.resync`` would have moved the plan
     position on the way (0: resync is a fixed point of the expert's own episodes)."""
     task = env.task
-    plan = jax.jit(jax.vmap(lambda inf, i, c, p: _plan_one(task, env.config.max_delta, 1, 1, False, inf,
-                                                            i, c, holds, p)))
+    plan = jax.jit(jax.vmap(lambda inf, i, c, p, k: _plan_one(task, env.config.max_delta, 1, 1, False,
+                                                               inf, i, c, holds, p, k)))
     sync = jax.jit(jax.vmap(task.resync))
     state = expert_state(res.actions.shape[1])
-    idx, count, prev = state["idx"], state["count"], state["prev"]
+    idx, count, prev, calm = state["idx"], state["count"], state["prev"], state["calm"]
     moved = 0
     for t in range(res.actions.shape[0]):
         live = ~np.asarray(res.done[t])
@@ -27,7 +27,7 @@ def replay_expert_plan(env, res, holds: str = "count") -> int:
         info = jax.tree.map(lambda x: jnp.asarray(x[t]), res.info)
         i2, c2 = jax.device_get(sync(info, idx, count))
         moved += int(((i2 != np.asarray(idx)) | (c2 != np.asarray(count)))[live].sum())
-        a, idx, count = plan(info, idx, count, prev)
+        a, idx, count, calm = plan(info, idx, count, prev, calm)
         prev = jax.vmap(seen)(info)
         np.testing.assert_allclose(np.asarray(a)[:, 0][live], res.actions[t][live], atol=1e-3,
                                    err_msg=f"replayed plan differs at step {t}")

@@ -5,6 +5,8 @@ episode, never wait at rest and never restart from a view they waited at, while 
 do both; resync leaves the visible expert's own plan where it is.
 """
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,7 +14,7 @@ import pytest
 
 from tempofit_jax.envs import EnvConfig, make_env
 from tempofit_jax.envs import scene as S
-from tempofit_jax.envs.expert import (SETTLE_TOL, _plan_one, expert_state, fallback_hold,
+from tempofit_jax.envs.expert import (SETTLE_TOL, _plan_one, expert_state, fallback_hold, parse_holds,
                                       hold_statistics, make_expert, seen, settled)
 from tempofit_jax.envs.render import no_renderer
 from tempofit_jax.envs.rollout import make_rollout
@@ -40,10 +42,10 @@ def _info(hand, fingers, grip):
             "target": jnp.asarray(_TwoPoints.P), "grip": jnp.float32(grip)}
 
 
-def _plan(info, idx, count, prev, holds="visible"):
-    a, i, c = _plan_one(_TwoPoints(), MAX_DELTA, 1, 1, False, info, jnp.int32(idx), jnp.int32(count),
-                        holds, jnp.asarray(prev, jnp.float32))
-    return np.asarray(a[0]), int(i), int(c)
+def _plan(info, idx, count, prev, holds="visible", calm=0, with_calm=False):
+    a, i, c, k = _plan_one(_TwoPoints(), MAX_DELTA, 1, 1, False, info, jnp.int32(idx), jnp.int32(count),
+                           holds, jnp.asarray(prev, jnp.float32), jnp.int32(calm))
+    return (np.asarray(a[0]), int(i), int(c)) + ((int(k),) if with_calm else ())
 
 
 def test_settled_needs_rest_and_the_waypoints_gripper():
@@ -81,6 +83,34 @@ def test_visible_hold_ends_at_the_first_settled_view():
     assert i == 0
 
 
+def test_a_margin_waits_that_many_settled_views_more():
+    info = _info(_TwoPoints.P, [0.026, 0.026], 1.0)
+    rest = np.asarray(seen(info))
+    for m in (1, 3):
+        idx, count, calm, waits = 0, 1, 0, 0
+        while idx == 0:
+            a, idx, count, calm = _plan(info, idx, count, rest, f"visible+{m}", calm, with_calm=True)
+            if idx == 0:
+                assert np.all(a[:3] == 0) and calm == waits + 1
+                waits += 1
+        assert waits == m and calm == 0 and a[0] == pytest.approx(1.0)
+    # a view that moves again restarts the margin
+    moving = rest.copy()
+    moving[4] += 0.004
+    _, i, c, k = _plan(info, 0, 3, moving, "visible+2", calm=2, with_calm=True)
+    assert (i, k) == (0, 0)
+    # counted holds keep no settled-view count
+    assert _plan(info, 0, 1, rest, "count", calm=5, with_calm=True)[3] == 0
+
+
+def test_hold_specs():
+    assert parse_holds("count") == ("count", 0) and parse_holds("visible") == ("visible", 0)
+    assert parse_holds("visible+1") == ("visible", 1) and parse_holds("visible+16") == ("visible", 16)
+    for bad in ("visible+0", "visible+17", "visible+02", "visible+", "visible+x", "count+2", "Visible"):
+        with pytest.raises(ValueError, match="holds must be one of .* got " + re.escape(repr(bad))):
+            parse_holds(bad)
+
+
 def test_visible_hold_falls_back_to_a_count_when_nothing_settles():
     info = _info(_TwoPoints.P, [0.03, 0.03], 1.0)
     moving = np.asarray(seen(info)) + 0.01
@@ -98,6 +128,8 @@ def test_refusals():
         make_expert(env, 1, holds="timer")
     with pytest.raises(ValueError, match="replan_every == 1"):
         make_expert(env, 5, advance=1, holds="visible")
+    with pytest.raises(ValueError, match="holds='visible\\+2' reads the state"):
+        make_expert(env, 2, holds="visible+2")
     from tempofit_jax.train.configs import DataConfig
 
     with pytest.raises(ValueError, match="DataConfig.expert_holds: holds='visible' .* got 5"):
@@ -209,5 +241,5 @@ def test_demo_holds_of_a_bundle(tmp_path):
         (tmp_path / "train_config.json").write_text(json.dumps({"data": {"expert_holds": value}}))
         assert demo_holds(tmp_path) == value
     (tmp_path / "train_config.json").write_text(json.dumps({"data": {"expert_holds": "timer"}}))
-    with pytest.raises(ValueError, match="train_config.json: data.expert_holds must be one of"):
+    with pytest.raises(ValueError, match="train_config.json: data.expert_holds: holds must be one of"):
         demo_holds(tmp_path)

@@ -5,8 +5,8 @@
 ``obs_batch["info"]`` (privileged; ``rollout(..., privileged=True)`` adds it), recomputes its
 waypoint plan from the current object positions, and simulates its own target integrator
 ``horizon`` steps ahead (straight lines between waypoints, the largest axis at full speed);
-its state (waypoint index and hold counter, int32 [B], and the hand and fingers it last saw,
-float32 [B, 5]) advances by the ``advance`` steps that the rollout executes (= ``replan_every``).
+its state (waypoint index, hold counter and settled-view counter, int32 [B], and the hand and
+fingers it last saw, float32 [B, 5]) advances by the ``advance`` steps that the rollout executes (= ``replan_every``).
 
 Holds. At a waypoint with ``hold > 0`` (a grasp closing, a release, a press at the bottom, the
 hand at home) the expert waits. ``holds="count"`` waits a fixed number of control steps after
@@ -18,8 +18,11 @@ executed gripper command is the waypoint's, and the hand and both fingers moved 
 ``SETTLE_TOL`` in the last control step (the hand at its target or against what it presses,
 the fingers fully open, fully closed or against what they grasp: a view a single frame shows).
 The counter remains only as a fallback (``fallback_hold``) for a state that never settles.
-Visible holds need the expert to re-plan every control step (``advance == horizon == 1``): the
-later steps of a longer plan could not see the state.
+``holds="visible+m"`` (1 <= m <= ``MAX_MARGIN``) waits ``m`` control steps more after the first
+settled view: a margin a policy that leaves a step or two early still holds on (blind again, but
+``m`` steps instead of the count's up to ten). Visible holds need the expert to re-plan every
+control step (``advance == horizon == 1``): the later steps of a longer plan could not see the
+state.
 """
 
 from __future__ import annotations
@@ -31,17 +34,30 @@ import numpy as np
 from tempofit_jax.envs import scene as S
 
 REACH_TOL = 1e-5
-HOLDS = ("count", "visible")
+HOLDS = ("count", "visible", "visible+m")
+MAX_MARGIN = 16
 SETTLE_TOL = 1e-3  # m per control step: hand and fingers at rest (5 % of a full-speed step)
+
+
+def parse_holds(holds: str, where: str = "holds") -> tuple[str, int]:
+    """``"count"`` -> ("count", 0), ``"visible"`` -> ("visible", 0), ``"visible+m"`` ->
+    ("visible", m) for 1 <= m <= ``MAX_MARGIN``; anything else is refused."""
+    if holds in ("count", "visible"):
+        return holds, 0
+    if isinstance(holds, str) and holds.startswith("visible+") and holds[8:].isdigit():
+        m = int(holds[8:])
+        if 1 <= m <= MAX_MARGIN and holds[8:] == str(m):
+            return "visible", m
+    raise ValueError(f"{where}: holds must be one of {HOLDS} (m an integer in 1..{MAX_MARGIN}), "
+                     f"got {holds!r}")
 
 
 def check_holds(holds: str, replan_every: int, where: str) -> None:
     """Refuse an unknown hold mode, or visible holds with a plan longer than one step (the
     expert reads the state before every action it ends a hold on)."""
-    if holds not in HOLDS:
-        raise ValueError(f"{where}: holds must be one of {HOLDS}, got {holds!r}")
-    if holds == "visible" and replan_every != 1:
-        raise ValueError(f"{where}: holds='visible' reads the state before every action, so it needs "
+    mode, _ = parse_holds(holds, where)
+    if mode == "visible" and replan_every != 1:
+        raise ValueError(f"{where}: holds={holds!r} reads the state before every action, so it needs "
                          f"re-planning every control step (horizon == advance == replan_every == 1), "
                          f"got {replan_every}")
 
@@ -52,10 +68,11 @@ def fallback_hold(hold):
 
 
 def expert_state(batch_size: int) -> dict:
-    """Initial expert state: {"idx", "count"} int32 [B] and {"prev"} float32 [B, 5] (hand xyz
-    and fingers seen at the last call; zeros = nothing seen yet)."""
-    return {"idx": jnp.zeros((batch_size,), jnp.int32), "count": jnp.zeros((batch_size,), jnp.int32),
-            "prev": jnp.zeros((batch_size, 5), jnp.float32)}
+    """Initial expert state: {"idx", "count", "calm"} int32 [B] (waypoint, steps at it, settled
+    views in a row at a visible hold) and {"prev"} float32 [B, 5] (hand xyz and fingers seen at
+    the last call; zeros = nothing seen yet)."""
+    z = jnp.zeros((batch_size,), jnp.int32)
+    return {"idx": z, "count": z, "calm": z, "prev": jnp.zeros((batch_size, 5), jnp.float32)}
 
 
 def seen(info) -> jax.Array:
@@ -73,22 +90,31 @@ def settled(info, prev, grip_cmd) -> jax.Array:
     return still & (jnp.sign(info["grip"]) == jnp.sign(grip_cmd))
 
 
-def _plan_one(task, max_delta, horizon, advance, resync, info, idx, count, holds="count", prev=None):
+def _plan_one(task, max_delta, horizon, advance, resync, info, idx, count, holds="count", prev=None,
+              calm=None):
+    mode, margin = parse_holds(holds)
+    calm = jnp.zeros_like(idx) if calm is None else calm
     if resync:
+        idx0 = idx
         idx, count = task.resync(info, idx, count)
+        calm = jnp.where(idx == idx0, calm, 0)
     pos, grip, hold = task.waypoints(info)
     n = pos.shape[0]
-    visible = holds == "visible"
-    if visible:
-        # a hold whose work the state shows done ends before this step's action: the
-        # expert leaves the waypoint from the first settled view, not some steps later
+    if mode == "visible":
+        # a hold whose work the state shows done ends before this step's action: the expert
+        # leaves the waypoint from the first settled view (``margin`` views later with one)
         j0 = jnp.minimum(idx, n - 1)
-        done_now = (idx < n) & (hold[j0] > 0) & (count >= 1) & settled(info, prev, grip[j0])
+        at_hold = (idx < n) & (hold[j0] > 0) & (count >= 1)
+        calm = jnp.where(at_hold & settled(info, prev, grip[j0]), calm + 1, 0)
+        done_now = calm > margin
         idx = jnp.where(done_now, idx + 1, idx)
         count = jnp.where(done_now, 0, count)
+        calm = jnp.where(done_now, 0, calm)
         wait = jnp.where(hold > 0, fallback_hold(hold), 0)
     else:
+        calm = jnp.zeros_like(calm)
         wait = hold
+    idx_held = idx
     lo, hi = jnp.asarray(S.HAND_LOW, jnp.float32), jnp.asarray(S.HAND_HIGH, jnp.float32)
 
     def tick(carry, _):
@@ -110,7 +136,8 @@ def _plan_one(task, max_delta, horizon, advance, resync, info, idx, count, holds
 
     _, (actions, idxs, counts) = jax.lax.scan(tick, (info["target"], idx, count), None,
                                               length=horizon)
-    return actions, idxs[advance - 1], counts[advance - 1]
+    idx_out = idxs[advance - 1]
+    return actions, idx_out, counts[advance - 1], jnp.where(idx_out == idx_held, calm, 0)
 
 
 def make_expert(env, horizon: int = 5, advance: int | None = None, resync: bool = False,
@@ -120,8 +147,9 @@ def make_expert(env, horizon: int = 5, advance: int | None = None, resync: bool 
     ``resync``: before each plan, move the expert's plan position to where the state says it
     is (``Task.resync``; for labelling states a learner drove to). A no-op on the expert's own
     episodes; tasks without phase inference keep their index.
-    ``holds``: ``"count"`` (fixed waits) or ``"visible"`` (waits that end when the state has
-    settled; needs ``horizon == advance == 1``), see the module docstring."""
+    ``holds``: ``"count"`` (fixed waits), ``"visible"`` (waits that end when the state has
+    settled; needs ``horizon == advance == 1``) or ``"visible+m"`` (``m`` steps after that), see
+    the module docstring."""
     advance = horizon if advance is None else advance
     if not 1 <= advance <= horizon:
         raise ValueError(f"make_expert: need 1 <= advance <= horizon, got {advance}, {horizon}")
@@ -131,11 +159,12 @@ def make_expert(env, horizon: int = 5, advance: int | None = None, resync: bool 
     def policy_fn(state, obs):
         if "info" not in obs:
             raise ValueError("expert policy needs obs['info'] (call rollout(..., privileged=True))")
-        actions, idx, count = jax.vmap(
-            lambda inf, i, c, p: _plan_one(task, max_delta, horizon, advance, resync, inf, i, c,
-                                           holds, p)
-        )(obs["info"], state["idx"], state["count"], state["prev"])
-        return actions, {"idx": idx, "count": count, "prev": jax.vmap(seen)(obs["info"])}
+        actions, idx, count, calm = jax.vmap(
+            lambda inf, i, c, p, k: _plan_one(task, max_delta, horizon, advance, resync, inf, i, c,
+                                              holds, p, k)
+        )(obs["info"], state["idx"], state["count"], state["prev"], state["calm"])
+        return actions, {"idx": idx, "count": count, "calm": calm,
+                         "prev": jax.vmap(seen)(obs["info"])}
 
     def reset_fn(state, done_mask):
         return jax.tree.map(lambda x: jnp.where(done_mask.reshape((-1,) + (1,) * (x.ndim - 1)), 0, x),

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from tempofit_jax.config import Pi0Config
 from tempofit_jax.envs import EnvConfig, make_env
-from tempofit_jax.envs.expert import HOLDS
+from tempofit_jax.envs.expert import parse_holds
 from tempofit_jax.eval.adapter import Adapter, StatePromptTable, task_tokenizer
 from tempofit_jax.train.checkpoint import load_params
 from tempofit_jax.train.normalize import NormStats, load_norm_stats
@@ -77,8 +77,7 @@ def demo_holds(path: str | os.PathLike) -> str:
     tc = Path(path) / "train_config.json"
     data = json.loads(tc.read_text()).get("data", {}) if tc.exists() else {}
     holds = data.get("expert_holds", "count")
-    if holds not in HOLDS:
-        raise ValueError(f"{tc}: data.expert_holds must be one of {HOLDS}, got {holds!r}")
+    parse_holds(holds, f"{tc}: data.expert_holds")
     return holds
 
 

@@ -103,7 +103,8 @@ class DataConfig:
       expert_holds: how the expert ends its waits at a grasp, release, press or home
         (``envs.expert``): ``"count"`` (stages 1-5) after a fixed number of steps, which no frame
         shows; ``"visible"`` as soon as hand and fingers have come to rest under the waypoint's
-        gripper command, a state a single frame shows. Needs ``replan_every = 1``. Measured
+        gripper command, a state a single frame shows; ``"visible+m"`` m steps after that (a
+        margin, 1 <= m <= 16). Needs ``replan_every = 1``. Measured
         (docs/RESULTS.md, "Holds that a frame can time"): a 300-step fine-tune of stage 5 on
         visible-hold demos of the bin tasks solved 0 of 48 episodes, on counted ones 16.
       supersample: the envs' anti-aliasing (``EnvConfig.supersample``); recorded in the bundle's
@@ -127,7 +128,7 @@ class DataConfig:
     takeover_max_frac: float = 0.5
     takeover_replan_every: int = EVAL_REPLAN_EVERY
     takeover_resync: bool = True
-    expert_holds: Literal["count", "visible"] = "count"
+    expert_holds: str = "count"
     supersample: int = 1
 
     def __post_init__(self):
