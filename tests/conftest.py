@@ -10,8 +10,8 @@ The test processes also compile with LLVM optimization level 0
 ``default`` for XLA's own; an explicit level in ``XLA_FLAGS`` wins). The HLO passes (fusion,
 layouts) run as always; only the machine-code optimization is skipped. Measured on this 2-core
 CPU, cold cache, ``pytest -n 2``: 654 s at level 0, 823 s at level 1, 968 s at XLA's default
-(the simulations run slower at level 0, the compiles are much faster). Session 21, a clean clone's
-``.ci/run``: 843 s for 510 tests at level 0. Level 0 can hide the
+(the simulations run slower at level 0, the compiles are much faster). Clean clones' ``.ci/run``
+at level 0: 843 s for 510 tests (session 21), 715 s for 512 (session 22). Level 0 can hide the
 1-ulp rounding differences between two differently fused programs, which the cross-program
 invariant "empty memory = the memoryless policy, bit for bit" must see:
 ``tests/test_policy.py::test_bit_for_bit_at_default_xla_optimization`` re-runs those checks at
