@@ -106,7 +106,8 @@ class DataConfig:
         gripper command, a state a single frame shows; ``"visible+m"`` m steps after that (a
         margin, 1 <= m <= 16). Needs ``replan_every = 1``. Measured
         (docs/RESULTS.md, "Holds that a frame can time"): a 300-step fine-tune of stage 5 on
-        visible-hold demos of the bin tasks solved 0 of 48 episodes, on counted ones 16.
+        visible-hold demos of the bin tasks solved 0 of 48 episodes, on counted ones 16;
+        with ``visible+2`` also 0 ("A margin after the settle does not help").
       supersample: the envs' anti-aliasing (``EnvConfig.supersample``); recorded in the bundle's
         ``train_config.json``, so the evaluation renders the same way.
     """
