@@ -81,6 +81,12 @@ def test_compare_runs_pairs_episodes(tmp_path):
     assert rows[2]["base"].n == 18 and rows[2]["other"].successes == int((gb == 3).sum())
     assert rows[2]["other_subgoal_frac"] == pytest.approx(gb.mean() / 3)
     assert "+%d / −%d" % (rows[2]["more"], rows[2]["fewer"]) in comparison_table(rows)
+    sa, sb = ga == 3, gb == 3  # success = every subgoal met
+    for i, r in enumerate(rows[:2]):
+        assert (r["won"], r["lost"]) == (int((sb[i] & ~sa[i]).sum()), int((sa[i] & ~sb[i]).sum()))
+        assert r["p_success"] == pytest.approx(_brute_sign_p(r["won"], r["lost"]))
+    assert (rows[2]["won"], rows[2]["lost"]) == (int((sb & ~sa).sum()), int((sa & ~sb).sum()))
+    assert "+%d / −%d" % (rows[2]["won"], rows[2]["lost"]) in comparison_table(rows)
     # one variant against another of the other run
     r = compare_runs((base, meta), (other, meta), other_variant="tempofit")
     assert [x["task"] for x in r] == ["stove_toggle", "all"]
@@ -199,3 +205,37 @@ def test_merge_script_pools_the_committed_two_in_bin_runs(tmp_path, capsys):
     assert "Successes paired against `memoryless`" in table and "success.png" in {p.name for p in (tmp_path / "pooled").iterdir()}
     with pytest.raises(SystemExit, match="--tasks applies with --pool-seeds only"):
         mod.main(mod.MergeArgs(inputs=tuple(files), tasks=("two_in_bin",)))
+
+
+def test_compare_seed_sets_pools_every_pair_and_refuses_double_counting():
+    """Three seed sets, each a (base, other) pair: the pooled comparison counts every set's
+    episodes, as if one run had met them all (numpy on the concatenated arrays); one pair is a
+    plain compare_runs; pairs of mismatched episodes or a repeated seed base are refused."""
+    import numpy as np
+
+    from tempofit_jax.eval.merge import compare_runs, compare_seed_sets
+
+    rng = np.random.default_rng(11)
+    seeds, tasks = (30000, 10000, 20000), ("stove_toggle", "two_in_bin")
+    g = {s: rng.integers(0, 4, (2, 2, 6 + i)) for i, s in enumerate(seeds)}  # seed -> [run, task, episode]
+    pairs = [(_run({"memoryless": {t: _g(t, g[s][0, ti]) for ti, t in enumerate(tasks)}}, s),
+              _run({"memoryless": {t: _g(t, g[s][1, ti]) for ti, t in enumerate(tasks)}}, s)) for s in seeds]
+    rows, got_seeds = compare_seed_sets(pairs)
+    assert got_seeds == [10000, 20000, 30000]
+    assert [r["task"] for r in rows] == ["stove_toggle", "two_in_bin", "all"]
+    for ti, r in enumerate(rows[:2]):
+        a = np.concatenate([g[s][0, ti] for s in sorted(seeds)])
+        b = np.concatenate([g[s][1, ti] for s in sorted(seeds)])
+        assert r["base"].n == r["other"].n == len(a) == 6 + 7 + 8
+        assert (r["more"], r["fewer"]) == (int((b > a).sum()), int((b < a).sum()))
+        assert (r["won"], r["lost"]) == (int(((b == 3) & (a < 3)).sum()), int(((a == 3) & (b < 3)).sum()))
+        assert r["p"] == pytest.approx(_brute_sign_p(r["more"], r["fewer"]))
+    assert rows[2]["won"] == rows[0]["won"] + rows[1]["won"] and rows[2]["lost"] == rows[0]["lost"] + rows[1]["lost"]
+    one, one_seed = compare_seed_sets(pairs[:1])
+    assert one_seed == [30000] and one == compare_runs(*pairs[0])
+    with pytest.raises(ValueError, match="no \\(base, other\\) pair"):
+        compare_seed_sets([])
+    with pytest.raises(ValueError, match="pair 1: base and other met different episodes"):
+        compare_seed_sets([pairs[0], (pairs[1][0], pairs[2][1])])
+    with pytest.raises(ValueError, match="pairs share a seed base"):
+        compare_seed_sets([pairs[0], pairs[0]])

@@ -67,24 +67,29 @@ def merge_results(parts: list[tuple[Results, dict]], *, variant_order=None,
 
 
 def _episode_plan(meta: dict) -> tuple:
+    """(seed base, or the tuple of seed bases of a pooled table; packed or per-batch keying)."""
     ec = meta.get("eval_config", {})
-    return meta.get("seed"), bool(meta.get("packed", ec.get("per_episode_seeds", False)))
+    seed = meta["seed"] if "seed" in meta else (tuple(meta["seeds"]) if "seeds" in meta else None)
+    return seed, bool(meta.get("packed", ec.get("per_episode_seeds", False)))
 
 
 def compare_runs(base: tuple[Results, dict], other: tuple[Results, dict], *, variant: str = "memoryless",
                  other_variant: str | None = None) -> list[dict]:
     """Episode-by-episode comparison of one variant in two evaluations of the same seeded
     episodes (two policies, or one policy before and after a change): per task and pooled,
-    successes and subgoal fractions of each, and the paired subgoal split (+ / −) with its
-    exact sign test.
+    successes and subgoal fractions of each, the paired subgoal split (+ / −) and the paired
+    success split, each with its exact two-sided sign test.
 
-    Both runs must have the same seed base, the same episode keying (packed or per batch) and
-    the same episode count per task; tasks found in only one run are left out. Returns rows
-    {"task", "base": TaskResult, "other": TaskResult, "more", "fewer", "p"}, the last with task
-    "all" (episodes of every task pooled; its "base_subgoal_frac" / "other_subgoal_frac" are the
-    mean of the tasks' fractions).
+    Both runs must have the same seed base (or the same seed bases, for tables pooled by
+    :func:`pool_seed_sets`), the same episode keying (packed or per batch) and the same episode
+    count per task; tasks found in only one run are left out. Returns rows {"task", "base":
+    TaskResult, "other": TaskResult, "more", "fewer", "p", "won", "lost", "p_success"} ("more" /
+    "fewer": episodes where the other run met more / fewer subgoals; "won" / "lost": episodes only
+    the other / only the base run solved), the last with task "all" (episodes of every task
+    pooled; its "base_subgoal_frac" / "other_subgoal_frac" are the mean of the tasks'
+    fractions).
     """
-    from tempofit_jax.eval.results import paired_subgoals, pooled
+    from tempofit_jax.eval.results import paired_subgoals, paired_successes, pooled
     from tempofit_jax.eval.wilson import sign_test
 
     (rb, mb), (ro, mo) = base, other
@@ -99,15 +104,17 @@ def compare_runs(base: tuple[Results, dict], other: tuple[Results, dict], *, var
     tasks = [t for t in TASK_NAMES if t in tb and t in to]
     if not tasks:
         raise ValueError(f"compare_runs: no task in both runs ({sorted(tb)} vs {sorted(to)})")
-    rows, more_all, fewer_all = [], 0, 0
+    rows, more_all, fewer_all, won_all, lost_all = [], 0, 0, 0, 0
     for t in tasks:
         more, fewer = paired_subgoals(tb[t], to[t])
-        more_all, fewer_all = more_all + more, fewer_all + fewer
+        won, lost = paired_successes(tb[t], to[t])
+        more_all, fewer_all, won_all, lost_all = more_all + more, fewer_all + fewer, won_all + won, lost_all + lost
         rows.append({"task": t, "base": tb[t], "other": to[t], "more": more, "fewer": fewer,
-                     "p": sign_test(more, fewer)})
+                     "p": sign_test(more, fewer), "won": won, "lost": lost, "p_success": sign_test(won, lost)})
 
     rows.append({"task": "all", "base": pooled(tb, tasks), "other": pooled(to, tasks), "more": more_all, "fewer": fewer_all,
-                 "p": sign_test(more_all, fewer_all),
+                 "p": sign_test(more_all, fewer_all), "won": won_all, "lost": lost_all,
+                 "p_success": sign_test(won_all, lost_all),
                  "base_subgoal_frac": sum(tb[t].subgoal_frac for t in tasks) / len(tasks),
                  "other_subgoal_frac": sum(to[t].subgoal_frac for t in tasks) / len(tasks)})
     return rows
@@ -115,16 +122,46 @@ def compare_runs(base: tuple[Results, dict], other: tuple[Results, dict], *, var
 
 def comparison_table(rows: list[dict], base_name: str = "base", other_name: str = "other") -> str:
     """Markdown table of :func:`compare_runs` rows."""
-    out = [f"| task | success, {base_name} | success, {other_name} | subgoals, {base_name} | "
-           f"subgoals, {other_name} | {other_name} vs {base_name}, paired (+ / −, p) |",
-           "|---|---|---|---|---|---|"]
+    out = [f"| task | success, {base_name} | success, {other_name} | {other_name} vs {base_name}, paired "
+           f"successes (+ / −, p) | subgoals, {base_name} | subgoals, {other_name} | {other_name} vs "
+           f"{base_name}, paired subgoals (+ / −, p) |",
+           "|---|---|---|---|---|---|---|"]
     for r in rows:
         b, o = r["base"], r["other"]
         fb = r.get("base_subgoal_frac", b.subgoal_frac)
         fo = r.get("other_subgoal_frac", o.subgoal_frac)
-        out.append(f"| {r['task']} | {b.successes} / {b.n} | {o.successes} / {o.n} | {fb:.3f} | {fo:.3f} | "
+        out.append(f"| {r['task']} | {b.successes} / {b.n} | {o.successes} / {o.n} | "
+                   f"+{r['won']} / −{r['lost']} ({r['p_success']:.3g}) | {fb:.3f} | {fo:.3f} | "
                    f"+{r['more']} / −{r['fewer']} ({r['p']:.3g}) |")
     return "\n".join(out)
+
+
+def compare_seed_sets(pairs: list[tuple[tuple[Results, dict], tuple[Results, dict]]], *,
+                      variant: str = "memoryless", other_variant: str | None = None) -> tuple[list[dict], list]:
+    """:func:`compare_runs` over several seed sets at once: ``pairs`` holds one (base, other)
+    evaluation pair per seed set, each pair run on the same episodes. The bases are pooled by
+    :func:`pool_seed_sets`, the others likewise, and the pooled tables compared episode by
+    episode, so the sign tests count every set's episodes. One pair is a plain
+    :func:`compare_runs`. Refused: no pair; a pair whose two runs met different episodes (its
+    index is named); two pairs on one seed base (the same episodes counted twice). Returns (rows,
+    seed bases in pooled order).
+    """
+    if not pairs:
+        raise ValueError("compare_seed_sets: no (base, other) pair given")
+    for i, ((_, mb), (_, mo)) in enumerate(pairs):
+        if _episode_plan(mb) != _episode_plan(mo):
+            raise ValueError(f"compare_seed_sets: pair {i}: base and other met different episodes (seed base, "
+                             f"packed) {_episode_plan(mb)} vs {_episode_plan(mo)}")
+    seeds = [_episode_plan(mb)[0] for (_, mb), _ in pairs]
+    if len(pairs) == 1:
+        return compare_runs(*pairs[0], variant=variant, other_variant=other_variant), seeds
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"compare_seed_sets: pairs share a seed base ({seeds}); each pair must be a different "
+                         "seed set (join one set's files with merge_results first)")
+    other_variant = variant if other_variant is None else other_variant
+    base = pool_seed_sets([b for b, _ in pairs], variant_order=[variant])
+    other = pool_seed_sets([o for _, o in pairs], variant_order=[other_variant])
+    return compare_runs(base, other, variant=variant, other_variant=other_variant), sorted(seeds)
 
 
 # eval_config fields that change what an episode is (not how many or which): parts that
