@@ -341,3 +341,77 @@ def test_bad_temporal_ensemble_raises(env):
     for bad in (-1.0, float("nan"), True):
         with pytest.raises(ValueError, match=r"TemporalEnsemble.coeff: expected a finite float in \[0, 1000\]"):
             make_rollout(env, _chunky, B, replan_every=1, ensemble=TemporalEnsemble(bad))
+
+
+HK, HSTEPS = 2, 4  # hold commitment: re-plan every 2 steps, commit 4 to a chunk that starts still
+
+
+def _holding(state, obs):
+    """Chunk of call c for episode b: it starts with two still actions when (c + b) % 3 == 0,
+    else it moves from its first action; the grip value names (c, j), so every executed action
+    tells which chunk and offset it came from."""
+    c = state["calls"].astype(jnp.float32)
+    b = jnp.arange(obs["proprio"].shape[0], dtype=jnp.float32)
+    j = jnp.arange(AH, dtype=jnp.float32)
+    still = (jnp.mod(c[:, None] + b[:, None], 3.0) == 0) & (j[None] < 2)
+    move = jnp.where(still, 0.0, 0.4)
+    grip = 0.1 * c[:, None] + 0.01 * j[None] - 0.5
+    chunk = jnp.stack([move, 0.5 * move, -0.25 * move, grip * jnp.ones_like(move)], -1)
+    return chunk, dict(state, calls=state["calls"] + 1)
+
+
+def test_hold_commit_executes_a_still_chunk_for_its_steps(env):
+    """With HoldCommit(steps=4) and re-planning every 2 steps, a chunk that starts still runs
+    its actions 0..3 over two calls (the second call's chunk is dropped for that episode); any
+    other chunk runs its first 2. The policy is still called every 2 steps. Checked against the
+    grip labels (which chunk, which offset) step by step, against a plain NumPy walk."""
+    from tempofit_jax.envs.rollout import HoldCommit
+
+    run = make_rollout(env, _holding, B, replan_every=HK, record=True, hold_commit=HoldCommit(HSTEPS, 0.15))
+    res = jax.device_get(run({"calls": jnp.zeros(B, jnp.int32)}, jax.random.key(5)))
+    n_calls = math.ceil(MAX / HK)
+    assert np.all(res.policy_state["calls"] == n_calls)
+    committed_calls = 0
+    for b in range(B):
+        t, c = 0, 0
+        while c < n_calls:
+            starts_still = (c + b) % 3 == 0
+            span = HSTEPS if starts_still else HK
+            for j in range(min(span, n_calls * HK - t)):
+                if res.done[t, b]:
+                    break
+                np.testing.assert_allclose(res.actions[t, b, 3], 0.1 * c + 0.01 * j - 0.5, atol=1e-6)
+                still = starts_still and j < 2
+                np.testing.assert_allclose(res.actions[t, b, 0], 0.0 if still else 0.4, atol=1e-6)
+                t += 1
+            committed_calls += starts_still
+            c += span // HK
+    assert committed_calls >= B  # every episode met a still chunk at least once
+    plain = jax.device_get(make_rollout(env, _holding, B, replan_every=HK, record=True)(
+        {"calls": jnp.zeros(B, jnp.int32)}, jax.random.key(5)))
+    assert not np.allclose(plain.actions[:MAX], res.actions[:MAX])  # the commitment changed what ran
+
+
+def test_bad_hold_commit_raises(env):
+    from tempofit_jax.envs.rollout import HoldCommit
+    from tempofit_jax.eval.harness import EvalConfig
+
+    for steps in (2, 3, True, 4.0):
+        with pytest.raises(ValueError, match="HoldCommit.steps must be"):
+            make_rollout(env, _holding, B, replan_every=HK, hold_commit=HoldCommit(steps))
+    with pytest.raises(ValueError, match=r"HoldCommit.tol: expected a finite float"):
+        make_rollout(env, _holding, B, replan_every=HK, hold_commit=HoldCommit(4, -0.1))
+    with pytest.raises(ValueError, match="does not combine"):
+        make_rollout(env, _holding, B, replan_every=1, hold_commit=HoldCommit(2), ensemble=TemporalEnsemble(0.1))
+    run = make_rollout(env, _holding, B, replan_every=HK, hold_commit=HoldCommit(6))
+    with pytest.raises(ValueError, match=r"HoldCommit.steps=6 > the action chunk horizon 5"):
+        run({"calls": jnp.zeros(B, jnp.int32)}, jax.random.key(0))
+    for bad in (True, -2, 2.0):
+        with pytest.raises(ValueError, match="EvalConfig.hold_commit must be an int >= 0"):
+            EvalConfig(hold_commit=bad)
+    with pytest.raises(ValueError, match="HoldCommit.steps must be a multiple of replan_every=2"):
+        EvalConfig(hold_commit=3, replan_every=2)
+    with pytest.raises(ValueError, match="hold_commit and temporal_ensemble"):
+        EvalConfig(hold_commit=2, replan_every=1, temporal_ensemble=0.1)
+    assert EvalConfig(hold_commit=4, replan_every=2).rollout_kwargs()["hold_commit"] == HoldCommit(4, 0.15)
+    assert EvalConfig().rollout_kwargs()["hold_commit"] is None

@@ -24,6 +24,14 @@ al., 2011, with the expert's takeover deciding which labels are trusted).
 policy is called every step and the executed action is a weighted mean of every chunk's
 prediction for that step, the oldest weighted most. It is a training-free use of the policy's
 own past in action space, a baseline beside TempoFit's memory of K/V.
+
+``hold_commit`` (a :class:`HoldCommit`) executes a chunk that starts with a hold (the arm at
+rest, e.g. while the gripper closes) for longer than ``replan_every`` steps: the policy is still
+called every ``replan_every`` steps (its memory sees every call), but such an episode ignores its
+new chunks until the committed steps are done. A policy trained on demos whose holds last a
+counted number of steps cannot tell from a still frame how long it has waited; re-planning every
+few steps from the same still frame re-samples the wait, committing executes the wait that one
+chunk predicted. Training-free and memoryless, like the re-planning interval itself.
 """
 
 from __future__ import annotations
@@ -109,6 +117,48 @@ class TemporalEnsemble(NamedTuple):
 
     def check(self) -> None:
         check_float_in("TemporalEnsemble.coeff", self.coeff, 0.0, 1e3)
+
+
+class HoldCommit(NamedTuple):
+    """Commit to a chunk that starts with a hold for ``steps`` control steps.
+
+    A chunk taken at a policy call starts with a hold when its first action's translation
+    (dx, dy, dz) has a norm below ``tol`` (env units; actions lie in [-1, 1]). The episode then
+    executes that chunk's first ``steps`` actions, ``replan_every`` per call, before it takes a
+    new chunk again; chunks predicted in between are dropped for it (the policy is still called,
+    for every episode). ``steps`` must be a multiple of ``replan_every`` and larger than it, and at
+    most the chunk horizon (checked when the rollout is built and traced).
+    """
+
+    steps: int = 10
+    tol: float = 0.15
+
+    def check(self, replan_every: int) -> None:
+        if not isinstance(self.steps, int) or isinstance(self.steps, bool):
+            raise ValueError(f"HoldCommit.steps must be an int, got {type(self.steps).__name__} {self.steps!r}")
+        if self.steps <= replan_every or self.steps % replan_every:
+            raise ValueError(f"HoldCommit.steps must be a multiple of replan_every={replan_every} larger than it "
+                             f"(a commit spans whole policy calls), got {self.steps}")
+        check_float_in("HoldCommit.tol", self.tol, 0.0, 2.0)
+
+
+def hold_commit_init(n_episodes: int, horizon: int, adim: int):
+    """No commitment: (queued actions [B, AH, A], committed steps left [B])."""
+    return jnp.zeros((n_episodes, horizon, adim), jnp.float32), jnp.zeros((n_episodes,), jnp.int32)
+
+
+def hold_commit_step(hc: HoldCommit, k: int, hz, chunk):
+    """One policy call under :class:`HoldCommit`: returns (the chunk to execute from now [B, AH,
+    A], the state for the next call). An episode with at least ``k`` committed steps left runs
+    its queue; any other takes ``chunk`` and commits to it when it starts with a hold."""
+    queue, left = hz
+    chunk = chunk.astype(jnp.float32)
+    committed = left >= k
+    use = jnp.where(committed[:, None, None], queue, chunk)
+    starts_still = jnp.linalg.norm(chunk[:, 0, :3], axis=-1) < hc.tol
+    left = jnp.where(committed, left - k, jnp.where(starts_still, hc.steps - k, 0)).astype(jnp.int32)
+    queue = jnp.concatenate([use[:, k:], jnp.repeat(use[:, -1:], k, axis=1)], axis=1)
+    return use, (queue, left)
 
 
 def check_ensemble(ensemble: TemporalEnsemble | None, replan_every: int, where: str) -> None:
@@ -209,7 +259,7 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
                  reset_fn: Callable | None = None, max_steps: int | None = None,
                  privileged: bool = False, record: bool = False, jit: bool = True,
                  perturb: ActionPerturbation | None = None, takeover: Takeover | None = None,
-                 ensemble: TemporalEnsemble | None = None):
+                 ensemble: TemporalEnsemble | None = None, hold_commit: HoldCommit | None = None):
     """Build ``run(policy_state, rng) -> RolloutResult`` (jitted once; call it many times).
 
     ``rng``: one key (split into the B episodes' reset keys) or a [B] array of reset keys.
@@ -229,6 +279,8 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         recorded actions; ``policy_state`` is then the pair ``(policy_state, driver_state)``.
       ensemble: optional :class:`TemporalEnsemble` (needs ``replan_every=1``; not with
         ``takeover``): execute the weighted mean of the overlapping chunks' predictions.
+      hold_commit: optional :class:`HoldCommit` (not with ``ensemble`` or ``takeover``): execute
+        a chunk that starts with a hold for ``hold_commit.steps`` steps before re-planning.
     """
     if replan_every < 1:
         raise ValueError(f"rollout: replan_every must be >= 1, got {replan_every}")
@@ -245,6 +297,11 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
     if ensemble is not None and takeover is not None:
         raise ValueError("rollout: temporal ensembling does not combine with a takeover (the learner "
                          "drives its own chunks)")
+    if hold_commit is not None:
+        hold_commit.check(replan_every)
+        if ensemble is not None or takeover is not None:
+            raise ValueError("rollout: hold_commit does not combine with temporal ensembling or a takeover "
+                             "(both decide the executed actions themselves)")
     max_steps = env.max_steps if max_steps is None else int(max_steps)
     if not 1 <= max_steps <= env.max_steps:
         raise ValueError(
@@ -282,7 +339,7 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         return (i + 1, buf, switch), ds, base, driven
 
     def call(carry, _):
-        states, ps, pz, dz, ez = carry
+        states, ps, pz, dz, ez, hz = carry
         if takeover is not None:
             ps, ds = ps
         obs = observe(states)
@@ -296,6 +353,11 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
             raise ValueError(
                 f"rollout: action chunk horizon {chunk.shape[1]} < replan_every={replan_every}"
             )
+        if hold_commit is not None:
+            if chunk.shape[1] < hold_commit.steps:
+                raise ValueError(f"rollout: HoldCommit.steps={hold_commit.steps} > the action chunk horizon "
+                                 f"{chunk.shape[1]}")
+            chunk, hz = hold_commit_step(hold_commit, replan_every, hz, chunk)
 
         labels = chunk[:, :replan_every].astype(jnp.float32)
         if ensemble is not None:
@@ -329,7 +391,7 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
                 ps = (reset_fn(ps[0], states.done), ps[1])
             else:
                 ps = reset_fn(ps, states.done)
-        return (states, ps, pz, dz, ez), out
+        return (states, ps, pz, dz, ez, hz), out
 
     def run(policy_state, rng):
         # one key (split into the episodes' reset keys) or the B reset keys themselves
@@ -351,7 +413,12 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         if ensemble is not None:  # the chunk horizon, from the policy's output shape
             horizon = jax.eval_shape(policy_fn, policy_state, observe(states))[0].shape[1]
             ez = ensemble_init(n_episodes, horizon, adim)
-        (states, ps, _, _, _), out = jax.lax.scan(call, (states, policy_state, pz, dz, ez), None, length=n_calls)
+        hz = None
+        if hold_commit is not None:
+            horizon = jax.eval_shape(policy_fn, policy_state, observe(states))[0].shape[1]
+            hz = hold_commit_init(n_episodes, horizon, adim)
+        (states, ps, _, _, _, _), out = jax.lax.scan(call, (states, policy_state, pz, dz, ez, hz), None,
+                                                     length=n_calls)
         frames = actions = dones = proprio = info = executed = driven = None
         if record:
             imgs, prop, acts, dn, inf, ex, dr = out
@@ -368,10 +435,10 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
 
 def rollout(policy_fn, policy_state, env, rng, n_episodes, *, replan_every: int = 5,
             reset_fn=None, max_steps=None, privileged=False, record=False,
-            perturb=None, takeover=None, ensemble=None) -> RolloutResult:
+            perturb=None, takeover=None, ensemble=None, hold_commit=None) -> RolloutResult:
     """One-shot ``make_rollout(...)(policy_state, rng)`` (compiles each call: prefer
     ``make_rollout`` in loops)."""
     run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
                        max_steps=max_steps, privileged=privileged, record=record, perturb=perturb,
-                       takeover=takeover, ensemble=ensemble)
+                       takeover=takeover, ensemble=ensemble, hold_commit=hold_commit)
     return run(policy_state, rng)

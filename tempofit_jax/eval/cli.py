@@ -49,6 +49,10 @@ class EvaluateArgs:
       temporal_ensemble: ACT's temporal-ensembling coefficient (None: off): the executed action
         is the mean of every overlapping chunk's prediction for the step, the i-th oldest
         weighted exp(-coeff * i). Needs ``--replan-every 1``.
+      hold_commit: 0 (off) or N: an episode whose new chunk starts with a hold (first action's
+        translation norm < ``hold_tol``) executes N steps of it before re-planning
+        (``envs.rollout.HoldCommit``; N a multiple of ``replan_every`` above it, ≤ the horizon).
+      hold_tol: see ``hold_commit``.
       replan_every: control steps executed from each action chunk before the policy is called
         again (openpi's ``replan_steps``; 1 ≤ it ≤ the policy's action horizon). One policy call
         is one frame of TempoFit memory, so it also sets the frame gap in control steps.
@@ -106,6 +110,8 @@ class EvaluateArgs:
     num_flow_steps: int = 10
     noise_scale: float = 1.0
     temporal_ensemble: float | None = None
+    hold_commit: int = 0
+    hold_tol: float = 0.15
     replan_every: int = EVAL_REPLAN_EVERY
     search: bool = False
     search_widths: tuple[int, ...] = (2, 3, 4)
@@ -199,7 +205,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, replan_every=args.replan_every,
                      noise_scale=args.noise_scale, temporal_ensemble=args.temporal_ensemble,
-                     devices=args.devices, fsdp=args.fsdp, per_episode_seeds=pack)
+                     hold_commit=args.hold_commit, hold_tol=args.hold_tol, devices=args.devices, fsdp=args.fsdp, per_episode_seeds=pack)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     limits = step_limits(args)

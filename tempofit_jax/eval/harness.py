@@ -26,7 +26,7 @@ import numpy as np
 from tempofit_jax import sharding
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
-from tempofit_jax.envs.rollout import TemporalEnsemble, check_ensemble, make_rollout
+from tempofit_jax.envs.rollout import HoldCommit, TemporalEnsemble, check_ensemble, make_rollout
 from tempofit_jax.eval.results import Results, TaskResult
 from tempofit_jax.eval.variants import FrameStacking, is_memoryless
 from tempofit_jax.memory.knobs import can_share, knobs_for, superset_config
@@ -53,6 +53,11 @@ class EvalConfig:
       temporal_ensemble: None, or ACT's temporal-ensembling coefficient (``envs.rollout.
         TemporalEnsemble``): execute the weighted mean of the overlapping chunks' predictions
         for each step (needs ``replan_every=1``).
+      hold_commit: 0 (off), or the control steps an episode executes from a chunk that starts
+        with a hold before it re-plans (``envs.rollout.HoldCommit``; a multiple of
+        ``replan_every`` larger than it, at most the action horizon). Not with
+        ``temporal_ensemble``.
+      hold_tol: the translation norm below which a chunk's first action is a hold.
       devices: None = one device (unsharded); n = split each batch's episodes over the first n
         of ``jax.devices()`` (``tempofit_jax.sharding``; ``batch`` must be a multiple of n).
         The same seeds give the same episodes on any n.
@@ -72,6 +77,8 @@ class EvalConfig:
     num_flow_steps: int = 10
     noise_scale: float = 1.0
     temporal_ensemble: float | None = None
+    hold_commit: int = 0
+    hold_tol: float = 0.15
     devices: int | None = None
     fsdp: int = 1
     per_episode_seeds: bool = False
@@ -85,13 +92,25 @@ class EvalConfig:
                              f"{self.episodes}, {self.batch}, {self.replan_every}")
         check_noise_scale("EvalConfig.noise_scale", self.noise_scale)
         check_ensemble(self.ensemble(), self.replan_every, f"EvalConfig.temporal_ensemble={self.temporal_ensemble}")
+        if isinstance(self.hold_commit, bool) or not isinstance(self.hold_commit, int) or self.hold_commit < 0:
+            raise ValueError(f"EvalConfig.hold_commit must be an int >= 0 (0 = off), got {self.hold_commit!r}")
+        if self.hold_commit:
+            self.commit().check(self.replan_every)
+            if self.temporal_ensemble is not None:
+                raise ValueError("EvalConfig: hold_commit and temporal_ensemble both decide the executed "
+                                 "actions; use one")
 
     def ensemble(self) -> TemporalEnsemble | None:
         return None if self.temporal_ensemble is None else TemporalEnsemble(self.temporal_ensemble)
 
+    def commit(self) -> HoldCommit | None:
+        return HoldCommit(self.hold_commit, self.hold_tol) if self.hold_commit else None
+
     def rollout_kwargs(self) -> dict:
-        """The ``make_rollout`` keywords of this config (re-planning, step budget, ensembling)."""
-        return dict(replan_every=self.replan_every, max_steps=self.max_steps, ensemble=self.ensemble())
+        """The ``make_rollout`` keywords of this config (re-planning, step budget, ensembling,
+        hold commitment)."""
+        return dict(replan_every=self.replan_every, max_steps=self.max_steps, ensemble=self.ensemble(),
+                    hold_commit=self.commit())
 
 
 def check_replan_every(replan_every: int, bundle, where: str) -> None:

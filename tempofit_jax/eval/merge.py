@@ -166,7 +166,7 @@ def compare_seed_sets(pairs: list[tuple[tuple[Results, dict], tuple[Results, dic
 
 # eval_config fields that change what an episode is (not how many or which): parts that
 # disagree on one of them ran different protocols and are not pooled or merged.
-_PROTOCOL_KEYS = ("replan_every", "num_flow_steps", "noise_scale", "temporal_ensemble")
+_PROTOCOL_KEYS = ("replan_every", "num_flow_steps", "noise_scale", "temporal_ensemble", "hold_commit", "hold_tol")
 
 
 def check_same_protocol(metas: list[dict], *, what: str = "merge") -> None:
