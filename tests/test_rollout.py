@@ -415,3 +415,11 @@ def test_bad_hold_commit_raises(env):
         EvalConfig(hold_commit=2, replan_every=1, temporal_ensemble=0.1)
     assert EvalConfig(hold_commit=4, replan_every=2).rollout_kwargs()["hold_commit"] == HoldCommit(4, 0.15)
     assert EvalConfig().rollout_kwargs()["hold_commit"] is None
+    from types import SimpleNamespace
+
+    from tempofit_jax.eval.harness import check_hold_commit
+
+    bundle = SimpleNamespace(model=SimpleNamespace(action_horizon=AH))
+    check_hold_commit(AH, bundle, "EvaluateArgs")
+    with pytest.raises(ValueError, match=r"EvaluateArgs.hold_commit must be at most 5 .* got 6"):
+        check_hold_commit(AH + 1, bundle, "EvaluateArgs")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
-from tempofit_jax.eval.harness import EvalConfig, TEST_SEED, RunnerCache, check_replan_every, precompile
+from tempofit_jax.eval.harness import EvalConfig, TEST_SEED, RunnerCache, check_hold_commit, check_replan_every, precompile
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 
@@ -37,6 +37,8 @@ class DemoArgs:
       batch: episodes simulated in parallel.
       seed: episode seed base.
       replan_every: control steps executed per policy call (``envs.config.EVAL_REPLAN_EVERY``).
+      hold_commit: 0 (off) or N: a chunk that starts with a hold runs N steps before the episode
+        re-plans (``EvalConfig.hold_commit``, ``envs.rollout.HoldCommit``).
       gif: write the comparison GIF.
       progress: show a progress bar.
       compile_workers: threads compiling the per-task rollouts up front (0 = one per CPU core).
@@ -51,6 +53,7 @@ class DemoArgs:
     batch: int = 4
     seed: int = TEST_SEED
     replan_every: int = EVAL_REPLAN_EVERY
+    hold_commit: int = 0
     gif: bool = True
     progress: bool = True
     compile_workers: int = 0
@@ -72,8 +75,9 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
         raise ValueError("run_demo: tempofit must be an enabled residual-injection config")
     if eval_config is None:
         check_replan_every(args.replan_every, bundle, "DemoArgs")
+        check_hold_commit(args.hold_commit, bundle, "DemoArgs")
     cfg = eval_config or EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch,
-                                    seed=args.seed, replan_every=args.replan_every)
+                                    seed=args.seed, replan_every=args.replan_every, hold_commit=args.hold_commit)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     envs = {} if envs is None else envs

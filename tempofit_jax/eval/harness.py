@@ -121,6 +121,14 @@ def check_replan_every(replan_every: int, bundle, where: str) -> None:
                          f"got {replan_every}")
 
 
+def check_hold_commit(hold_commit: int, bundle, where: str) -> None:
+    """A hold commitment (``hold_commit`` > 0) spans at most the bundle's action horizon."""
+    horizon = bundle.model.action_horizon
+    if hold_commit > horizon:
+        raise ValueError(f"{where}.hold_commit must be at most {horizon} (the policy's action horizon: a "
+                         f"commitment runs one chunk), got {hold_commit}")
+
+
 def policy_fns(bundle, tempofit: TempoFitConfig, num_steps: int, noise_scale: float = 1.0):
     """(policy, policy_fn, reset_fn) for ``envs.rollout``. ``tempofit`` may also be a
     :class:`~tempofit_jax.eval.variants.FrameStacking` (the frame-stacking baseline).
