@@ -161,8 +161,11 @@ def test_pool_seed_sets_refusals():
     with pytest.raises(ValueError, match=r"eval_config\.replan_every"):
         pool_seed_sets([a, _run(b[0], 20000, max_steps={t: 340}, replan=5)])
     cfg = lambda c: {"span": {"type": "TempoFitConfig", "capacity": c}}
-    with pytest.raises(ValueError, match=r"variants\.span"):
+    with pytest.raises(ValueError, match=r"variants\.span\.capacity: '32' vs '16'"):
         pool_seed_sets([_run(a[0], 10000, variants=cfg(32)), _run(b[0], 20000, variants=cfg(16))])
+    # a config field one part does not record (an output older than the field) is not compared
+    newer = {"span": {"type": "TempoFitConfig", "capacity": 32, "write_every": 1}}
+    assert pool_seed_sets([_run(a[0], 10000, variants=cfg(32)), _run(b[0], 20000, variants=newer)])[0]["span"][t].n == 4
     with pytest.raises(ValueError, match=r"cells missing from a seed set .*\(20000, 'span', 'two_in_bin'\)"):
         pool_seed_sets([a, _run({"memoryless": b[0]["memoryless"]}, 20000, max_steps={t: 340})])
     with pytest.raises(ValueError, match=r"cells missing .*\(10000, 'memoryless', 'stove_toggle'\)"):
@@ -239,3 +242,9 @@ def test_compare_seed_sets_pools_every_pair_and_refuses_double_counting():
         compare_seed_sets([pairs[0], (pairs[1][0], pairs[2][1])])
     with pytest.raises(ValueError, match="pairs share a seed base"):
         compare_seed_sets([pairs[0], pairs[0]])
+    # a task one run lacks is left out of the pool (here: the first set's base ran stove_toggle only)
+    cut = ({"memoryless": {"stove_toggle": pairs[0][0][0]["memoryless"]["stove_toggle"]}}, pairs[0][0][1])
+    rows_cut, _ = compare_seed_sets([(cut, pairs[0][1]), pairs[1]])
+    assert [r["task"] for r in rows_cut] == ["stove_toggle", "all"]
+    with pytest.raises(ValueError, match="pair 0: the other run has no variant 'tempofit'"):
+        compare_seed_sets([pairs[0], pairs[1]], other_variant="tempofit")

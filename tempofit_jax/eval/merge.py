@@ -141,7 +141,8 @@ def compare_seed_sets(pairs: list[tuple[tuple[Results, dict], tuple[Results, dic
     """:func:`compare_runs` over several seed sets at once: ``pairs`` holds one (base, other)
     evaluation pair per seed set, each pair run on the same episodes. The bases are pooled by
     :func:`pool_seed_sets`, the others likewise, and the pooled tables compared episode by
-    episode, so the sign tests count every set's episodes. One pair is a plain
+    episode, so the sign tests count every set's episodes; tasks missing from any run are left
+    out, as :func:`compare_runs` leaves out a task of one run only. One pair is a plain
     :func:`compare_runs`. Refused: no pair; a pair whose two runs met different episodes (its
     index is named); two pairs on one seed base (the same episodes counted twice). Returns (rows,
     seed bases in pooled order).
@@ -159,8 +160,15 @@ def compare_seed_sets(pairs: list[tuple[tuple[Results, dict], tuple[Results, dic
         raise ValueError(f"compare_seed_sets: pairs share a seed base ({seeds}); each pair must be a different "
                          "seed set (join one set's files with merge_results first)")
     other_variant = variant if other_variant is None else other_variant
-    base = pool_seed_sets([b for b, _ in pairs], variant_order=[variant])
-    other = pool_seed_sets([o for _, o in pairs], variant_order=[other_variant])
+    for i, ((rb, _), (ro, _)) in enumerate(pairs):
+        for res, v, which in ((rb, variant, "base"), (ro, other_variant, "other")):
+            if v not in res:
+                raise ValueError(f"compare_seed_sets: pair {i}: the {which} run has no variant {v!r} (it has {sorted(res)})")
+    tasks = [t for t in TASK_NAMES if all(t in rb[variant] and t in ro[other_variant] for (rb, _), (ro, _) in pairs)]
+    if not tasks:
+        raise ValueError("compare_seed_sets: no task is in every run of every pair")
+    base = pool_seed_sets([b for b, _ in pairs], variant_order=[variant], tasks=tasks)
+    other = pool_seed_sets([o for _, o in pairs], variant_order=[other_variant], tasks=tasks)
     return compare_runs(base, other, variant=variant, other_variant=other_variant), sorted(seeds)
 
 
@@ -172,7 +180,8 @@ _PROTOCOL_KEYS = ("replan_every", "num_flow_steps", "noise_scale", "temporal_ens
 def check_same_protocol(metas: list[dict], *, what: str = "merge") -> None:
     """Refuse parts run under different protocols: an ``eval_config`` field of
     ``_PROTOCOL_KEYS``, a task's step limit (``max_steps``) or a variant's config that two parts
-    record differently. Fields a part does not record (older outputs) are not compared."""
+    record differently, field by field. Fields a part does not record (older outputs, a config
+    field added since) are not compared."""
     seen: dict[tuple, tuple] = {}
 
     def note(key, value, i):
@@ -189,7 +198,11 @@ def check_same_protocol(metas: list[dict], *, what: str = "merge") -> None:
         for t, limit in (m.get("max_steps") or {}).items():
             note(("max_steps", t), limit, i)
         for v, c in (m.get("variants") or {}).items():
-            note(("variants", v), json.dumps(c, sort_keys=True), i)
+            if isinstance(c, dict):  # field by field: a field added since an older output is not compared
+                for f, x in c.items():
+                    note(("variants", v, f), json.dumps(x, sort_keys=True), i)
+            else:
+                note(("variants", v), json.dumps(c, sort_keys=True), i)
 
 
 def pool_seed_sets(parts: list[tuple[Results, dict]], *, variant_order=None, tasks=None) -> tuple[Results, dict]:
