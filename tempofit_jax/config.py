@@ -18,6 +18,7 @@ Retrieval = Literal["kk", "qk"]
 Injection = Literal["residual_norm", "residual", "concat"]
 Store = Literal["raw", "fused"]
 RetrievalImpl = Literal["dense", "online"]
+WriteOn = Literal["call", "act"]
 
 
 def default_memory_layers(depth: int) -> tuple[int, ...]:
@@ -71,6 +72,12 @@ class TempoFitConfig:
         re-planning period) keeps the same horizon of memory at the same memory and retrieval
         cost. τ stays the call index, so FGTB's gap ``|t − τ|`` is counted in calls (time), not
         in stored frames. 1 = every call (the paper).
+      write_on: which calls may write (before the stride): ``"call"`` every policy call (the
+        paper); ``"act"`` only calls whose chunk the rollout executes. Under a hold commitment
+        (``envs.rollout.HoldCommit``) an episode that executes a committed chunk ignores the
+        chunks of the calls in between; with "act" their frames (the same still view, mostly)
+        are not stored either, so a hold takes one slot of the C, not one per call. Without a
+        commitment every call acts and the two are the same.
     """
 
     enabled: bool = True
@@ -85,12 +92,15 @@ class TempoFitConfig:
     store: Store = "raw"
     retrieval_impl: RetrievalImpl = "dense"
     write_every: int = 1
+    write_on: WriteOn = "call"
 
     def __post_init__(self):
         if self.capacity < 1:
             raise ValueError(f"TempoFitConfig.capacity must be >= 1, got {self.capacity}")
         if not isinstance(self.write_every, int) or isinstance(self.write_every, bool) or self.write_every < 1:
             raise ValueError(f"TempoFitConfig.write_every must be an int >= 1, got {self.write_every!r}")
+        if self.write_on not in ("call", "act"):
+            raise ValueError(f"TempoFitConfig.write_on must be 'call' or 'act', got {self.write_on!r}")
         if self.retrieval not in ("kk", "qk"):
             raise ValueError(f"TempoFitConfig.retrieval must be 'kk' or 'qk', got {self.retrieval!r}")
         if self.injection not in ("residual_norm", "residual", "concat"):

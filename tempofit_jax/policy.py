@@ -186,8 +186,14 @@ class Policy:
         return None
 
     # ------------------------------------------------------------------ step
-    def step_fn(self, params, state: PolicyState, obs: Observation) -> tuple[Array, PolicyState]:
-        """The pure (un-jitted) step; ``step`` is its jitted, state-donating form."""
+    def step_fn(self, params, state: PolicyState, obs: Observation, acting: Array | None = None
+                ) -> tuple[Array, PolicyState]:
+        """The pure (un-jitted) step; ``step`` is its jitted, state-donating form.
+
+        ``acting``: None (every episode executes this call's chunk), or bool [B] from a rollout
+        that drops some chunks (``envs.rollout.HoldCommit``: False where an episode runs a
+        committed chunk). With ``TempoFitConfig.write_on="act"`` (or a row's
+        ``MemoryKnobs.write_act``) those episodes do not store this frame."""
         b = obs.tokenized_prompt.shape[0]
         want = self._batch_size(state)
         if want is not None and want != b:
@@ -221,12 +227,19 @@ class Policy:
         if hook is not None:
             k_new, v_new = hook.collect_writes(hook_aux)
             every = self.tempofit.write_every if state.knobs is None else state.knobs.write_every
-            memory = mstate.write(memory, k_new, v_new, cache.mask, every=every)
+            keep = None
+            if acting is not None:
+                check_array("policy_step: acting", acting, (b,), jnp.bool_)
+                if state.knobs is not None:
+                    keep = acting | ~state.knobs.write_act
+                elif self.tempofit.write_on == "act":
+                    keep = acting
+            memory = mstate.write(memory, k_new, v_new, cache.mask, every=every, keep=keep)
         return actions, state.replace(memory=memory, frames=frames, rng=rng)
 
-    def _traced_step(self, params, state, obs):
+    def _traced_step(self, params, state, obs, acting=None):
         self.trace_count += 1  # runs at trace time only
-        return self.step_fn(params, state, obs)
+        return self.step_fn(params, state, obs, acting)
 
     def _stack_frames(self, obs: Observation, frames: FrameStack) -> tuple[Observation, FrameStack]:
         """The observation with the past frames as extra cameras, and the shifted frame stack."""

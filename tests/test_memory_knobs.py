@@ -186,6 +186,62 @@ def test_write_stride_changes_what_is_retrieved(packed_strided):
         TempoFitConfig(write_every=0)
 
 
+ACTING = np.array([True, False, False, True, False])  # the calls whose chunk the rollout executes
+ACT_ROWS = {  # write_on is a knob: "act" rows skip the frames of the calls marked False
+    "act": dataclasses.replace(BASE, write_on="act"),
+    "act_C1": dataclasses.replace(BASE, write_on="act", capacity=1),
+    "act_W2_C2": dataclasses.replace(BASE, write_on="act", write_every=2, capacity=2, beta=1.0),
+    "call": BASE,
+    "memoryless": MEMORYLESS,
+}
+
+
+def run_acting(policy, params, observations, acting, **state_kw):
+    n = len(acting[0])
+    state = policy.init_state(n, jax.random.key(7), episode_id=np.zeros(n, np.int32), **state_kw)
+    acts = []
+    for obs, act in zip(observations, acting):
+        obs = jax.tree.map(lambda x: x[np.arange(n) % B], obs)
+        a, state = policy.step(params, state, obs, jnp.asarray(act))
+        acts.append(np.asarray(a))
+    return np.stack(acts, 1), state
+
+
+@pytest.fixture(scope="module")
+def packed_acting(params, observations):
+    sup = superset_config(ACT_ROWS.values(), DEPTH)
+    assert sup.write_on == "call"  # the rows' write_on comes from the knobs
+    knobs = knobs_for(sup, list(ACT_ROWS.values()), DEPTH)
+    np.testing.assert_array_equal(np.asarray(knobs.write_act), [True, True, True, False, False])
+    policy = make_policy(CFG, sup, num_steps=2)
+    acts, state = run_acting(policy, params, observations, [[a] * len(ACT_ROWS) for a in ACTING], knobs=knobs)
+    assert policy.trace_count == 1
+    return acts, state
+
+
+@pytest.mark.parametrize("name", list(ACT_ROWS))
+def test_write_on_act_rows_act_as_their_own_variant(name, packed_acting, params, observations):
+    """Each row equals its own compile fed the same ``acting`` masks: its own C-slot FIFO of the
+    frames it stored (the capacity knob ranks stored frames, so a skipped write cannot widen it)."""
+    static, state = run_acting(make_policy(CFG, ACT_ROWS[name], num_steps=2), params, observations,
+                               [[a] * B for a in ACTING])
+    b = list(ACT_ROWS).index(name)
+    np.testing.assert_allclose(packed_acting[0][b], static[0], rtol=1e-5, atol=1e-5)
+    if ACT_ROWS[name].enabled:  # what the static memory stored: the acting calls (and its stride)
+        cfg = ACT_ROWS[name]
+        stored = [t for t in range(STEPS) if t % cfg.write_every == 0 and (ACTING[t] or cfg.write_on == "call")]
+        valid = np.asarray(state.memory.slot_valid[0])
+        assert sorted(np.asarray(state.memory.tau[0])[valid].tolist()) == stored[-cfg.capacity:]
+
+
+def test_write_on_act_changes_what_is_retrieved(packed_acting):
+    act, call = (packed_acting[0][list(ACT_ROWS).index(n)] for n in ("act", "call"))
+    np.testing.assert_allclose(act[:2], call[:2], rtol=1e-5, atol=1e-6)  # both hold frame 0 only
+    assert np.abs(act[2] - call[2]).max() > 1e-4  # call 2: frame 0 only vs frames 0 and 1
+    with pytest.raises(ValueError, match=r"TempoFitConfig.write_on must be 'call' or 'act', got 'always'"):
+        TempoFitConfig(write_on="always")
+
+
 def test_write_refuses_a_stride_array_of_the_wrong_shape_or_dtype():
     mem = mstate.init(1, 2, 3, 4, 1, 8)
     kv = jnp.zeros((1, 2, 4, 1, 8))

@@ -108,6 +108,56 @@ def test_write_stride_keeps_the_newest_C_stored_frames(every, n_frames, reset_at
         assert held == [t for t in range(t_ep[b]) if t % every == 0 and t_ep[b] - t <= C * every]
 
 
+@settings(max_examples=12, deadline=None)
+@given(every=st.integers(1, 3), seed=st.integers(0, 10_000), reset_at=st.integers(0, 5 * C))
+def test_write_keep_mask_keeps_the_newest_C_stored_frames(every, seed, reset_at):
+    """``keep`` (bool [B]): a plain-Python list of each episode's stored frames (t ≡ 0
+    mod k and kept), the newest C of them held with their own K/V; a frame not stored leaves the
+    episode's memory bit for bit; ``newer_frames`` ranks the held frames newest first. Episode 1
+    restarts at ``reset_at``; with every entry True the result equals ``keep=None`` bit for bit."""
+    r = np.random.default_rng(seed)
+    write = jax.jit(lambda mem, k, v, m, keep: mstate.write(mem, k, v, m, every=every, keep=keep))
+    plain = jax.jit(lambda mem, k, v, m: mstate.write(mem, k, v, m, every=every))
+    mem = all_kept = mstate.init(M, B, C, S, K, H)
+    t_ep, stored = np.zeros(B, int), [[] for _ in range(B)]
+    for n in range(5 * C + 2):
+        if n == reset_at:
+            mem = mstate.reset(mem, jnp.array([False, True, False]))
+            all_kept = mstate.reset(all_kept, jnp.array([False, True, False]))
+            t_ep[1], stored[1] = 0, []
+        keep = r.random(B) < 0.5
+        k, v, m = frame(t_ep, [(t + b) % (S + 1) for b, t in enumerate(t_ep)])
+        new = write(mem, k, v, m, jnp.asarray(keep))
+        for b in range(B):
+            if keep[b] and t_ep[b] % every == 0:
+                stored[b].append(int(t_ep[b]))
+            else:  # not stored: only t moves
+                for name in ("k", "v"):
+                    np.testing.assert_array_equal(getattr(new, name)[:, b], getattr(mem, name)[:, b])
+                for name in ("tau", "slot_valid", "token_valid"):
+                    np.testing.assert_array_equal(getattr(new, name)[b], getattr(mem, name)[b])
+        ref, got = plain(all_kept, k, v, m), write(all_kept, k, v, m, jnp.ones((B,), bool))
+        for a, want in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+            np.testing.assert_array_equal(a, want)
+        mem, all_kept, t_ep = new, ref, t_ep + 1
+    np.testing.assert_array_equal(mem.t, t_ep)
+    newer = np.asarray(mstate.newer_frames(mem))
+    for b in range(B):
+        held = stored[b][-C:]
+        valid = np.asarray(mem.slot_valid[b])
+        taus = np.asarray(mem.tau[b])
+        assert sorted(taus[valid].tolist()) == held
+        for slot in np.nonzero(valid)[0]:
+            t = int(taus[slot])
+            np.testing.assert_array_equal(mem.k[:, b, slot], np.full((M, S, K, H), 100.0 * b + t))
+            np.testing.assert_array_equal(mem.token_valid[b, slot], np.arange(S) < (t + b) % (S + 1))
+            assert newer[b, slot] == sum(u > t for u in held)  # 0 = the newest stored frame
+    with pytest.raises(ValueError, match=r"memory.write: keep: expected shape \(3,\), got \(2,\)"):
+        write(mem, k, v, m, jnp.ones((2,), bool))
+    with pytest.raises(ValueError, match=r"memory.write: keep: expected dtype bool"):
+        write(mem, k, v, m, jnp.ones((B,), jnp.int32))
+
+
 def test_write_never_retraces(jit_write):
     write, n_traces = jit_write
     mem = mstate.init(M, B, C, S, K, H)

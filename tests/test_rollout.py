@@ -367,9 +367,15 @@ def test_hold_commit_executes_a_still_chunk_for_its_steps(env):
     grip labels (which chunk, which offset) step by step, against a plain NumPy walk."""
     from tempofit_jax.envs.rollout import HoldCommit
 
-    run = make_rollout(env, _holding, B, replan_every=HK, record=True, hold_commit=HoldCommit(HSTEPS, 0.15))
-    res = jax.device_get(run({"calls": jnp.zeros(B, jnp.int32)}, jax.random.key(5)))
     n_calls = math.ceil(MAX / HK)
+
+    def logging(state, obs):  # _holding, also logging the rollout's `acting` mask per call
+        chunk, new = _holding(state, obs)
+        return chunk, dict(new, acting=state["acting"].at[:, state["calls"][0]].set(obs["acting"]))
+
+    run = make_rollout(env, logging, B, replan_every=HK, record=True, hold_commit=HoldCommit(HSTEPS, 0.15))
+    res = jax.device_get(run({"calls": jnp.zeros(B, jnp.int32), "acting": jnp.zeros((B, n_calls), bool)},
+                             jax.random.key(5)))
     assert np.all(res.policy_state["calls"] == n_calls)
     committed_calls = 0
     for b in range(B):
@@ -377,6 +383,9 @@ def test_hold_commit_executes_a_still_chunk_for_its_steps(env):
         while c < n_calls:
             starts_still = (c + b) % 3 == 0
             span = HSTEPS if starts_still else HK
+            # the policy is told which calls' chunks run: this one, not the ones it commits over
+            assert res.policy_state["acting"][b, c]
+            assert not res.policy_state["acting"][b, c + 1:c + span // HK].any()
             for j in range(min(span, n_calls * HK - t)):
                 if res.done[t, b]:
                     break

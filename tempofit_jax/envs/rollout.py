@@ -31,7 +31,9 @@ called every ``replan_every`` steps (its memory sees every call), but such an ep
 new chunks until the committed steps are done. A policy trained on demos whose holds last a
 counted number of steps cannot tell from a still frame how long it has waited; re-planning every
 few steps from the same still frame re-samples the wait, committing executes the wait that one
-chunk predicted. Training-free and memoryless, like the re-planning interval itself.
+chunk predicted. Training-free and memoryless, like the re-planning interval itself. The
+policy sees ``obs_batch["acting"]`` (bool [B]): False where the episode will drop this call's
+chunk, so a memory can leave those frames out (``TempoFitConfig.write_on="act"``).
 """
 
 from __future__ import annotations
@@ -343,6 +345,8 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         if takeover is not None:
             ps, ds = ps
         obs = observe(states)
+        if hold_commit is not None:  # False where this call's chunk will be dropped
+            obs["acting"] = hz[1] < replan_every
         chunk, ps = policy_fn(ps, obs)
         if chunk.ndim != 3 or chunk.shape[0] != n_episodes or chunk.shape[2] != adim:
             raise ValueError(
@@ -414,8 +418,9 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
             horizon = jax.eval_shape(policy_fn, policy_state, observe(states))[0].shape[1]
             ez = ensemble_init(n_episodes, horizon, adim)
         hz = None
-        if hold_commit is not None:
-            horizon = jax.eval_shape(policy_fn, policy_state, observe(states))[0].shape[1]
+        if hold_commit is not None:  # (the calls' observations carry the acting mask)
+            obs = dict(observe(states), acting=jnp.ones((n_episodes,), bool))
+            horizon = jax.eval_shape(policy_fn, policy_state, obs)[0].shape[1]
             hz = hold_commit_init(n_episodes, horizon, adim)
         (states, ps, _, _, _, _), out = jax.lax.scan(call, (states, policy_state, pz, dz, ez, hz), None,
                                                      length=n_calls)

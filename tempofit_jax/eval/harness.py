@@ -146,7 +146,8 @@ def policy_fns(bundle, tempofit: TempoFitConfig, num_steps: int, noise_scale: fl
 
     def policy_fn(ps, obs_batch):
         params, pstate, wipe = ps
-        actions, pstate = policy.step_fn(params, pstate, adapter.env_observation(obs_batch))
+        actions, pstate = policy.step_fn(params, pstate, adapter.env_observation(obs_batch),
+                                         obs_batch.get("acting"))
         return adapter.actions_to_env(actions), (params, pstate, wipe)
 
     def reset_fn(ps, done):

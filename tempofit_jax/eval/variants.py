@@ -94,12 +94,13 @@ def describe(cfg, depth: int) -> str:
     lay = f"{layers[0]}-{layers[-1]}" if contiguous else ",".join(map(str, layers))
     return (f"L={lay} C={cfg.capacity} β={cfg.beta:g} {cfg.retrieval} "
             f"{cfg.injection}{'' if cfg.fgtb else ' no-FGTB'}"
-            f"{'' if cfg.write_every == 1 else f' write every {cfg.write_every}'}")
+            f"{'' if cfg.write_every == 1 else f' write every {cfg.write_every}'}"
+            f"{'' if cfg.write_on == 'call' else ' write on act'}")
 
 
 _SPEC_KINDS = {"enabled": "bool", "layers": "layers", "capacity": "int", "beta": "float", "alpha_s": "float|none",
                "retrieval": "str", "fgtb": "bool", "injection": "str", "epsilon": "float", "store": "str",
-               "retrieval_impl": "str", "write_every": "int"}
+               "retrieval_impl": "str", "write_every": "int", "write_on": "str"}
 
 
 def _spec_value(spec: str, key: str, raw: str):

@@ -25,7 +25,7 @@ from tempofit_jax.config import TempoFitConfig
 from tempofit_jax.memory import injection, retrieval
 from tempofit_jax.memory.checks import check_array
 from tempofit_jax.memory.knobs import MemoryKnobs
-from tempofit_jax.memory.state import KVMemory
+from tempofit_jax.memory.state import KVMemory, newer_frames
 from tempofit_jax.models.gemma import HookResult
 
 Array = jax.Array
@@ -90,8 +90,7 @@ class TempoFitHook:
             bias = retrieval.fgtb_bias(mem.t, mem.tau, slopes, beta, cfg.resolved_alpha_s(s))
         hist_mask = mem.token_mask()
         if kn is not None:  # each episode retrieves only its newest `capacity` stored frames
-            span = kn.capacity[:, None] * kn.write_every[:, None]
-            hist_mask = hist_mask & ((mem.t[:, None] - mem.tau) <= span)[:, :, None]
+            hist_mask = hist_mask & (newer_frames(mem) < kn.capacity[:, None])[:, :, None]
         retrieve = retrieval.kk_retrieve if cfg.retrieval == "kk" else retrieval.qk_retrieve
         probes = k if cfg.retrieval == "kk" else q
         k_ctx, v_ctx, has_history = retrieve(probes, mem.k[i], mem.v[i], hist_mask, bias, impl=cfg.retrieval_impl)

@@ -13,12 +13,15 @@ row behaves exactly like its own variant:
   ``layer_on``       bool [B, M]              ``layers`` = the superset layers ``i`` with
                                               ``layer_on[b, i]`` (others pass K/V through)
   ``beta``           float32 [B]              ``beta`` (0 = no FGTB: the bias is exactly 0)
-  ``capacity``       int32 [B]                ``capacity``: only frames ``t - τ <= capacity·k``
-                                              are retrieved (k = the row's ``write_every``; a
-                                              FIFO of that size holds exactly those frames)
+  ``capacity``       int32 [B]                ``capacity``: only the row's newest ``capacity``
+                                              stored frames are retrieved (what a FIFO of
+                                              that size fed the same writes holds)
   ``write_every``    int32 [B]                ``write_every`` = k: the row stores frame t only
                                               when ``t % k == 0``, in slot ``(t // k) % C``
                                               of the superset's C >= ``capacity`` slots
+  ``write_act``      bool [B]                 ``write_on`` = "act" (True): a frame whose chunk
+                                              the rollout drops (``acting`` False) is not
+                                              stored; "call" (False): every frame is
   ``preserve_norm``  bool [B]                 ``injection`` = residual_norm (True) / residual
   =================  =======================  ==============================================
 
@@ -29,10 +32,11 @@ compiled policy -- is the retrieval (KK / QK), the injection family (residual / 
 accordingly. (``write_every`` became a knob in session 17: a memory span is C·k, and a search or
 a sweep over spans then costs one compile instead of one per stride.)
 
-Why a stride can be a knob: with C_sup >= C slots and stride k, the superset ring holds the
-newest C_sup frames ``τ ≡ 0 (mod k)``; the retrieval window ``t - τ <= C·k`` keeps exactly the
-newest C of them (a window of C·k consecutive frames holds C multiples of k), which is what the
-row's own C-slot FIFO would hold.
+Why a stride (or a write mask) can be a knob: the superset ring of C_sup >= C slots holds the
+newest C_sup frames the row stored, and retrieving only the newest C of them
+(``state.newer_frames``) is what the row's own C-slot FIFO would hold. (Until session 24 the
+window was ``t - τ <= C·k``, the same frames for a stride alone: C·k consecutive frames hold C
+multiples of k; a write mask breaks that count, the rank does not.)
 """
 
 from __future__ import annotations
@@ -59,6 +63,7 @@ class MemoryKnobs:
     capacity: Array  # [B] int32
     preserve_norm: Array  # [B] bool
     write_every: Array  # [B] int32, >= 1
+    write_act: Array  # [B] bool
 
     @property
     def batch_size(self) -> int:
@@ -71,6 +76,7 @@ class MemoryKnobs:
         check_array("MemoryKnobs.capacity", self.capacity, (batch_size,), jnp.int32)
         check_array("MemoryKnobs.preserve_norm", self.preserve_norm, (batch_size,), jnp.bool_)
         check_array("MemoryKnobs.write_every", self.write_every, (batch_size,), jnp.int32)
+        check_array("MemoryKnobs.write_act", self.write_act, (batch_size,), jnp.bool_)
 
 
 def _static_key(cfg: TempoFitConfig) -> tuple:
@@ -88,7 +94,8 @@ def superset_config(configs, depth: int) -> TempoFitConfig:
     """The compiled config whose rows can act as each of ``configs`` (enabled ones; memoryless
     entries are skipped: any superset runs them). Raises if two cannot share one compile.
 
-    Its own ``write_every`` is 1; with knobs every row writes at its own stride."""
+    Its own ``write_every`` is 1 and ``write_on`` "call"; with knobs every row writes at its own
+    stride and on its own ``write_on``."""
     on = [c for c in configs if c.enabled]
     if not on:
         raise ValueError("superset_config: no enabled TempoFitConfig among the configs")
@@ -101,7 +108,8 @@ def superset_config(configs, depth: int) -> TempoFitConfig:
     layers = sorted({l for c in on for l in c.resolved_layers(depth)})
     injection = "concat" if on[0].injection == "concat" else "residual_norm"
     return dataclasses.replace(on[0], layers=tuple(layers), capacity=max(c.capacity for c in on),
-                               fgtb=True, injection=injection, beta=0.0, write_every=1)
+                               fgtb=True, injection=injection, beta=0.0, write_every=1,
+                               write_on="call")
 
 
 def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
@@ -115,6 +123,7 @@ def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
     capacity = np.full((n,), superset.capacity, np.int32)
     preserve = np.ones((n,), bool)
     every = np.ones((n,), np.int32)
+    act = np.zeros((n,), bool)
     for b, c in enumerate(rows):
         if not c.enabled:
             continue
@@ -130,6 +139,7 @@ def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
         capacity[b] = c.capacity
         preserve[b] = c.injection == "residual_norm"
         every[b] = c.write_every
+        act[b] = c.write_on == "act"
     return MemoryKnobs(layer_on=jnp.asarray(layer_on), beta=jnp.asarray(beta),
                        capacity=jnp.asarray(capacity), preserve_norm=jnp.asarray(preserve),
-                       write_every=jnp.asarray(every))
+                       write_every=jnp.asarray(every), write_act=jnp.asarray(act))

@@ -117,7 +117,8 @@ def init(
     )
 
 
-def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array, *, every: int = 1) -> KVMemory:
+def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array, *, every: int = 1,
+          keep: Array | None = None) -> KVMemory:
     """Appends frame ``t`` of every episode (FIFO ring: slot ``t % C``), then ``t += 1``.
 
     Args:
@@ -129,6 +130,11 @@ def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array, *, every
         in episodes whose ``t`` is a multiple of k, in slot ``(t // k) % C``; the others keep
         their memory bit for bit and only count the frame. A static int, or an int32 [B] array
         of per-episode strides (``MemoryKnobs.write_every``; values must be >= 1).
+      keep: None, or bool [B]: an episode with False does not store this frame (whatever its
+        stride says) and only counts it (``TempoFitConfig.write_on="act"``: a frame whose
+        chunk a hold commitment drops). The frame then goes to the episode's oldest slot (an
+        empty one first) instead of ``(t // k) % C``, so the memory still holds the newest C
+        frames it stored; without masked-out writes that is the same slot.
 
     Returns:
       The memory with slot ``t % C`` (``(t // k) % C``) of each storing episode overwritten
@@ -146,7 +152,13 @@ def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array, *, every
         every = check_positive_int("memory.write: every", every)
         store = None if every == 1 else mem.t % every == 0  # [B]; None: every episode stores
     rows = jnp.arange(b)
-    slot = (mem.t // every) % c  # [B]
+    if keep is None:
+        slot = (mem.t // every) % c  # [B]
+    else:
+        check_array("memory.write: keep", keep, (b,), jnp.bool_)
+        store = keep if store is None else store & keep
+        # the oldest slot, an empty one first: the ring order of the frames actually stored
+        slot = jnp.argmin(jnp.where(mem.slot_valid, mem.tau, -1), axis=1).astype(jnp.int32)
 
     def put(buf, new, ep_axis=0):
         """``buf[..., rows, slot]`` (episode axis ``ep_axis``) := new, where the episode stores."""
@@ -165,6 +177,14 @@ def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array, *, every
         token_valid=put(mem.token_valid, token_mask),
         t=mem.t + 1,
     )
+
+
+def newer_frames(mem: KVMemory) -> Array:
+    """int32 [B, C]: how many valid frames of the episode are newer than the one in each slot
+    (0 = its newest stored frame). ``newer_frames(mem) < c`` marks the newest ``c`` stored frames,
+    what a FIFO of ``c`` slots fed the same writes would hold (``MemoryKnobs.capacity``)."""
+    newer = (mem.tau[:, None, :] > mem.tau[:, :, None]) & mem.slot_valid[:, None, :]  # [B, C, C']
+    return newer.sum(-1).astype(jnp.int32)
 
 
 def reset(mem: KVMemory, done_mask: Array, *, zero_kv: bool = False) -> KVMemory:
