@@ -401,6 +401,57 @@ def test_hold_commit_executes_a_still_chunk_for_its_steps(env):
     assert not np.allclose(plain.actions[:MAX], res.actions[:MAX])  # the commitment changed what ran
 
 
+def test_takeover_learner_drives_under_its_hold_commit(env):
+    """``Takeover(hold_commit=...)``: before the switch the executed actions follow the learner
+    under the commitment rule (the grip labels name (call, offset), walked in NumPy as above,
+    the learner re-planning every HK steps), and the learner is told which calls act; the
+    labels stay the rollout policy's own every step."""
+    from tempofit_jax.envs.rollout import HoldCommit, Takeover, switch_steps
+
+    n_calls = math.ceil(MAX / HK)
+
+    def learner(state, obs):
+        chunk, new = _holding(state, obs)
+        return chunk, dict(new, acting=state["acting"].at[:, state["calls"][0]].set(obs["acting"]))
+
+    keys = jax.random.split(jax.random.key(5), B)
+    ds = {"calls": jnp.zeros(B, jnp.int32), "acting": jnp.zeros((B, n_calls), bool)}
+    ps = ({"calls": jnp.zeros(B, jnp.int32), "resets": jnp.zeros(B, jnp.int32)}, ds)
+    tk = Takeover(learner, replan_every=HK, max_switch=MAX, hold_commit=HoldCommit(HSTEPS, 0.15))
+    r = jax.device_get(make_rollout(env, _policy, B, replan_every=1, reset_fn=_reset, record=True, takeover=tk)(ps, keys))
+    sw = np.asarray(switch_steps(keys, MAX))
+    assert int(r.policy_state[1]["calls"][0]) == n_calls
+    checked = 0
+    for b in range(B):
+        t, c = 0, 0
+        while c < n_calls:
+            starts_still = (c + b) % 3 == 0
+            span = HSTEPS if starts_still else HK
+            assert r.policy_state[1]["acting"][b, c] and not r.policy_state[1]["acting"][b, c + 1:c + span // HK].any()
+            for j in range(min(span, n_calls * HK - t)):
+                if t < min(sw[b], MAX) and not r.done[t, b]:
+                    assert r.driven[t, b]
+                    np.testing.assert_allclose(r.executed[t, b, 3], 0.1 * c + 0.01 * j - 0.5, atol=1e-6)
+                    checked += int(j >= HK)  # an action from a committed chunk's second call
+                t += 1
+            c += span // HK
+    assert checked > 0
+    live = ~r.done
+    np.testing.assert_allclose(-r.actions[..., 2][live], np.broadcast_to(0.1 * np.arange(r.actions.shape[0])[:, None],
+                                                                        r.actions.shape[:2])[live], atol=1e-6)
+    with pytest.raises(ValueError, match="HoldCommit.steps must be a multiple of replan_every=2"):
+        make_rollout(env, _policy, B, replan_every=1, takeover=Takeover(learner, HK, hold_commit=HoldCommit(3)))
+    with pytest.raises(ValueError, match="Takeover.hold_commit must be a HoldCommit or None"):
+        make_rollout(env, _policy, B, replan_every=1, takeover=Takeover(learner, HK, hold_commit=4))
+    from tempofit_jax.train.configs import DataConfig
+
+    assert DataConfig(replan_every=1, takeover_episodes_per_task=2, takeover_hold_commit=10).takeover_commit() == HoldCommit(10, 0.15)
+    with pytest.raises(ValueError, match="DataConfig.takeover_hold_commit must be an int >= 0"):
+        DataConfig(takeover_hold_commit=-1)
+    with pytest.raises(ValueError, match="HoldCommit.steps must be a multiple of replan_every=2"):
+        DataConfig(takeover_hold_commit=3)
+
+
 def test_bad_hold_commit_raises(env):
     from tempofit_jax.envs.rollout import HoldCommit
     from tempofit_jax.eval.harness import EvalConfig

@@ -217,6 +217,12 @@ def test_takeover_learner_from_a_bundle(first_run):
 
     with pytest.raises(ValueError, match="needs a learner"):
         learner_takeover(TrainConfig(model="pi05_small_test", data=data), envs)
+    h = b.model.action_horizon  # the learner's hold commitment reaches its Takeover; N <= its horizon
+    committed = dataclasses.replace(cfg, data=dataclasses.replace(data, takeover_hold_commit=h - h % 2))
+    assert learner_takeover(committed, envs, echo=lambda s: None).for_env(env).hold_commit.steps == h - h % 2
+    too_long = dataclasses.replace(cfg, data=dataclasses.replace(data, takeover_hold_commit=h + 2 - h % 2))
+    with pytest.raises(ValueError, match=f"DataConfig.takeover_hold_commit must be at most {h}"):
+        learner_takeover(too_long, envs)
     envs64 = make_envs(tokenizer, get_config("pi05_small"), (TASK,), max_steps=15)
     with pytest.raises(ValueError, match="takes 32 px images"):
         learner_takeover(cfg, envs64)

@@ -89,12 +89,15 @@ class Takeover(NamedTuple):
     is called every ``replan_every`` control steps and the chunk's actions are executed in turn
     (as in an evaluation with that re-planning period). Each episode's switch step is drawn
     uniformly from ``0 ... max_switch`` with a key derived from its reset key (reproducible,
-    independent of its row in the batch); 0 is a plain expert episode.
+    independent of its row in the batch); 0 is a plain expert episode. ``hold_commit`` (a
+    :class:`HoldCommit`): the learner drives as an evaluation with that commitment would (its
+    observations then carry ``"acting"``), so the states it leads to are the protocol's.
     """
 
     policy_fn: Callable
     replan_every: int = 5
     max_switch: int = 100
+    hold_commit: "HoldCommit | None" = None
 
     def check(self) -> None:
         if not callable(self.policy_fn):
@@ -103,6 +106,11 @@ class Takeover(NamedTuple):
             raise ValueError(f"Takeover.replan_every must be >= 1, got {self.replan_every}")
         if self.max_switch < 0:
             raise ValueError(f"Takeover.max_switch must be >= 0, got {self.max_switch}")
+        if self.hold_commit is not None:
+            if not isinstance(self.hold_commit, HoldCommit):
+                raise ValueError(f"Takeover.hold_commit must be a HoldCommit or None, got "
+                                 f"{type(self.hold_commit).__name__}")
+            self.hold_commit.check(self.replan_every)
 
 
 class TemporalEnsemble(NamedTuple):
@@ -281,8 +289,9 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         recorded actions; ``policy_state`` is then the pair ``(policy_state, driver_state)``.
       ensemble: optional :class:`TemporalEnsemble` (needs ``replan_every=1``; not with
         ``takeover``): execute the weighted mean of the overlapping chunks' predictions.
-      hold_commit: optional :class:`HoldCommit` (not with ``ensemble`` or ``takeover``): execute
-        a chunk that starts with a hold for ``hold_commit.steps`` steps before re-planning.
+      hold_commit: optional :class:`HoldCommit` (not with ``ensemble`` or ``takeover``; a
+        takeover's learner has its own, ``Takeover.hold_commit``): execute a chunk that starts
+        with a hold for ``hold_commit.steps`` steps before re-planning.
     """
     if replan_every < 1:
         raise ValueError(f"rollout: replan_every must be >= 1, got {replan_every}")
@@ -303,7 +312,8 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         hold_commit.check(replan_every)
         if ensemble is not None or takeover is not None:
             raise ValueError("rollout: hold_commit does not combine with temporal ensembling or a takeover "
-                             "(both decide the executed actions themselves)")
+                             "(both decide the executed actions themselves; a takeover's learner commits "
+                             "with Takeover.hold_commit)")
     max_steps = env.max_steps if max_steps is None else int(max_steps)
     if not 1 <= max_steps <= env.max_steps:
         raise ValueError(
@@ -323,22 +333,29 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         return obs
 
     def drive(dz, ds, obs, done, labels):
-        """The takeover's step: refresh the learner's chunk every k steps, execute its action
-        where the episode is before its switch step, else the labels."""
-        i, buf, switch = dz
-        k = takeover.replan_every
+        """The takeover's step: refresh the learner's chunk every k steps (under its own hold
+        commitment, if any), execute its action where the episode is before its switch step,
+        else the labels."""
+        i, buf, switch, dhz = dz
+        k, hc = takeover.replan_every, takeover.hold_commit
 
-        def refresh(ds, buf):
-            c, ds = takeover.policy_fn(ds, obs)
+        def refresh(ds, buf, dhz):
+            dobs = obs if hc is None else dict(obs, acting=dhz[1] < k)
+            c, ds = takeover.policy_fn(ds, dobs)
             if c.ndim != 3 or c.shape[0] != n_episodes or c.shape[1] < k or c.shape[2] != adim:
                 raise ValueError(f"rollout: Takeover.policy_fn must return an action chunk of shape "
                                  f"[B={n_episodes}, AH >= {k}, {adim}], got {c.shape}")
-            return ds, c[:, :k].astype(jnp.float32)
+            if hc is not None:
+                if c.shape[1] < hc.steps:
+                    raise ValueError(f"rollout: Takeover.hold_commit.steps={hc.steps} > the learner's chunk "
+                                     f"horizon {c.shape[1]}")
+                c, dhz = hold_commit_step(hc, k, dhz, c)
+            return ds, c[:, :k].astype(jnp.float32), dhz
 
-        ds, buf = jax.lax.cond(i % k == 0, refresh, lambda ds, buf: (ds, buf), ds, buf)
+        ds, buf, dhz = jax.lax.cond(i % k == 0, refresh, lambda ds, buf, dhz: (ds, buf, dhz), ds, buf, dhz)
         driven = (i < switch) & ~done
         base = jnp.where(driven[:, None, None], buf[:, i % k][:, None], labels)
-        return (i + 1, buf, switch), ds, base, driven
+        return (i + 1, buf, switch, dhz), ds, base, driven
 
     def call(carry, _):
         states, ps, pz, dz, ez, hz = carry
@@ -412,7 +429,12 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         dz = None
         if takeover is not None:
             buf = jnp.zeros((n_episodes, takeover.replan_every, adim), jnp.float32)
-            dz = (jnp.zeros((), jnp.int32), buf, switch_steps(keys, takeover.max_switch))
+            dhz = None
+            if takeover.hold_commit is not None:  # the learner's horizon, from its output shape
+                dobs = dict(observe(states), acting=jnp.ones((n_episodes,), bool))
+                horizon = jax.eval_shape(takeover.policy_fn, policy_state[1], dobs)[0].shape[1]
+                dhz = hold_commit_init(n_episodes, horizon, adim)
+            dz = (jnp.zeros((), jnp.int32), buf, switch_steps(keys, takeover.max_switch), dhz)
         ez = None
         if ensemble is not None:  # the chunk horizon, from the policy's output shape
             horizon = jax.eval_shape(policy_fn, policy_state, observe(states))[0].shape[1]

@@ -96,6 +96,10 @@ class DataConfig:
       takeover_max_frac: switch steps are uniform in 0 ... ``takeover_max_frac`` x the task's
         step limit.
       takeover_replan_every: the learner's re-planning period while it drives (the evaluation's).
+      takeover_hold_commit: 0, or N: the learner drives under a hold commitment of N steps
+        (``envs.rollout.HoldCommit``, as ``scripts/evaluate.py --hold-commit N``), so that its
+        episodes reach the states an evaluation with that commitment reaches.
+      takeover_hold_tol: that commitment's translation norm below which a chunk starts at rest.
       takeover_resync: the labelling expert continues its plan from the state the learner left
         (``Task.resync``; every task but two_drawers infers it, that one keeps the expert's own
         index). Off, as in stage 5: after a learner skipped a waypoint, the labels keep steering
@@ -128,6 +132,8 @@ class DataConfig:
     takeover_policy: str | None = None
     takeover_max_frac: float = 0.5
     takeover_replan_every: int = EVAL_REPLAN_EVERY
+    takeover_hold_commit: int = 0
+    takeover_hold_tol: float = 0.15
     takeover_resync: bool = True
     expert_holds: str = "count"
     supersample: int = 1
@@ -165,6 +171,20 @@ class DataConfig:
             raise ValueError(f"DataConfig.supersample must be in [1, 4], got {self.supersample}")
         if self.takeover_replan_every < 1:
             raise ValueError(f"DataConfig.takeover_replan_every must be >= 1, got {self.takeover_replan_every}")
+        if (isinstance(self.takeover_hold_commit, bool) or not isinstance(self.takeover_hold_commit, int)
+                or self.takeover_hold_commit < 0):
+            raise ValueError(f"DataConfig.takeover_hold_commit must be an int >= 0 (0 = off), got "
+                             f"{self.takeover_hold_commit!r}")
+        if self.takeover_hold_commit:
+            self.takeover_commit().check(self.takeover_replan_every)
+
+    def takeover_commit(self):
+        """The learner's ``HoldCommit`` while it drives (None: no commitment)."""
+        if not self.takeover_hold_commit:
+            return None
+        from tempofit_jax.envs.rollout import HoldCommit
+
+        return HoldCommit(self.takeover_hold_commit, self.takeover_hold_tol)
 
     def perturbation(self):
         """The demos' ``ActionPerturbation`` (None for clean demos)."""

@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from tempofit_jax.envs.expert import expert_state, make_expert
-from tempofit_jax.envs.rollout import ActionPerturbation, Takeover, check_demo_perturbation, make_rollout
+from tempofit_jax.envs.rollout import ActionPerturbation, HoldCommit, Takeover, check_demo_perturbation, make_rollout
 from tempofit_jax.train.data import FrameData, make_frame_data
 
 
@@ -55,7 +55,8 @@ class LearnerTakeover:
     episodes_per_task: takeover episodes simulated per task; replan_every: the learner's
     re-planning period; max_frac: switch steps are uniform in ``0 ... max_frac * max_steps``
     of the task's env; resync: the labelling expert resyncs its plan to the state
-    (``envs.expert.make_expert(resync=True)``).
+    (``envs.expert.make_expert(resync=True)``); hold_commit: None, or the learner's
+    ``envs.rollout.HoldCommit`` while it drives.
     """
 
     policy_fn: Callable
@@ -64,6 +65,7 @@ class LearnerTakeover:
     replan_every: int = 5
     max_frac: float = 0.5
     resync: bool = True
+    hold_commit: HoldCommit | None = None
 
     def __post_init__(self):
         if self.episodes_per_task < 1:
@@ -72,7 +74,8 @@ class LearnerTakeover:
             raise ValueError(f"LearnerTakeover.max_frac must be in [0, 1], got {self.max_frac}")
 
     def for_env(self, env) -> Takeover:
-        return Takeover(self.policy_fn, self.replan_every, int(round(self.max_frac * env.max_steps)))
+        return Takeover(self.policy_fn, self.replan_every, int(round(self.max_frac * env.max_steps)),
+                        self.hold_commit)
 
 
 _TAKEOVER_SEED_SALT = 0x7A4E0

@@ -157,11 +157,15 @@ def learner_takeover(cfg, envs: dict, echo=print):
     def init_state(n, key):
         return params, policy.init_state(n, key), jnp.zeros((n,), bool)
 
-    echo(f"takeover learner: {path} (memoryless, re-plans every {d.takeover_replan_every} steps, "
+    if d.takeover_hold_commit > bundle.model.action_horizon:
+        raise ValueError(f"DataConfig.takeover_hold_commit must be at most {bundle.model.action_horizon} (the "
+                         f"learner's action horizon: a commitment runs one chunk), got {d.takeover_hold_commit}")
+    commit = "" if not d.takeover_hold_commit else f", commits {d.takeover_hold_commit} steps to a hold"
+    echo(f"takeover learner: {path} (memoryless, re-plans every {d.takeover_replan_every} steps{commit}, "
          f"switch <= {d.takeover_max_frac:g} of each task's step limit, expert resync "
          f"{'on' if d.takeover_resync else 'off'})")
     return LearnerTakeover(policy_fn, init_state, d.takeover_episodes_per_task, d.takeover_replan_every,
-                           d.takeover_max_frac, d.takeover_resync)
+                           d.takeover_max_frac, d.takeover_resync, d.takeover_commit())
 
 
 def load_extra_demos(paths, envs: dict, spec: "FrameSpec") -> list[FrameData]:
