@@ -1,7 +1,6 @@
 """Shared by the expert tests: replay the expert's planner one step at a time on recorded states."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from tempofit_jax.envs.expert import _plan_one, expert_state, seen
@@ -14,9 +13,15 @@ def replay_expert_plan(env, res, holds: str = "count") -> int:
     of targets at a held waypoint). Returns how often ``Task.resync`` would have moved the plan
     position on the way (0: resync is a fixed point of the expert's own episodes)."""
     task = env.task
-    plan = jax.jit(jax.vmap(lambda inf, i, c, p, k: _plan_one(task, env.config.max_delta, 1, 1, False,
-                                                               inf, i, c, holds, p, k)))
-    sync = jax.jit(jax.vmap(task.resync))
+    plan1 = lambda inf, i, c, p, k: _plan_one(task, env.config.max_delta, 1, 1, False, inf, i, c, holds, p, k)
+
+    @jax.jit
+    def step(info, idx, count, prev, calm):  # one dispatch per recorded step
+        i2, c2 = jax.vmap(task.resync)(info, idx, count)
+        a, idx2, count2, calm2 = jax.vmap(plan1)(info, idx, count, prev, calm)
+        moved = (i2 != idx) | (c2 != count)
+        return moved, a[:, 0], idx2, count2, calm2, jax.vmap(seen)(info)
+
     state = expert_state(res.actions.shape[1])
     idx, count, prev, calm = state["idx"], state["count"], state["prev"], state["calm"]
     moved = 0
@@ -24,11 +29,9 @@ def replay_expert_plan(env, res, holds: str = "count") -> int:
         live = ~np.asarray(res.done[t])
         if not live.any():
             break
-        info = jax.tree.map(lambda x: jnp.asarray(x[t]), res.info)
-        i2, c2 = jax.device_get(sync(info, idx, count))
-        moved += int(((i2 != np.asarray(idx)) | (c2 != np.asarray(count)))[live].sum())
-        a, idx, count, calm = plan(info, idx, count, prev, calm)
-        prev = jax.vmap(seen)(info)
-        np.testing.assert_allclose(np.asarray(a)[:, 0][live], res.actions[t][live], atol=1e-3,
+        info = jax.tree.map(lambda x: np.asarray(x[t]), res.info)
+        mv, a, idx, count, calm, prev = step(info, idx, count, prev, calm)
+        moved += int(np.asarray(mv)[live].sum())
+        np.testing.assert_allclose(np.asarray(a)[live], res.actions[t][live], atol=1e-3,
                                    err_msg=f"replayed plan differs at step {t}")
     return moved

@@ -28,13 +28,48 @@ DIFFERENT = 4.0
 
 TASKS = [t for t in TASK_NAMES if t != "two_in_bin_open"]
 
+# Control steps recorded per task: the longest of the B expert episodes (79-85, 88-91, 191-208,
+# 162-174, 207-214, 121-144 steps here) plus at least 10 steps (two policy calls) of finished,
+# frozen episode, rounded up to whole calls of 5 steps. The tasks' own limits (130, 140, 260,
+# 190, 300, 170) would record 20-85 more frozen steps per episode. An episode that needed more
+# than its budget (but no more than ``env.max_steps``) fails ``test_expert_succeeds``: raise it.
+BUDGET = {"stove_toggle": 95, "button_sequence": 105, "cup_shell_game": 220, "return_to_pad": 185,
+          "two_drawers": 225, "two_in_bin": 155}
+
+
+def _distinct_scenes(env, keys):
+    """The reset keys of ``keys`` [B] that sample different scenes: (the first row of each scene,
+    and for every row the index of its scene among those). With position jitter 0 many of the B
+    keys draw the same scene (the same slots, pads, drawer); the env and the expert are
+    deterministic and each episode of a batch runs on its own, so rows with the same sampled
+    scene (bit for bit: qpos and every info leaf) play the same episode."""
+    qpos0 = jnp.asarray(env.mj_model.qpos0, jnp.float32)
+    sample = jax.jit(jax.vmap(lambda k: env.task.sample(k, env.view, env.config, qpos0)))
+    leaves = [np.asarray(x) for x in jax.tree.leaves(jax.device_get(sample(keys)))]
+    seen = {}
+    scene = [seen.setdefault(b"".join(np.ascontiguousarray(x[b]).tobytes() for x in leaves), len(seen))
+             for b in range(keys.shape[0])]
+    return np.array([scene.index(i) for i in range(len(seen))]), np.array(scene)
+
 
 @pytest.fixture(scope="module", params=TASKS)
 def run(request):
+    """The B = 8 expert episodes of reset keys ``split(key(7), B)``: each distinct scene is run
+    once and its episode is copied to the rows that drew it, so every test sees all B episodes."""
     env = make_env(EnvConfig(task=request.param, image_size=RES, position_jitter=0.0))
     pf, rf = make_expert(env, 5)
-    roll = make_rollout(env, pf, B, reset_fn=rf, privileged=True, record=True)
-    res = jax.device_get(roll(expert_state(B), jax.random.key(7)))
+    keys = jax.random.split(jax.random.key(7), B)
+    first, scene = _distinct_scenes(env, keys)
+    n = first.size
+    roll = make_rollout(env, pf, n, reset_fn=rf, privileged=True, record=True,
+                        max_steps=BUDGET[request.param])
+    res = jax.device_get(roll(expert_state(n), keys[first]))
+    rows, steps = (lambda x: np.asarray(x)[scene]), (lambda x: np.asarray(x)[:, scene])
+    res = res._replace(success=rows(res.success), length=rows(res.length),
+                       final_state=jax.tree.map(rows, res.final_state),
+                       policy_state=jax.tree.map(rows, res.policy_state),
+                       **{k: jax.tree.map(steps, getattr(res, k))
+                          for k in ("frames", "actions", "done", "proprio", "info", "executed")})
     return env, res
 
 
@@ -62,7 +97,8 @@ def _near(x, y, tol=2e-3):
 
 def test_expert_succeeds(run):
     env, res = run
-    assert res.success.sum() >= B - 1, (env.config.task, res.success, res.length)
+    assert res.success.sum() >= B - 1, (env.config.task, res.success, res.length,
+                                         f"recorded {res.actions.shape[0]} steps (BUDGET)")
     assert np.all(res.length[res.success] <= env.max_steps)
 
 
@@ -91,8 +127,10 @@ def test_observation_contract(run):
     # proprio is the hand position and finger offset (privileged info agrees)
     np.testing.assert_allclose(res.proprio[..., :3], res.info["hand"], atol=1e-6)
     np.testing.assert_allclose(res.proprio[..., 3], res.info["fingers"].mean(-1), atol=1e-6)
-    # images actually vary over an episode (the renderer sees the hand move)
-    assert _diff(res, (0, 0), (T // 3, 0)) > DIFFERENT
+    # images actually vary over an episode (the renderer sees the hand move), a third of the way
+    # through the task's full-length recording (its own step limit, in whole 5-step calls)
+    t = -(-env.max_steps // 5) * 5 // 3
+    assert t < T and _diff(res, (0, 0), (t, 0)) > DIFFERENT
 
 
 def test_finished_episodes_stop(run):
@@ -104,6 +142,11 @@ def test_finished_episodes_stop(run):
         if L + 1 < res.actions.shape[0]:
             np.testing.assert_array_equal(res.proprio[L:, b], np.broadcast_to(res.proprio[L, b],
                                                                              res.proprio[L:, b].shape))
+        if L < res.actions.shape[0]:  # frozen to the end: the views, the privileged state, the final state
+            for x in (*res.frames.values(), *res.info.values()):
+                np.testing.assert_array_equal(x[L:, b], np.broadcast_to(x[L, b], x[L:, b].shape))
+            np.testing.assert_array_equal(res.final_state.obs["proprio"][b], res.proprio[L, b])
+            assert int(res.final_state.metrics["length"][b]) == L
 
 
 def test_resync_is_a_fixed_point_of_the_experts_own_plan(run):
