@@ -360,6 +360,26 @@ def _holding(state, obs):
     return chunk, dict(state, calls=state["calls"] + 1)
 
 
+def _logging_holding(state, obs):
+    """_holding, also logging the rollout's ``acting`` mask of each call in ``state["acting"]``."""
+    chunk, new = _holding(state, obs)
+    return chunk, dict(new, acting=state["acting"].at[:, state["calls"][0]].set(obs["acting"]))
+
+
+def _commit_walk(b, n_calls, acting):
+    """The commitment rule for episode b of ``_holding`` (re-plan every HK, commit HSTEPS), in
+    NumPy: yields (step t, call c, offset j) of every executed action, after checking that the
+    logged ``acting`` [B, n_calls] marks the call whose chunk runs and none it commits over."""
+    t, c = 0, 0
+    while c < n_calls:
+        span = HSTEPS if (c + b) % 3 == 0 else HK
+        assert acting[b, c] and not acting[b, c + 1:c + span // HK].any()
+        for j in range(min(span, n_calls * HK - t)):
+            yield t, c, j
+            t += 1
+        c += span // HK
+
+
 def test_hold_commit_executes_a_still_chunk_for_its_steps(env):
     """With HoldCommit(steps=4) and re-planning every 2 steps, a chunk that starts still runs
     its actions 0..3 over two calls (the second call's chunk is dropped for that episode); any
@@ -368,34 +388,21 @@ def test_hold_commit_executes_a_still_chunk_for_its_steps(env):
     from tempofit_jax.envs.rollout import HoldCommit
 
     n_calls = math.ceil(MAX / HK)
-
-    def logging(state, obs):  # _holding, also logging the rollout's `acting` mask per call
-        chunk, new = _holding(state, obs)
-        return chunk, dict(new, acting=state["acting"].at[:, state["calls"][0]].set(obs["acting"]))
-
-    run = make_rollout(env, logging, B, replan_every=HK, record=True, hold_commit=HoldCommit(HSTEPS, 0.15))
+    run = make_rollout(env, _logging_holding, B, replan_every=HK, record=True, hold_commit=HoldCommit(HSTEPS, 0.15))
     res = jax.device_get(run({"calls": jnp.zeros(B, jnp.int32), "acting": jnp.zeros((B, n_calls), bool)},
                              jax.random.key(5)))
     assert np.all(res.policy_state["calls"] == n_calls)
-    committed_calls = 0
+    committed = set()
     for b in range(B):
-        t, c = 0, 0
-        while c < n_calls:
-            starts_still = (c + b) % 3 == 0
-            span = HSTEPS if starts_still else HK
-            # the policy is told which calls' chunks run: this one, not the ones it commits over
-            assert res.policy_state["acting"][b, c]
-            assert not res.policy_state["acting"][b, c + 1:c + span // HK].any()
-            for j in range(min(span, n_calls * HK - t)):
-                if res.done[t, b]:
-                    break
-                np.testing.assert_allclose(res.actions[t, b, 3], 0.1 * c + 0.01 * j - 0.5, atol=1e-6)
-                still = starts_still and j < 2
-                np.testing.assert_allclose(res.actions[t, b, 0], 0.0 if still else 0.4, atol=1e-6)
-                t += 1
-            committed_calls += starts_still
-            c += span // HK
-    assert committed_calls >= B  # every episode met a still chunk at least once
+        for t, c, j in _commit_walk(b, n_calls, res.policy_state["acting"]):
+            if res.done[t, b]:
+                continue
+            np.testing.assert_allclose(res.actions[t, b, 3], 0.1 * c + 0.01 * j - 0.5, atol=1e-6)
+            still = (c + b) % 3 == 0 and j < 2
+            np.testing.assert_allclose(res.actions[t, b, 0], 0.0 if still else 0.4, atol=1e-6)
+            if j >= HK:
+                committed.add(b)
+    assert committed == set(range(B))  # every episode ran a committed chunk past its first call
     plain = jax.device_get(make_rollout(env, _holding, B, replan_every=HK, record=True)(
         {"calls": jnp.zeros(B, jnp.int32)}, jax.random.key(5)))
     assert not np.allclose(plain.actions[:MAX], res.actions[:MAX])  # the commitment changed what ran
@@ -409,11 +416,7 @@ def test_takeover_learner_drives_under_its_hold_commit(env):
     from tempofit_jax.envs.rollout import HoldCommit, Takeover, switch_steps
 
     n_calls = math.ceil(MAX / HK)
-
-    def learner(state, obs):
-        chunk, new = _holding(state, obs)
-        return chunk, dict(new, acting=state["acting"].at[:, state["calls"][0]].set(obs["acting"]))
-
+    learner = _logging_holding
     keys = jax.random.split(jax.random.key(5), B)
     ds = {"calls": jnp.zeros(B, jnp.int32), "acting": jnp.zeros((B, n_calls), bool)}
     ps = ({"calls": jnp.zeros(B, jnp.int32), "resets": jnp.zeros(B, jnp.int32)}, ds)
@@ -423,18 +426,11 @@ def test_takeover_learner_drives_under_its_hold_commit(env):
     assert int(r.policy_state[1]["calls"][0]) == n_calls
     checked = 0
     for b in range(B):
-        t, c = 0, 0
-        while c < n_calls:
-            starts_still = (c + b) % 3 == 0
-            span = HSTEPS if starts_still else HK
-            assert r.policy_state[1]["acting"][b, c] and not r.policy_state[1]["acting"][b, c + 1:c + span // HK].any()
-            for j in range(min(span, n_calls * HK - t)):
-                if t < min(sw[b], MAX) and not r.done[t, b]:
-                    assert r.driven[t, b]
-                    np.testing.assert_allclose(r.executed[t, b, 3], 0.1 * c + 0.01 * j - 0.5, atol=1e-6)
-                    checked += int(j >= HK)  # an action from a committed chunk's second call
-                t += 1
-            c += span // HK
+        for t, c, j in _commit_walk(b, n_calls, r.policy_state[1]["acting"]):
+            if t < min(sw[b], MAX) and not r.done[t, b]:
+                assert r.driven[t, b]
+                np.testing.assert_allclose(r.executed[t, b, 3], 0.1 * c + 0.01 * j - 0.5, atol=1e-6)
+                checked += int(j >= HK)  # an action from a committed chunk's second call
     assert checked > 0
     live = ~r.done
     np.testing.assert_allclose(-r.actions[..., 2][live], np.broadcast_to(0.1 * np.arange(r.actions.shape[0])[:, None],
