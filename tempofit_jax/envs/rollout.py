@@ -422,6 +422,12 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
             raise ValueError(f"rollout: got {rng.shape[0]} reset keys for {n_episodes} episodes")
         keys = rng if per_row else jax.random.split(rng, n_episodes)
         states = reset_b(keys)
+
+        def commit_init(fn, state):
+            """An empty commitment for ``fn``'s chunks (its horizon from its output shape; the
+            observations of a committing policy carry the acting mask)."""
+            obs = dict(observe(states), acting=jnp.ones((n_episodes,), bool))
+            return hold_commit_init(n_episodes, jax.eval_shape(fn, state, obs)[0].shape[1], adim)
         pz = None
         if perturb is not None:
             pkeys = jax.vmap(lambda k: jax.random.fold_in(k, _PERTURB_SALT))(keys)
@@ -429,21 +435,13 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         dz = None
         if takeover is not None:
             buf = jnp.zeros((n_episodes, takeover.replan_every, adim), jnp.float32)
-            dhz = None
-            if takeover.hold_commit is not None:  # the learner's horizon, from its output shape
-                dobs = dict(observe(states), acting=jnp.ones((n_episodes,), bool))
-                horizon = jax.eval_shape(takeover.policy_fn, policy_state[1], dobs)[0].shape[1]
-                dhz = hold_commit_init(n_episodes, horizon, adim)
+            dhz = None if takeover.hold_commit is None else commit_init(takeover.policy_fn, policy_state[1])
             dz = (jnp.zeros((), jnp.int32), buf, switch_steps(keys, takeover.max_switch), dhz)
         ez = None
         if ensemble is not None:  # the chunk horizon, from the policy's output shape
             horizon = jax.eval_shape(policy_fn, policy_state, observe(states))[0].shape[1]
             ez = ensemble_init(n_episodes, horizon, adim)
-        hz = None
-        if hold_commit is not None:  # (the calls' observations carry the acting mask)
-            obs = dict(observe(states), acting=jnp.ones((n_episodes,), bool))
-            horizon = jax.eval_shape(policy_fn, policy_state, obs)[0].shape[1]
-            hz = hold_commit_init(n_episodes, horizon, adim)
+        hz = None if hold_commit is None else commit_init(policy_fn, policy_state)
         (states, ps, _, _, _, _), out = jax.lax.scan(call, (states, policy_state, pz, dz, ez, hz), None,
                                                      length=n_calls)
         frames = actions = dones = proprio = info = executed = driven = None
