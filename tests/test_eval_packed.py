@@ -1,5 +1,9 @@
 """Packed evaluation and the frame-stacking variant of the harness (split from
-``test_eval_harness.py`` so the two compile-heavy modules run on different test workers)."""
+``test_eval_harness.py`` so the two compile-heavy modules run on different test workers).
+
+The frame-stacking test comes last: its memoryless reference is the same program that
+``test_eval_harness.py`` compiles first on the other worker, so by then it is a persistent
+compilation-cache hit instead of a second compile of it at the same moment."""
 
 from __future__ import annotations
 
@@ -10,27 +14,6 @@ import pytest
 from eval_common import CFG, TASK, TF, _recorded_actions, bundle, cache, env  # noqa: F401 (fixtures)
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.eval.harness import evaluate
-
-
-def test_frame_stacking_variant(bundle, env, cache):
-    """``FrameStacking(k)`` runs the frozen policy on its last k frames: at the first call the
-    past frames are masked, so it acts as the memoryless policy (to rounding: the masked camera
-    tokens only change reduction lengths); from the second call on it sees frame t-1 and acts
-    differently. It gets its own rollout, never the memoryless twin of a TempoFit one."""
-    from tempofit_jax.eval.variants import FrameStacking, describe
-
-    ml, _ = _recorded_actions(cache.get(bundle, env, MEMORYLESS, CFG), False)
-    fs_runner = cache.get(bundle, env, FrameStacking(2), CFG)
-    assert fs_runner.policy.frame_stack == 2 and not fs_runner.policy.tempofit.enabled
-    fs, _ = _recorded_actions(fs_runner, False)
-    k = CFG.replan_every
-    np.testing.assert_allclose(fs[:k], ml[:k], atol=1e-4)
-    assert np.abs(fs[k:] - ml[k:]).max() > 1e-3
-    res = evaluate(bundle, {"fs2": FrameStacking(2)}, CFG, envs={TASK: env}, runners=cache)
-    assert res["fs2"][TASK] == fs_runner.run(seed=CFG.seed)[0]  # its own rollout (not a wiped twin)
-    assert "frame stacking" in describe(FrameStacking(2), 4)
-    with pytest.raises(ValueError, match="k must be >= 2"):
-        FrameStacking(1)
 
 
 def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
@@ -149,3 +132,24 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
                      envs={TASK: env}, echo=printed.append, runners=cache)
     assert sr2.score == "success" and "score: success" in printed[0] and len(cache) == n_before + 1
     assert json.loads((tmp_path / "s2" / "search.json").read_text())["score"] == "success"
+
+
+def test_frame_stacking_variant(bundle, env, cache):
+    """``FrameStacking(k)`` runs the frozen policy on its last k frames: at the first call the
+    past frames are masked, so it acts as the memoryless policy (to rounding: the masked camera
+    tokens only change reduction lengths); from the second call on it sees frame t-1 and acts
+    differently. It gets its own rollout, never the memoryless twin of a TempoFit one."""
+    from tempofit_jax.eval.variants import FrameStacking, describe
+
+    ml, _ = _recorded_actions(cache.get(bundle, env, MEMORYLESS, CFG), False)
+    fs_runner = cache.get(bundle, env, FrameStacking(2), CFG)
+    assert fs_runner.policy.frame_stack == 2 and not fs_runner.policy.tempofit.enabled
+    fs, _ = _recorded_actions(fs_runner, False)
+    k = CFG.replan_every
+    np.testing.assert_allclose(fs[:k], ml[:k], atol=1e-4)
+    assert np.abs(fs[k:] - ml[k:]).max() > 1e-3
+    res = evaluate(bundle, {"fs2": FrameStacking(2)}, CFG, envs={TASK: env}, runners=cache)
+    assert res["fs2"][TASK] == fs_runner.run(seed=CFG.seed)[0]  # its own rollout (not a wiped twin)
+    assert "frame stacking" in describe(FrameStacking(2), 4)
+    with pytest.raises(ValueError, match="k must be >= 2"):
+        FrameStacking(1)
