@@ -248,3 +248,59 @@ def test_compare_seed_sets_pools_every_pair_and_refuses_double_counting():
     assert [r["task"] for r in rows_cut] == ["stove_toggle", "all"]
     with pytest.raises(ValueError, match="pair 0: the other run has no variant 'tempofit'"):
         compare_seed_sets([pairs[0], pairs[1]], other_variant="tempofit")
+
+
+def test_failure_modes_split_timeouts_from_early_endings():
+    """Where both runs record their step limits, compare_runs (and the pooled compare_seed_sets)
+    split each run's failures into timeouts (length = limit) and early endings (a failure
+    condition before the limit), with the paired split of the latter; numpy on the arrays is the
+    reference. An episode longer than its limit is refused."""
+    import numpy as np
+
+    from tempofit_jax.eval.merge import compare_runs, compare_seed_sets, failure_table
+    from tempofit_jax.eval.results import failure_split
+
+    rng = np.random.default_rng(5)
+    limit = {"stove_toggle": 30, "two_in_bin": 40}
+
+    def cell(t, n, lim):
+        ok = rng.random(n) < 0.4
+        length = np.where(rng.random(n) < 0.5, lim, rng.integers(3, lim, n))
+        length = np.where(ok, rng.integers(3, lim + 1, n), length)
+        goals = np.where(ok, 3, rng.integers(0, 3, n))
+        return TaskResult(t, tuple(map(bool, ok)), tuple(map(int, length)), tuple(map(int, goals)), 3)
+
+    def run(seed, lims):
+        return ({"memoryless": {t: cell(t, 9, lims[t]) for t in limit}},
+                {"seed": seed, "packed": True, "max_steps": dict(lims)})
+
+    other_lim = {t: 2 * l for t, l in limit.items()}  # the other run ran twice the limits
+    pairs = [(run(s, limit), run(s, other_lim)) for s in (10000, 20000)]
+    for rows, sets in ((compare_runs(*pairs[0]), pairs[:1]), (compare_seed_sets(pairs)[0], pairs)):
+        ref = {}
+        for ti, t in enumerate(limit):
+            masks = []
+            for k, lims in ((0, limit), (1, other_lim)):
+                ok = np.concatenate([np.asarray(p[k][0]["memoryless"][t].success) for p in sets])
+                ln = np.concatenate([np.asarray(p[k][0]["memoryless"][t].length) for p in sets])
+                masks.append((~ok & (ln == lims[t]), ~ok & (ln < lims[t])))
+            ref[t] = masks
+            r = rows[ti]
+            assert r["timeouts"] == (int(masks[0][0].sum()), int(masks[1][0].sum()))
+            assert r["early"] == (int(masks[0][1].sum()), int(masks[1][1].sum()))
+            assert (r["early_more"], r["early_fewer"]) == (int((masks[1][1] & ~masks[0][1]).sum()),
+                                                           int((masks[0][1] & ~masks[1][1]).sum()))
+            assert r["p_early"] == pytest.approx(_brute_sign_p(r["early_more"], r["early_fewer"]))
+            assert r["base"].successes + sum(r["timeouts"][:1]) + r["early"][0] == r["base"].n
+        assert rows[-1]["early"] == tuple(sum(rows[i]["early"][k] for i in range(2)) for k in (0, 1))
+        assert rows[-1]["early_more"] == rows[0]["early_more"] + rows[1]["early_more"]
+        table = failure_table(rows, "a", "b")
+        assert f"| all | {rows[-1]['base'].successes} / {rows[-1]['timeouts'][0]} / {rows[-1]['early'][0]} |" in table
+    # no step limits recorded: no failure modes, no table
+    bare = [((res, {"seed": m["seed"], "packed": True}), o) for (res, m), o in pairs[:1]]
+    assert "early" not in compare_runs(*bare[0])[0] and failure_table(compare_runs(*bare[0])) == ""
+    r0 = TaskResult("two_in_bin", (False, True), (41, 12))
+    with pytest.raises(ValueError, match=r"failure_split\(two_in_bin\): episode lengths up to 41 exceed the step limit 40"):
+        failure_split(r0, 40)
+    with pytest.raises(ValueError, match="limit must be an int >= 1, got 0"):
+        failure_split(r0, 0)

@@ -16,8 +16,10 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+
 from tempofit_jax.envs.config import TASK_NAMES
-from tempofit_jax.eval.results import Results, TaskResult, results_from_json
+from tempofit_jax.eval.results import Results, TaskResult, failure_split, results_from_json
 
 
 def read_results(path: str | os.PathLike) -> tuple[Results, dict]:
@@ -105,19 +107,57 @@ def compare_runs(base: tuple[Results, dict], other: tuple[Results, dict], *, var
     if not tasks:
         raise ValueError(f"compare_runs: no task in both runs ({sorted(tb)} vs {sorted(to)})")
     rows, more_all, fewer_all, won_all, lost_all = [], 0, 0, 0, 0
+    lim_b, lim_o = mb.get("max_steps") or {}, mo.get("max_steps") or {}
+    modes = all(t in lim_b and t in lim_o for t in tasks)  # both runs record every task's step limit
+    splits = {}
     for t in tasks:
         more, fewer = paired_subgoals(tb[t], to[t])
         won, lost = paired_successes(tb[t], to[t])
         more_all, fewer_all, won_all, lost_all = more_all + more, fewer_all + fewer, won_all + won, lost_all + lost
         rows.append({"task": t, "base": tb[t], "other": to[t], "more": more, "fewer": fewer,
                      "p": sign_test(more, fewer), "won": won, "lost": lost, "p_success": sign_test(won, lost)})
+        if modes:
+            splits[t] = (failure_split(tb[t], int(lim_b[t])), failure_split(to[t], int(lim_o[t])))
+            rows[-1].update(_failure_modes(*splits[t]))
 
     rows.append({"task": "all", "base": pooled(tb, tasks), "other": pooled(to, tasks), "more": more_all, "fewer": fewer_all,
                  "p": sign_test(more_all, fewer_all), "won": won_all, "lost": lost_all,
                  "p_success": sign_test(won_all, lost_all),
                  "base_subgoal_frac": sum(tb[t].subgoal_frac for t in tasks) / len(tasks),
                  "other_subgoal_frac": sum(to[t].subgoal_frac for t in tasks) / len(tasks)})
+    if modes:
+        cat = lambda i, j: np.concatenate([splits[t][i][j] for t in tasks])  # noqa: E731
+        rows[-1].update(_failure_modes((cat(0, 0), cat(0, 1)), (cat(1, 0), cat(1, 1))))
     return rows
+
+
+def _failure_modes(base: tuple, other: tuple) -> dict:
+    """Row fields of the failure modes of one paired cell, from :func:`failure_split` masks
+    (timed out, ended early) of each run: counts of each, and the paired split of ended-early
+    failures ("early_more": episodes only the other run ended early; "early_fewer": only the
+    base) with its sign test."""
+    from tempofit_jax.eval.wilson import sign_test
+
+    (tb, eb), (to, eo) = base, other
+    more, fewer = int((eo & ~eb).sum()), int((eb & ~eo).sum())
+    return {"timeouts": (int(tb.sum()), int(to.sum())), "early": (int(eb.sum()), int(eo.sum())),
+            "early_more": more, "early_fewer": fewer, "p_early": sign_test(more, fewer)}
+
+
+def failure_table(rows: list[dict], base_name: str = "base", other_name: str = "other") -> str:
+    """Markdown table of the failure modes in :func:`compare_runs` rows (empty when the runs
+    did not record their step limits): per run, successes / timeouts / failures the task ended
+    before its limit, and the paired split of the last."""
+    if not rows or "early" not in rows[-1]:
+        return ""
+    out = [f"| task | {base_name}: solved / timed out / ended early | {other_name}: solved / timed out / ended "
+           f"early | ended early, paired (only {other_name} / only {base_name}, p) |", "|---|---|---|---|"]
+    for r in rows:
+        b, o = r["base"], r["other"]
+        out.append(f"| {r['task']} | {b.successes} / {r['timeouts'][0]} / {r['early'][0]} | {o.successes} / "
+                   f"{r['timeouts'][1]} / {r['early'][1]} | +{r['early_more']} / −{r['early_fewer']} "
+                   f"({r['p_early']:.3g}) |")
+    return "\n".join(out)
 
 
 def comparison_table(rows: list[dict], base_name: str = "base", other_name: str = "other") -> str:
@@ -266,7 +306,9 @@ def pool_seed_sets(parts: list[tuple[Results, dict]], *, variant_order=None, tas
             out[v][t] = TaskResult(t, tuple(x for r in rs for x in r.success), tuple(x for r in rs for x in r.length),
                                    tuple(x for r in rs for x in r.subgoals) if keep_sub else (),
                                    n_sub.pop() if keep_sub else 0)
+    limits = {t: l for _, m in parts for t, l in (m.get("max_steps") or {}).items() if t in tasks}
     meta = {"seeds": seeds, "parts": len(parts), "packed": next(iter(plans))[1],
+            **({"max_steps": limits} if set(limits) == set(tasks) else {}),
             "episodes_per_task": sorted({r.n for per in out.values() for r in per.values()}),
             "episodes_per_seed": {str(s): sorted({r.n for per in sets[s].values() for r in per.values()}) for s in seeds}}
     return out, meta

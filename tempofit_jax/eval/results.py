@@ -104,6 +104,21 @@ def paired_successes(base: TaskResult, other: TaskResult) -> tuple[int, int]:
                          tuple(map(bool, other.success)))
 
 
+def failure_split(r: TaskResult, limit: int) -> tuple[np.ndarray, np.ndarray]:
+    """(timed out, ended early): bool [N] masks of the failed episodes of ``r`` that ran to the
+    task's step limit ``limit``, and of those the task ended before it by a failure condition
+    (e.g. "done" pressed at a wrong count, a third cube in the bin). A failure condition met at
+    the very last step counts as a timeout. Refused: a limit below 1, an episode longer than
+    the limit (the result is not of that limit)."""
+    if isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+        raise ValueError(f"failure_split({r.task}): limit must be an int >= 1, got {limit!r}")
+    length, ok = np.asarray(r.length), np.asarray(r.success, bool)
+    if (length > limit).any():
+        raise ValueError(f"failure_split({r.task}): episode lengths up to {int(length.max())} exceed the "
+                         f"step limit {limit}; pass the limit the episodes ran under")
+    return ~ok & (length >= limit), ~ok & (length < limit)
+
+
 def pooled(results: dict[str, TaskResult], tasks=None) -> TaskResult:
     """All episodes of the given tasks (default: all) pooled into one ``TaskResult`` ("mean")."""
     tasks = list(results) if tasks is None else list(tasks)
