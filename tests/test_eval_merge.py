@@ -291,7 +291,7 @@ def test_failure_modes_split_timeouts_from_early_endings():
             assert (r["early_more"], r["early_fewer"]) == (int((masks[1][1] & ~masks[0][1]).sum()),
                                                            int((masks[0][1] & ~masks[1][1]).sum()))
             assert r["p_early"] == pytest.approx(_brute_sign_p(r["early_more"], r["early_fewer"]))
-            assert r["base"].successes + sum(r["timeouts"][:1]) + r["early"][0] == r["base"].n
+            assert r["base"].successes + r["timeouts"][0] + r["early"][0] == r["base"].n
         assert rows[-1]["early"] == tuple(sum(rows[i]["early"][k] for i in range(2)) for k in (0, 1))
         assert rows[-1]["early_more"] == rows[0]["early_more"] + rows[1]["early_more"]
         table = failure_table(rows, "a", "b")
