@@ -12,8 +12,8 @@ episodes are pooled (``eval.merge.compare_seed_sets``) so the tests count all of
         old_val/results.json new_val/results.json
 
 Prints a markdown table, and where both runs record their step limits a second one of how the
-failures ended (timed out, or ended early by the task's failure condition, paired); ``--out``
-also writes them as JSON.
+failures ended (timed out, or ended early by the task's failure condition, paired) and a third of
+how far the early endings got (at most k subgoals met, paired); ``--out`` also writes them as JSON.
 """
 
 import dataclasses
@@ -21,7 +21,8 @@ from pathlib import Path
 
 import tyro
 
-from tempofit_jax.eval.merge import compare_seed_sets, comparison_table, failure_table, read_results
+from tempofit_jax.eval.merge import (compare_seed_sets, comparison_table, early_stage_table, failure_table,
+                                     read_results)
 from tempofit_jax.train.runinfo import write_json
 
 
@@ -57,13 +58,17 @@ def main(args: CompareArgs) -> None:
     if modes:  # both runs recorded their step limits: how the failures ended
         print("\nFailures: timed out (ran to the step limit) or ended early (the task's failure condition)\n")
         print(modes)
+        stages = early_stage_table(rows, *args.names)
+        if stages:  # and how far the early endings got
+            print("\nEarly endings by the subgoals met when the episode ended\n")
+            print(stages)
     if args.out is not None:
         def row(r):
             return {"task": r["task"], "base": r["base"].to_json(), "other": r["other"].to_json(),
                     "more": r["more"], "fewer": r["fewer"], "p": r["p"],
                     "won": r["won"], "lost": r["lost"], "p_success": r["p_success"],
                     **{k: r[k] for k in ("base_subgoal_frac", "other_subgoal_frac", "timeouts", "early",
-                                         "early_more", "early_fewer", "p_early") if k in r}}
+                                         "early_more", "early_fewer", "p_early", "early_upto") if k in r}}
         one = len(pairs) == 1
         write_json({"base": str(pairs[0][0]) if one else [str(b) for b, _ in pairs],
                     "other": str(pairs[0][1]) if one else [str(o) for _, o in pairs],

@@ -254,10 +254,10 @@ def test_failure_modes_split_timeouts_from_early_endings():
     """Where both runs record their step limits, compare_runs (and the pooled compare_seed_sets)
     split each run's failures into timeouts (length = limit) and early endings (a failure
     condition before the limit), with the paired split of the latter; numpy on the arrays is the
-    reference. An episode longer than its limit is refused."""
+    reference, also for how far the early endings got. An episode longer than its limit is refused."""
     import numpy as np
 
-    from tempofit_jax.eval.merge import compare_runs, compare_seed_sets, failure_table
+    from tempofit_jax.eval.merge import compare_runs, compare_seed_sets, early_stage_table, failure_table
     from tempofit_jax.eval.results import failure_split
 
     rng = np.random.default_rng(5)
@@ -292,6 +292,16 @@ def test_failure_modes_split_timeouts_from_early_endings():
                                                            int((masks[0][1] & ~masks[1][1]).sum()))
             assert r["p_early"] == pytest.approx(_brute_sign_p(r["early_more"], r["early_fewer"]))
             assert r["base"].successes + r["timeouts"][0] + r["early"][0] == r["base"].n
+            goals = [np.concatenate([np.asarray(p[k][0]["memoryless"][t].subgoals) for p in sets]) for k in (0, 1)]
+            assert [e["k"] for e in r["early_upto"]] == [0, 1]  # k = 2 of 3 would be every early ending
+            for e in r["early_upto"]:
+                b, o = masks[0][1] & (goals[0] <= e["k"]), masks[1][1] & (goals[1] <= e["k"])
+                assert (e["base"], e["other"], e["more"], e["fewer"]) == (
+                    int(b.sum()), int(o.sum()), int((o & ~b).sum()), int((b & ~o).sum()))
+                assert e["p"] == pytest.approx(_brute_sign_p(e["more"], e["fewer"]))
+                assert f"| {t} | k = {e['k']} of 3 | {e['base']} | {e['other']} | +{e['more']} / −{e['fewer']} (" \
+                    in early_stage_table(rows, "a", "b")
+        assert "early_upto" not in rows[-1]  # tasks may differ in their subgoal counts
         assert rows[-1]["early"] == tuple(sum(rows[i]["early"][k] for i in range(2)) for k in (0, 1))
         assert rows[-1]["early_more"] == rows[0]["early_more"] + rows[1]["early_more"]
         table = failure_table(rows, "a", "b")
@@ -299,6 +309,7 @@ def test_failure_modes_split_timeouts_from_early_endings():
     # no step limits recorded: no failure modes, no table
     bare = [((res, {"seed": m["seed"], "packed": True}), o) for (res, m), o in pairs[:1]]
     assert "early" not in compare_runs(*bare[0])[0] and failure_table(compare_runs(*bare[0])) == ""
+    assert early_stage_table(compare_runs(*bare[0])) == ""
     r0 = TaskResult("two_in_bin", (False, True), (41, 12))
     with pytest.raises(ValueError, match=r"failure_split\(two_in_bin\): episode lengths up to 41 exceed the step limit 40"):
         failure_split(r0, 40)

@@ -119,6 +119,8 @@ def compare_runs(base: tuple[Results, dict], other: tuple[Results, dict], *, var
         if modes:
             splits[t] = (failure_split(tb[t], int(lim_b[t])), failure_split(to[t], int(lim_o[t])))
             rows[-1].update(_failure_modes(*splits[t]))
+            if tb[t].subgoals and to[t].subgoals and tb[t].n_subgoals == to[t].n_subgoals:
+                rows[-1]["early_upto"] = _early_upto(tb[t], to[t], splits[t][0][1], splits[t][1][1])
 
     rows.append({"task": "all", "base": pooled(tb, tasks), "other": pooled(to, tasks), "more": more_all, "fewer": fewer_all,
                  "p": sign_test(more_all, fewer_all), "won": won_all, "lost": lost_all,
@@ -142,6 +144,39 @@ def _failure_modes(base: tuple, other: tuple) -> dict:
     more, fewer = int((eo & ~eb).sum()), int((eb & ~eo).sum())
     return {"timeouts": (int(tb.sum()), int(to.sum())), "early": (int(eb.sum()), int(eo.sum())),
             "early_more": more, "early_fewer": fewer, "p_early": sign_test(more, fewer)}
+
+
+def _early_upto(rb: TaskResult, ro: TaskResult, eb: np.ndarray, eo: np.ndarray) -> list[dict]:
+    """How far the early endings of one paired cell got: for k = 0 .. n_subgoals - 2, the
+    episodes of each run that ended early with at most k ordered subgoals met, and their paired
+    split ("more": only the other run, "fewer": only the base) with its sign test. (k = n - 1
+    is every early ending, :func:`_failure_modes`' count.)"""
+    from tempofit_jax.eval.wilson import sign_test
+
+    gb, go = np.asarray(rb.subgoals), np.asarray(ro.subgoals)
+    out = []
+    for k in range(rb.n_subgoals - 1):
+        b, o = eb & (gb <= k), eo & (go <= k)
+        more, fewer = int((o & ~b).sum()), int((b & ~o).sum())
+        out.append({"k": k, "n_subgoals": rb.n_subgoals, "base": int(b.sum()), "other": int(o.sum()),
+                    "more": more, "fewer": fewer, "p": sign_test(more, fewer)})
+    return out
+
+
+def early_stage_table(rows: list[dict], base_name: str = "base", other_name: str = "other") -> str:
+    """Markdown table of how far the early endings in :func:`compare_runs` rows got (tasks
+    whose runs recorded step limits and per-episode subgoals; empty when none did): per task
+    and k, the episodes each run ended early with at most k of the task's subgoals met, and
+    the paired split (e.g. "done" pressed before the second cube was in)."""
+    lines = [(r["task"], e) for r in rows for e in r.get("early_upto", ())]
+    if not lines:
+        return ""
+    out = [f"| task | ended early with at most k subgoals met | {base_name} | {other_name} | paired "
+           f"(only {other_name} / only {base_name}, p) |", "|---|---|---|---|---|"]
+    for t, e in lines:
+        out.append(f"| {t} | k = {e['k']} of {e['n_subgoals']} | {e['base']} | {e['other']} | "
+                   f"+{e['more']} / −{e['fewer']} ({e['p']:.3g}) |")
+    return "\n".join(out)
 
 
 def failure_table(rows: list[dict], base_name: str = "base", other_name: str = "other") -> str:
