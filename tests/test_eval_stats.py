@@ -136,6 +136,29 @@ def test_markdown_and_plot(tmp_path):
     assert (tmp_path / "bars.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_markdown_failure_table_per_variant():
+    """With the step limits, the report says how every cell's episodes ended: successes,
+    failures that ran to the limit, failures the task ended before it (numpy reference); a
+    task without a limit is refused by name."""
+    limits = {"stove_toggle": 60, "return_to_pad": 45}
+    res = {v: {t: TaskResult(t, r.success, tuple(min(l, limits[t]) for l in r.length)) for t, r in per.items()}
+           for v, per in _results().items()}
+    md = markdown_table(res, limits=limits)
+    assert "How episodes ended" not in markdown_table(res)
+    kinds = np.zeros(2, int)  # the data hold both kinds of failure
+    for t, lim in limits.items():
+        cells = []
+        for v in res:
+            ok, ln = np.asarray(res[v][t].success), np.asarray(res[v][t].length)
+            timeout, early = int((~ok & (ln == lim)).sum()), int((~ok & (ln < lim)).sum())
+            kinds += (timeout, early)
+            cells.append(f"{ok.sum()} / {timeout} / {early}")
+        assert f"| {t} (limit {lim}) | " + " | ".join(cells) + " |" in md
+    assert (kinds > 0).all(), kinds
+    with pytest.raises(ValueError, match=r"limits has no step limit for tasks \['return_to_pad'\]"):
+        markdown_table(res, limits={"stove_toggle": 60})
+
+
 def test_paper_variants_rows():
     depth = 12
     v = paper_variants(depth)

@@ -242,7 +242,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     bar = tqdm(total=len(variants) * len(cfg.tasks), desc="evaluate (test seeds)", disable=not args.progress)
     workers = args.compile_workers or (os.cpu_count() or 1)
     # the control steps an episode may take, per task (the env's limit or a shorter rollout budget)
-    limits_used = {t: min(envs[t].max_steps, cfg.max_steps or envs[t].max_steps) for t in cfg.tasks}
+    limits_used = cfg.step_limits(envs)
     partial_meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
                     "partial": True, "packed": pack, "max_steps": limits_used}
     results = evaluate(bundle, variants, cfg, envs=envs, runners=runners, compile_workers=workers,
@@ -251,7 +251,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                        compile_scope="task" if args.compile_per_task else "all")
     bar.close()
 
-    lines = [markdown_table(results), "", "Variants:", ""]
+    lines = [markdown_table(results, limits=limits_used), "", "Variants:", ""]
     lines += [f"- `{n}`: {describe(c, depth)}" for n, c in variants.items()]
     ctrl = control_summary(results)
     if ctrl:

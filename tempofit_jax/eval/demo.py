@@ -99,12 +99,13 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
         bar.update(1)
         bar.set_postfix(task=task)
     bar.close()
-    table = markdown_table(results)
+    limits = cfg.step_limits(envs)
+    table = markdown_table(results, limits=limits)
     echo(table)
     (out / "table.md").write_text(table)
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
             "tempofit": dataclasses.asdict(tempofit), "memoryless": dataclasses.asdict(MEMORYLESS),
-            "control_task": CONTROL_TASK, "eval_config": dataclasses.asdict(cfg)}
+            "control_task": CONTROL_TASK, "eval_config": dataclasses.asdict(cfg), "max_steps": limits}
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png", title="memoryless vs TempoFit")
     if args.gif:

@@ -106,6 +106,12 @@ class EvalConfig:
     def commit(self) -> HoldCommit | None:
         return HoldCommit(self.hold_commit, self.hold_tol) if self.hold_commit else None
 
+    def step_limits(self, envs: dict) -> dict[str, int]:
+        """Task -> the control steps an episode of this config may take on ``envs[task]`` (the
+        env's limit, or a shorter rollout budget ``max_steps``): what results' ``meta["max_steps"]``
+        records."""
+        return {t: int(min(envs[t].max_steps, self.max_steps or envs[t].max_steps)) for t in self.tasks}
+
     def rollout_kwargs(self) -> dict:
         """The ``make_rollout`` keywords of this config (re-planning, step budget, ensembling,
         hold commitment)."""

@@ -8,7 +8,8 @@ import os
 import numpy as np
 
 from tempofit_jax.convert.atomic import atomic_path
-from tempofit_jax.eval.results import Results, paired_subgoals, paired_successes, pooled, results_to_json
+from tempofit_jax.eval.results import (Results, failure_split, paired_subgoals, paired_successes, pooled,
+                                      results_to_json)
 from tempofit_jax.eval.wilson import sign_test
 
 
@@ -33,11 +34,13 @@ def _paired_table(results: Results, tasks: list[str], pair, caption: str) -> str
     return "".join(out)
 
 
-def markdown_table(results: Results, *, lengths: bool = True) -> str:
+def markdown_table(results: Results, *, lengths: bool = True, limits: dict[str, int] | None = None) -> str:
     """Rows = tasks (+ a pooled "mean" row), columns = variants.
 
     Success cells read ``rate% [lo, hi]`` (95 % Wilson); a second table gives mean episode
-    length. The header says the number of episodes per cell.
+    length. The header says the number of episodes per cell. With ``limits`` (task -> the step
+    limit the episodes ran under, as ``meta["max_steps"]``), a table of how the failures ended:
+    solved / timed out / ended early (:func:`eval.results.failure_split`) per cell.
     """
     variants = list(results)
     if not variants:
@@ -68,6 +71,18 @@ def markdown_table(results: Results, *, lengths: bool = True) -> str:
             out.append(_paired_table(results, tasks, paired_subgoals,
                                      f"Paired against `{variants[0]}` on the same episodes: episodes with more / fewer "
                                      "subgoals met, two-sided exact sign test p."))
+    if limits is not None:
+        missing = [t for t in tasks if t not in limits]
+        if missing:
+            raise ValueError(f"markdown_table: limits has no step limit for tasks {missing} (given: {sorted(limits)})")
+        out.append("\nHow episodes ended: solved / timed out (ran to the step limit) / ended early (the task's "
+                   "failure condition).\n\n" + head)
+        for t in tasks:
+            cells = []
+            for v in variants:
+                timeout, early = failure_split(results[v][t], int(limits[t]))
+                cells.append(f"{results[v][t].successes} / {int(timeout.sum())} / {int(early.sum())}")
+            out.append(f"| {t} (limit {int(limits[t])}) | " + " | ".join(cells) + " |\n")
     if len(variants) > 1:
         out.append(_paired_table(results, tasks, paired_successes,
                                  f"Successes paired against `{variants[0]}`: episodes only the column's variant "
