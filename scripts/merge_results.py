@@ -45,7 +45,7 @@ def main(args: MergeArgs) -> None:
     else:
         results, meta = merge_results(parts, variant_order=args.variants)
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    table = markdown_table(results)
+    table = markdown_table(results, limits=meta.get("max_steps"))  # + how episodes ended, where recorded
     if args.pool_seeds:
         table = (f"Pooled over seed bases {', '.join(map(str, meta['seeds']))} "
                  f"({' + '.join('/'.join(map(str, n)) for n in meta['episodes_per_seed'].values())} "

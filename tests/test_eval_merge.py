@@ -206,6 +206,15 @@ def test_merge_script_pools_the_committed_two_in_bin_runs(tmp_path, capsys):
     table = (tmp_path / "pooled" / "table.md").read_text()
     assert table.startswith("Pooled over seed bases 10000, 20000 (24 + 24 episodes per cell).")
     assert "Successes paired against `memoryless`" in table and "success.png" in {p.name for p in (tmp_path / "pooled").iterdir()}
+    # both runs recorded their 340-step limit: how the pooled episodes ended, from the raw lists
+    assert got["meta"]["max_steps"] == {"two_in_bin": 340}
+    cells = []
+    for v in ("memoryless", "span256"):
+        ok = [bool(x) for r in raw for x in r[v]["two_in_bin"]["success"]]
+        ln = [int(x) for r in raw for x in r[v]["two_in_bin"]["length"]]
+        timeout = sum(1 for o, l in zip(ok, ln) if not o and l == 340)
+        cells.append(f"{sum(ok)} / {timeout} / {len(ok) - sum(ok) - timeout}")
+    assert "| two_in_bin (limit 340) | " + " | ".join(cells) + " |" in table
     with pytest.raises(SystemExit, match="--tasks applies with --pool-seeds only"):
         mod.main(mod.MergeArgs(inputs=tuple(files), tasks=("two_in_bin",)))
 

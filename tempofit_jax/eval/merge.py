@@ -63,9 +63,16 @@ def merge_results(parts: list[tuple[Results, dict]], *, variant_order=None,
     if holes and complete:
         raise ValueError(f"merge_results: cells missing from every part: {holes}")
     out = {v: {t: merged[v][t] for t in tasks if t in merged[v]} for v in order}
-    meta = {"seed": seeds.pop(), "parts": len(parts),
+    meta = {"seed": seeds.pop(), "parts": len(parts), **_step_limits(parts, tasks),
             "episodes_per_task": sorted({r.n for per in out.values() for r in per.values()})}
     return out, meta
+
+
+def _step_limits(parts, tasks) -> dict:
+    """``{"max_steps": task -> limit}`` of the parts (which :func:`check_same_protocol` has
+    made agree) when they record every one of ``tasks``; else nothing."""
+    limits = {t: l for _, m in parts for t, l in (m.get("max_steps") or {}).items() if t in tasks}
+    return {"max_steps": limits} if set(limits) == set(tasks) else {}
 
 
 def _episode_plan(meta: dict) -> tuple:
@@ -341,9 +348,7 @@ def pool_seed_sets(parts: list[tuple[Results, dict]], *, variant_order=None, tas
             out[v][t] = TaskResult(t, tuple(x for r in rs for x in r.success), tuple(x for r in rs for x in r.length),
                                    tuple(x for r in rs for x in r.subgoals) if keep_sub else (),
                                    n_sub.pop() if keep_sub else 0)
-    limits = {t: l for _, m in parts for t, l in (m.get("max_steps") or {}).items() if t in tasks}
-    meta = {"seeds": seeds, "parts": len(parts), "packed": next(iter(plans))[1],
-            **({"max_steps": limits} if set(limits) == set(tasks) else {}),
+    meta = {"seeds": seeds, "parts": len(parts), "packed": next(iter(plans))[1], **_step_limits(parts, tasks),
             "episodes_per_task": sorted({r.n for per in out.values() for r in per.values()}),
             "episodes_per_seed": {str(s): sorted({r.n for per in sets[s].values() for r in per.values()}) for s in seeds}}
     return out, meta
