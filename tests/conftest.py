@@ -13,7 +13,9 @@ CPU, cold cache, ``pytest -n 2``: 654 s at level 0, 823 s at level 1, 968 s at X
 (the simulations run slower at level 0, the compiles are much faster). Clean clones' ``.ci/run``
 at level 0: 843 s for 510 tests (session 21), 715 s for 512 (session 22), 899 s for 515
 (session 23; 702 s for 512 earlier that session: the spread is the machine's), 945 s for 523
-(session 24), 759 s for 524 (session 25, the frame-stacking test moved after the packed ones). Level 0 can hide the
+(session 24), 759 s for 524 (session 25, the frame-stacking test moved after the packed ones;
+681 s at its end), 1,007 s for 525 (session 26: every slow test ≈ 1.5× session 25's, the
+machine's). Level 0 can hide the
 1-ulp rounding differences between two differently fused programs, which the cross-program
 invariant "empty memory = the memoryless policy, bit for bit" must see:
 ``tests/test_policy.py::test_bit_for_bit_at_default_xla_optimization`` re-runs those checks at
