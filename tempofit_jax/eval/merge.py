@@ -126,7 +126,7 @@ def compare_runs(base: tuple[Results, dict], other: tuple[Results, dict], *, var
         if modes:
             splits[t] = (failure_split(tb[t], int(lim_b[t])), failure_split(to[t], int(lim_o[t])))
             rows[-1].update(_failure_modes(*splits[t]))
-            if tb[t].subgoals and to[t].subgoals and tb[t].n_subgoals == to[t].n_subgoals:
+            if tb[t].n_subgoals == to[t].n_subgoals:  # (paired_subgoals above: both record subgoals)
                 rows[-1]["early_upto"] = _early_upto(tb[t], to[t], splits[t][0][1], splits[t][1][1])
 
     rows.append({"task": "all", "base": pooled(tb, tasks), "other": pooled(to, tasks), "more": more_all, "fewer": fewer_all,
