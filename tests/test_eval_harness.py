@@ -45,16 +45,47 @@ def test_same_seeds_same_episodes_and_recording(bundle, env, cache):
     assert a == b and a.n == 2 and all(1 <= l <= 10 for l in a.length)
     assert set(frames) == {"base", "wrist"}
     assert frames["base"].shape == (a.length[1], 32, 32, 3) and frames["base"].dtype == np.uint8
+    # every episode's frames from one run: the same outcomes, episode e's frames as if recorded alone
+    c, every = r.run(seed=CFG.seed, record_all=True)
+    assert c == a and len(every) == a.n
+    for e in range(a.n):
+        alone = frames if e == 1 else r.run(seed=CFG.seed, record_episode=e)[1]
+        assert set(every[e]) == set(alone)
+        for cam in alone:
+            np.testing.assert_array_equal(every[e][cam], alone[cam])
+    with pytest.raises(ValueError, match="record_episode or record_all, not both"):
+        r.run(seed=CFG.seed, record_episode=0, record_all=True)
 
 
-def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path):
+def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path, monkeypatch):
     res = evaluate(bundle, {"memoryless": MEMORYLESS, "tf": TF}, CFG, envs={TASK: env}, runners=cache)
     n_compiled = len(cache)  # the rollouts the demo and the CLI below must reuse
     assert list(res) == ["memoryless", "tf"] and res["tf"][TASK].n == 2
     args = DemoArgs(out_dir=tmp_path / "demo", tasks=(TASK,), episodes=2, batch=2, progress=False)
+    import tempofit_jax.eval.demo as demo_mod
+    from tempofit_jax.eval.harness import TaskRunner
+    clips, calls = [], []
+    real_run, real_gif = TaskRunner.run, demo_mod.write_comparison_gif
+    monkeypatch.setattr(TaskRunner, "run", lambda self, **kw: calls.append(kw) or real_run(self, **kw))
+    monkeypatch.setattr(demo_mod, "write_comparison_gif", lambda c, path: clips.append(c) or real_gif(c, path))
     out = run_demo(bundle, args, tempofit=TF, envs={TASK: env}, echo=lambda s: None, eval_config=CFG,
                    runners=cache)
+    monkeypatch.undo()
     assert out["memoryless"][TASK] == res["memoryless"][TASK] and out["tempofit"][TASK] == res["tf"][TASK]
+    # the GIF's frames are the evaluation's own: two runs per task, none for the GIF; its clips are
+    # the picked episode (the first that only TempoFit solves, else the first ambiguous task's
+    # episode 0) as recorded alone
+    from tempofit_jax.eval.gif import first_disagreement
+    assert len(calls) == 2 and all(kw["record_all"] for kw in calls)
+    e = first_disagreement(out["memoryless"][TASK].success, out["tempofit"][TASK].success) or 0
+    r = cache.get(bundle, env, TF, CFG)
+    (gif,) = clips
+    for (label, got), wipe in zip(gif.items(), (True, False)):
+        name = "memoryless" if wipe else "tempofit"
+        assert label == f"{name} {'OK' if out[name][TASK].success[e] else 'FAIL'}"
+        ref = r.run(wipe=wipe, seed=CFG.seed, record_episode=e)[1]
+        for cam in ref:
+            np.testing.assert_array_equal(got[cam], ref[cam])
     for f in ("table.md", "results.json", "success.png", "episode.gif"):
         assert (tmp_path / "demo" / f).stat().st_size > 0
     assert json.loads((tmp_path / "demo" / "results.json").read_text())["meta"]["episodes_per_task"] == 2

@@ -87,17 +87,30 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     for task in cfg.tasks:
         envs[task] = envs.get(task) or bundle.make_env(task)
         by_task[task] = runners.get(bundle, envs[task], tempofit, cfg)  # one compile: both variants
+    # With the GIF on, every task runs its recording rollout: the GIF's episode is picked from
+    # the outcomes, and its frames come from the evaluation itself (no third compile, no rerun).
     if compile_workers > 1:
         echo(f"compiling {len(by_task)} rollouts in {compile_workers} threads ...")
-        precompile(list(by_task.values()), compile_workers)
+        precompile(list(by_task.values()), compile_workers, record=args.gif)
+    amb = [t for t in cfg.tasks if t != CONTROL_TASK] or list(cfg.tasks)
+    pick, fallback = None, None  # (task, episode, {label: frames}) of the GIF
     bar = tqdm(total=2 * len(cfg.tasks), desc="evaluate", disable=not args.progress)
     for task in cfg.tasks:
         r = by_task[task]
-        results["tempofit"][task], _ = r.run(seed=cfg.seed)
+        results["tempofit"][task], tf = r.run(seed=cfg.seed, record_all=args.gif)
         bar.update(1)
-        results["memoryless"][task], _ = r.run(wipe=True, seed=cfg.seed)
+        results["memoryless"][task], ml = r.run(wipe=True, seed=cfg.seed, record_all=args.gif)
         bar.update(1)
         bar.set_postfix(task=task)
+        if args.gif and pick is None:
+            res_ml, res_tf = results["memoryless"][task], results["tempofit"][task]
+            e = first_disagreement(res_ml.success, res_tf.success)
+            lab = lambda name, res, e: f"{name} {'OK' if res.success[e] else 'FAIL'}"
+            if e is not None:
+                pick = (task, e, {lab("memoryless", res_ml, e): ml[e], lab("tempofit", res_tf, e): tf[e]})
+            elif task == amb[0]:
+                fallback = (task, 0, {lab("memoryless", res_ml, 0): ml[0], lab("tempofit", res_tf, 0): tf[0]})
+        del tf, ml
     bar.close()
     limits = cfg.step_limits(envs)
     table = markdown_table(results, limits=limits)
@@ -109,22 +122,8 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png", title="memoryless vs TempoFit")
     if args.gif:
-        pick = None
-        for task in cfg.tasks:
-            e = first_disagreement(results["memoryless"][task].success, results["tempofit"][task].success)
-            if e is not None:
-                pick = (task, e)
-                break
-        if pick is None:
-            amb = [t for t in cfg.tasks if t != CONTROL_TASK] or list(cfg.tasks)
-            pick = (amb[0], 0)
-        task, e = pick
-        r = by_task[task]
-        _, ml = r.run(wipe=True, record_episode=e, seed=cfg.seed)
-        _, tf = r.run(record_episode=e, seed=cfg.seed)
-        res_ml, res_tf = results["memoryless"][task], results["tempofit"][task]
-        lab = lambda name, res: f"{name} {'OK' if res.success[e] else 'FAIL'}"
-        write_comparison_gif({lab("memoryless", res_ml): ml, lab("tempofit", res_tf): tf}, out / "episode.gif")
+        task, e, clips = pick or fallback
+        write_comparison_gif(clips, out / "episode.gif")
         echo(f"GIF: {out / 'episode.gif'} ({task}, episode {e})")
     return results
 

@@ -232,27 +232,38 @@ class TaskRunner:
             out.append((all_env[eps], k_pol, eps))
         return out
 
-    def run(self, *, wipe: bool = False, record_episode: int | None = None, seed: int | None = None):
+    def run(self, *, wipe: bool = False, record_episode: int | None = None, seed: int | None = None,
+            record_all: bool = False):
         """Returns (TaskResult, frames): frames (with ``record_episode`` = e) is
-        {cam: uint8 [T, H, W, 3]} of episode e up to its end, else None. ``seed`` overrides
-        ``cfg.seed`` (the compiled rollout does not depend on it)."""
+        {cam: uint8 [T, H, W, 3]} of episode e up to its end; with ``record_all`` a list of such
+        dicts, one per episode (every batch runs the recording rollout, so a caller that wants
+        the frames of an episode it picks from the outcomes needs no second run); else None.
+        ``seed`` overrides ``cfg.seed`` (the compiled rollout does not depend on it)."""
         cfg, b = self.cfg, self.b
         seed = cfg.seed if seed is None else seed
+        if record_episode is not None and record_all:
+            raise ValueError("TaskRunner.run: pass record_episode or record_all, not both")
         if record_episode is not None and not 0 <= record_episode < cfg.episodes:
             raise ValueError(f"record_episode must be in [0, {cfg.episodes}), got {record_episode}")
-        succ, length, goals, frames = [], [], [], None
+        succ, length, goals, frames = [], [], [], ([] if record_all else None)
         wipe_mask = jax.numpy.full((b,), bool(wipe))
         for j, (k_env, k_pol, eps) in enumerate(self._batches(seed)):
-            record = record_episode is not None and j == record_episode // b
+            record = record_all or (record_episode is not None and j == record_episode // b)
             ps = (self.bundle.params, self.policy.init_state(b, k_pol, episode_id=eps), wipe_mask)
             r = self._run_fn(record)(ps, k_env)
             succ.append(sharding.to_host(r.success))
             length.append(sharding.to_host(r.length))
             goals.append(sharding.to_host(r.final_state.metrics["subgoals"]))
             if record:
-                i = record_episode % b
-                n = max(1, int(length[-1][i]))
-                frames = {c: sharding.to_host(v)[:n, i] for c, v in r.frames.items()}
+                host = {c: sharding.to_host(v) for c, v in r.frames.items()}
+                rows = range(b) if record_all else (record_episode % b,)
+                got = [{c: v[:max(1, int(length[-1][i])), i] for c, v in host.items()} for i in rows]
+                if record_all:
+                    frames.extend(got)
+                else:
+                    frames = got[0]
+        if record_all:
+            frames = frames[: cfg.episodes]
         s = np.concatenate(succ)[: cfg.episodes]
         l = np.concatenate(length)[: cfg.episodes]
         g = np.concatenate(goals)[: cfg.episodes]
@@ -392,19 +403,23 @@ def _host_for_memoryless(variants: dict[str, TempoFitConfig]) -> TempoFitConfig 
     return None
 
 
-def precompile(runners: list[TaskRunner], workers: int) -> None:
+def precompile(runners: list[TaskRunner], workers: int, *, record: bool = False) -> None:
     """Compile the rollouts of ``runners`` in ``workers`` threads at once (XLA compiles outside
     the GIL, so on a many-core host N rollouts compile in about the time of the slowest).
-    Sharded runners are left to compile on first use."""
+    ``record``: compile the recording rollouts (``TaskRunner.run(record_all=True)``) instead;
+    packed runners have none and refuse it. Sharded runners are left to compile on first use."""
     todo = [r for r in runners if getattr(r, "mesh", None) is None]
+    if record and any(isinstance(r, PackedTaskRunner) for r in todo):
+        raise ValueError("precompile: record=True needs TaskRunners (a packed rollout does not record)")
+    compile_one = (lambda r: r.compile(record=True)) if record else (lambda r: r.compile())
     if workers <= 1 or len(todo) <= 1:
         for r in todo:
-            r.compile()
+            compile_one(r)
         return
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        list(pool.map(lambda r: r.compile(), todo))
+        list(pool.map(compile_one, todo))
 
 
 def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, envs: dict | None = None,
