@@ -30,6 +30,9 @@ def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
     assert packed == list(variants) and rest == ["qk"] and sup.capacity == 8
     cfg = dc.replace(CFG, per_episode_seeds=True, batch=4)
     pr = cache.get_packed(bundle, env, sup, cfg)
+    from tempofit_jax.eval.harness import precompile
+    with pytest.raises(ValueError, match="record=True needs TaskRunners"):  # a packed rollout does not record
+        precompile([pr], 1, record=True)
     qpos = np.asarray(pr.rollout([(MEMORYLESS, 0), (TF, 1), (variants["C4"], 0), (MEMORYLESS, 1)]).final_state.data.qpos)
     swapped = np.asarray(pr.rollout([(TF, 1), (MEMORYLESS, 0)]).final_state.data.qpos)  # padded, reordered
     np.testing.assert_allclose(swapped[0], qpos[1], atol=1e-6)
