@@ -94,6 +94,7 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
         precompile(list(by_task.values()), compile_workers, record=args.gif)
     amb = [t for t in cfg.tasks if t != CONTROL_TASK] or list(cfg.tasks)
     pick, fallback = None, None  # (task, episode, {label: frames}) of the GIF
+    lab = lambda name, res, e: f"{name} {'OK' if res.success[e] else 'FAIL'}"
     bar = tqdm(total=2 * len(cfg.tasks), desc="evaluate", disable=not args.progress)
     for task in cfg.tasks:
         r = by_task[task]
@@ -105,7 +106,6 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
         if args.gif and pick is None:
             res_ml, res_tf = results["memoryless"][task], results["tempofit"][task]
             e = first_disagreement(res_ml.success, res_tf.success)
-            lab = lambda name, res, e: f"{name} {'OK' if res.success[e] else 'FAIL'}"
             if e is not None:
                 pick = (task, e, {lab("memoryless", res_ml, e): ml[e], lab("tempofit", res_tf, e): tf[e]})
             elif task == amb[0]:
