@@ -66,11 +66,28 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path, monkeypatch):
     from tempofit_jax.eval.harness import TaskRunner
     clips, calls = [], []
     real_run, real_gif = TaskRunner.run, demo_mod.write_comparison_gif
-    monkeypatch.setattr(TaskRunner, "run", lambda self, **kw: calls.append(kw) or real_run(self, **kw))
+    import threading
+    both_in_flight = threading.Barrier(2, timeout=300)  # broken unless a task's two runs overlap
+
+    def counted_run(self, **kw):
+        calls.append((threading.get_ident(), kw))
+        if args_now.concurrent_variants:
+            both_in_flight.wait()
+        return real_run(self, **kw)
+
+    monkeypatch.setattr(TaskRunner, "run", counted_run)
     monkeypatch.setattr(demo_mod, "write_comparison_gif", lambda c, path: clips.append(c) or real_gif(c, path))
+    args_now = args
     out = run_demo(bundle, args, tempofit=TF, envs={TASK: env}, echo=lambda s: None, eval_config=CFG,
                    runners=cache)
+    # one after the other (one thread): the same outcomes
+    args_now = dataclasses.replace(args, out_dir=tmp_path / "demo_seq", concurrent_variants=False, gif=False)
+    seq = run_demo(bundle, args_now, tempofit=TF, envs={TASK: env}, echo=lambda s: None, eval_config=CFG,
+                   runners=cache)
     monkeypatch.undo()
+    assert seq == out and len({t for t, _ in calls[2:]}) == 1 and len({t for t, _ in calls[:2]}) == 2
+    assert not any(kw["record_all"] for _, kw in calls[2:])
+    calls = [kw for _, kw in calls[:2]]
     assert out["memoryless"][TASK] == res["memoryless"][TASK] and out["tempofit"][TASK] == res["tf"][TASK]
     # the GIF's frames are the evaluation's own: two runs per task, none for the GIF; its clips are
     # the picked episode (the first that only TempoFit solves, else the first ambiguous task's

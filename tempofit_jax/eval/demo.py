@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
@@ -44,6 +45,10 @@ class DemoArgs:
       compile_workers: threads compiling the per-task rollouts up front (0 = one per CPU core).
       compile_cache: a directory for JAX's persistent compilation cache (None: off); a repeated
         run loads the compiled rollouts from it instead of compiling them again.
+      concurrent_variants: run a task's two variants at once, in two threads (the same compiled
+        rollout and inputs, so the same outcomes as one after the other). On a 2-core CPU a batch
+        of 4 episodes leaves XLA's kernels short of work for both cores: two runs together take
+        about 0.65x the time of the two in turn (``docs/RESULTS.md``, session 28).
     """
 
     policy: Path = BUNDLED_POLICY
@@ -58,6 +63,7 @@ class DemoArgs:
     progress: bool = True
     compile_workers: int = 0
     compile_cache: Path | None = None
+    concurrent_variants: bool = True
 
 
 def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, envs=None, echo=print,
@@ -96,21 +102,25 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     pick, fallback = None, None  # (task, episode, {label: frames}) of the GIF
     lab = lambda name, res, e: f"{name} {'OK' if res.success[e] else 'FAIL'}"
     bar = tqdm(total=2 * len(cfg.tasks), desc="evaluate", disable=not args.progress)
-    for task in cfg.tasks:
-        r = by_task[task]
-        results["tempofit"][task], tf = r.run(seed=cfg.seed, record_all=args.gif)
-        bar.update(1)
-        results["memoryless"][task], ml = r.run(wipe=True, seed=cfg.seed, record_all=args.gif)
-        bar.update(1)
-        bar.set_postfix(task=task)
-        if args.gif and pick is None:
-            res_ml, res_tf = results["memoryless"][task], results["tempofit"][task]
-            e = first_disagreement(res_ml.success, res_tf.success)
-            if e is not None:
-                pick = (task, e, {lab("memoryless", res_ml, e): ml[e], lab("tempofit", res_tf, e): tf[e]})
-            elif task == amb[0]:
-                fallback = (task, 0, {lab("memoryless", res_ml, 0): ml[0], lab("tempofit", res_tf, 0): tf[0]})
-        del tf, ml
+    with ThreadPoolExecutor(max_workers=2 if args.concurrent_variants else 1) as pool:
+        for task in cfg.tasks:
+            r = by_task[task]
+            runs = [pool.submit(r.run, seed=cfg.seed, record_all=args.gif),
+                    pool.submit(r.run, wipe=True, seed=cfg.seed, record_all=args.gif)]
+            results["tempofit"][task], tf = runs[0].result()
+            bar.update(1)
+            results["memoryless"][task], ml = runs[1].result()
+            bar.update(1)
+            bar.set_postfix(task=task)
+            del runs
+            if args.gif and pick is None:
+                res_ml, res_tf = results["memoryless"][task], results["tempofit"][task]
+                e = first_disagreement(res_ml.success, res_tf.success)
+                if e is not None:
+                    pick = (task, e, {lab("memoryless", res_ml, e): ml[e], lab("tempofit", res_tf, e): tf[e]})
+                elif task == amb[0]:
+                    fallback = (task, 0, {lab("memoryless", res_ml, 0): ml[0], lab("tempofit", res_tf, 0): tf[0]})
+            del tf, ml
     bar.close()
     limits = cfg.step_limits(envs)
     table = markdown_table(results, limits=limits)
