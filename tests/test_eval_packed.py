@@ -52,6 +52,18 @@ def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
     res = evaluate(bundle, variants, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, runners=cache)
     direct = pr.run(variants)
     assert len(cache) == n_compiled and {n: r[TASK] for n, r in res.items()} == direct
+    # the batches at once in threads (8 rows, batch 4: two batches): the same outcomes, progress in order
+    seen = []
+    assert pr.run(variants, workers=2, progress=lambda done, total: seen.append((done, total))) == direct
+    assert seen == [(4, 8), (8, 8)]
+    threaded = evaluate(bundle, variants, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, runners=cache,
+                        run_workers=3)
+    assert {n: r[TASK] for n, r in threaded.items()} == direct and len(cache) == n_compiled
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match=rf"PackedTaskRunner.run: workers must be an int >= 1, got {bad!r}"):
+            pr.run(variants, workers=bad)
+    with pytest.raises(ValueError, match="evaluate: run_workers must be an int >= 1, got 0"):
+        evaluate(bundle, variants, CFG, envs={TASK: env}, pack=True, runners=cache, run_workers=0)
     # fewer episodes: the same compile, and episode e is the same episode (a prefix of the results)
     one = evaluate(bundle, variants, dc.replace(CFG, batch=4, episodes=1), envs={TASK: env}, pack=True, runners=cache)
     assert len(cache) == n_compiled

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from pathlib import Path
 from typing import Literal
@@ -95,6 +96,10 @@ class EvaluateArgs:
       compile_cache: a directory for JAX's persistent compilation cache (None: off; enabled by
         ``scripts/evaluate.py`` before anything compiles): a repeated sweep loads its compiled
         rollouts instead of compiling them again.
+      run_workers: with ``pack``, a task's packed batches run up to this many at once in threads
+        (1: in turn). The same outcomes; on a 2-core CPU two batches of 24 at once took 0.70x the
+        time of the two in turn (``scripts/bench_eval.py``, session 28). Each concurrent batch
+        holds its own rollout buffers.
     """
 
     policy: Path = BUNDLED_POLICY
@@ -131,6 +136,7 @@ class EvaluateArgs:
     compile_per_task: bool = False
     pack: bool = True
     compile_cache: Path | None = None
+    run_workers: int = 2
 
 
 def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: str = CONTROL_TASK) -> str | None:
@@ -233,6 +239,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         sr = search(bundle, scfg, base=search_base, layer_candidates=layer_windows(depth, args.search_widths),
                     betas=args.search_betas, capacities=args.search_capacities,
                     write_strides=args.search_write_every, envs=envs, runners=runners,
+                    evaluate_fn=functools.partial(evaluate, run_workers=args.run_workers),
                     progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
                     score=args.search_score, superset_mode=args.search_superset, gate=args.search_gate)
         sbar.close()
@@ -248,7 +255,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     results = evaluate(bundle, variants, cfg, envs=envs, runners=runners, compile_workers=workers,
                        progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup,
                        on_task=lambda part: write_json(part, out / "results_partial.json", meta=partial_meta),
-                       compile_scope="task" if args.compile_per_task else "all")
+                       compile_scope="task" if args.compile_per_task else "all", run_workers=args.run_workers)
     bar.close()
 
     lines = [markdown_table(results, limits=limits_used), "", "Variants:", ""]

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import numpy as np
@@ -133,6 +134,12 @@ def check_hold_commit(hold_commit: int, bundle, where: str) -> None:
     if hold_commit > horizon:
         raise ValueError(f"{where}.hold_commit must be at most {horizon} (the policy's action horizon: a "
                          f"commitment runs one chunk), got {hold_commit}")
+
+
+def check_workers(workers, field: str) -> None:
+    """Refuse a thread count that is not an int >= 1, naming the field."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"{field} must be an int >= 1, got {workers!r}")
 
 
 def policy_fns(bundle, tempofit: TempoFitConfig, num_steps: int, noise_scale: float = 1.0):
@@ -322,28 +329,38 @@ class PackedTaskRunner:
         env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, max(e for _, e in rows) + 1)
         return self._run(*self._args(list(rows), env_keys, k_pol))
 
-    def run(self, variants: dict, *, seed: int | None = None, episodes: int | None = None, progress=None) -> dict:
+    def run(self, variants: dict, *, seed: int | None = None, episodes: int | None = None, progress=None,
+            workers: int = 1) -> dict:
         """name -> TaskResult for ``variants`` (TempoFitConfigs the superset can represent;
         memoryless included), ``episodes`` (default ``cfg.episodes``) seeded episodes each. The
-        compiled rollout does not depend on the episode count, so any count reuses it."""
+        compiled rollout does not depend on the episode count, so any count reuses it.
+        ``workers > 1``: up to that many batches run at once in threads (the same executable on
+        the same inputs, so the same outcomes; a small batch leaves a multi-core CPU's XLA
+        kernels short of work, ``scripts/bench_eval.py``)."""
         cfg = self.cfg
         seed = cfg.seed if seed is None else seed
         episodes = cfg.episodes if episodes is None else episodes
         if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
             raise ValueError(f"PackedTaskRunner.run: episodes must be an int >= 1, got {episodes!r}")
+        check_workers(workers, "PackedTaskRunner.run: workers")
         names = list(variants)
         rows = [(n, e) for n in names for e in range(episodes)]
         env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, episodes)
-        succ, length, goals = {}, {}, {}
-        for i in range(0, len(rows), self.b):
-            chunk = rows[i:i + self.b]
+        chunks = [rows[i:i + self.b] for i in range(0, len(rows), self.b)]
+
+        def one(chunk):
             r = self._run(*self._args([(variants[n], e) for n, e in chunk], env_keys, k_pol))
-            s_, l_ = np.asarray(r.success), np.asarray(r.length)
-            g_ = np.asarray(r.final_state.metrics["subgoals"])
-            for j, (n, e) in enumerate(chunk):
-                succ[(n, e)], length[(n, e)], goals[(n, e)] = bool(s_[j]), int(l_[j]), int(g_[j])
-            if progress is not None:
-                progress(min(i + self.b, len(rows)), len(rows))
+            return np.asarray(r.success), np.asarray(r.length), np.asarray(r.final_state.metrics["subgoals"])
+
+        succ, length, goals = {}, {}, {}
+        with ThreadPoolExecutor(max_workers=max(1, min(workers, len(chunks)))) as pool:
+            done = 0
+            for chunk, (s_, l_, g_) in zip(chunks, pool.map(one, chunks)):  # in order
+                for j, (n, e) in enumerate(chunk):
+                    succ[(n, e)], length[(n, e)], goals[(n, e)] = bool(s_[j]), int(l_[j]), int(g_[j])
+                done += len(chunk)
+                if progress is not None:
+                    progress(done, len(rows))
         task = self.env.config.task
         eps = range(episodes)
         return {n: TaskResult(task, tuple(succ[(n, e)] for e in eps), tuple(length[(n, e)] for e in eps),
@@ -416,8 +433,6 @@ def precompile(runners: list[TaskRunner], workers: int, *, record: bool = False)
         for r in todo:
             compile_one(r)
         return
-    from concurrent.futures import ThreadPoolExecutor
-
     with ThreadPoolExecutor(max_workers=workers) as pool:
         list(pool.map(compile_one, todo))
 
@@ -427,7 +442,7 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
              runners: RunnerCache | None = None, compile_workers: int = 1, pack: bool = False,
              superset: TempoFitConfig | None = None,
              on_task: Callable[[Results], None] | None = None,
-             compile_scope: str = "all") -> Results:
+             compile_scope: str = "all", run_workers: int = 1) -> Results:
     """Every variant on every task of ``cfg``. ``envs``: task -> Env (made from the bundle if
     None). ``progress(label)`` is called after each (variant, task). ``share_memoryless``: run
     memoryless variants on an enabled variant's compiled rollout with wiped memory.
@@ -445,7 +460,10 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
     batch size and packing. The other variants run unpacked.
 
     ``on_task(partial)``: called after each task with the results of the tasks done so far
-    (e.g. to write them, so that a run cut short keeps what it measured)."""
+    (e.g. to write them, so that a run cut short keeps what it measured). ``run_workers``: the
+    packed batches of a task run up to that many at once in threads (same outcomes;
+    :meth:`PackedTaskRunner.run`)."""
+    check_workers(run_workers, "evaluate: run_workers")
     envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
     runners = RunnerCache() if runners is None else runners
     if pack:
@@ -477,7 +495,8 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
 
         if sup is not None:
             res = runners.get_packed(bundle, envs[task], sup, cfg).run({n: variants[n] for n in packed_names},
-                                                                       seed=cfg.seed, episodes=cfg.episodes)
+                                                                       seed=cfg.seed, episodes=cfg.episodes,
+                                                                       workers=run_workers)
             for name in packed_names:
                 out[name][task] = res[name]
                 if progress is not None:
