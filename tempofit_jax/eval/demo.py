@@ -47,8 +47,8 @@ class DemoArgs:
         run loads the compiled rollouts from it instead of compiling them again.
       concurrent_variants: run a task's two variants at once, in two threads (the same compiled
         rollout and inputs, so the same outcomes as one after the other). On a 2-core CPU a batch
-        of 4 episodes leaves XLA's kernels short of work for both cores: two runs together take
-        about 0.65x the time of the two in turn (``docs/RESULTS.md``, session 28).
+        of 4 episodes leaves XLA's kernels short of work for both cores: two runs together took
+        0.70x the time of the two in turn (``scripts/bench_eval.py``, ``docs/benchmarks.md``).
     """
 
     policy: Path = BUNDLED_POLICY
