@@ -123,6 +123,9 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path, monkeypatch):
         with pytest.raises(ValueError, match=rf"replan_every must be in \[1, {horizon}\].*got {bad}"):
             cli_run(dataclasses.replace(cli_args, out_dir=tmp_path / "bad", replan_every=bad), bundle=bundle,
                     envs={TASK: env}, echo=printed.append, runners=cache)
+    with pytest.raises(ValueError, match="EvaluateArgs.run_workers must be an int >= 1, got 0"):
+        cli_run(dataclasses.replace(cli_args, out_dir=tmp_path / "bad", run_workers=0), bundle=bundle,
+                envs={TASK: env}, echo=printed.append, runners=cache)
     with pytest.raises(ValueError, match=r"EvalConfig.noise_scale: expected a finite float in \[0, 1000\], got -1"):
         cli_run(dataclasses.replace(cli_args, out_dir=tmp_path / "bad", noise_scale=-1.0), bundle=bundle,
                 envs={TASK: env}, echo=printed.append, runners=cache)
