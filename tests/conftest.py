@@ -15,7 +15,7 @@ at level 0: 843 s for 510 tests (session 21), 715 s for 512 (session 22), 899 s 
 (session 23; 702 s for 512 earlier that session: the spread is the machine's), 945 s for 523
 (session 24), 759 s for 524 (session 25, the frame-stacking test moved after the packed ones;
 681 s at its end), 1,007 s for 525 (session 26: every slow test ≈ 1.5× session 25's, the
-machine's), 930 s for 525 (session 27; 854 s earlier that session), 601 s for 525 (session 28). Level 0 can hide the
+machine's), 930 s for 525 (session 27; 854 s earlier that session), 601 and 534 s for 525 (session 28). Level 0 can hide the
 1-ulp rounding differences between two differently fused programs, which the cross-program
 invariant "empty memory = the memoryless policy, bit for bit" must see:
 ``tests/test_policy.py::test_bit_for_bit_at_default_xla_optimization`` re-runs those checks at
