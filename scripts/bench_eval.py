@@ -30,6 +30,7 @@ import statistics
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -38,7 +39,7 @@ import tyro
 class Args:
     policy: Path | None = None  # default: the bundled policy
     task: str = "two_in_bin_open"
-    rows: tuple[str, ...] = ("pair", "packed")
+    rows: tuple[Literal["pair", "packed"], ...] = ("pair", "packed")
     pair_batch: int = 4
     packed_batch: int = 24
     runs: int = 2  # rollouts per round (threads in the concurrent arm)
@@ -68,7 +69,7 @@ def _jobs(a: Args, bundle, env, row: str):
         # batch i: the packed rows of seed base 10000 + i (memoryless and TempoFit, half each)
         half = max(1, a.packed_batch // 2)
         return [lambda i=i: r.run(variants, seed=cfg.seed + i, episodes=half) for i in range(a.runs)]
-    raise SystemExit(f"--rows: expected 'pair' or 'packed', got {row!r}")
+    raise ValueError(f"Args.rows: expected 'pair' or 'packed', got {row!r}")
 
 
 def main(a: Args) -> list[dict]:
