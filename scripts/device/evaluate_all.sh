@@ -7,6 +7,7 @@ EPISODES=${EPISODES:-32}
 SEARCH_S=${SEARCH_S:-200}   # seconds kept for the search
 TOTAL=${TOTAL:-570}
 EVAL_ARGS=${EVAL_ARGS:-}    # passed to both evaluate.py calls, e.g. "--max-steps-scale 2"
+# TABLE=0 skips the Table IV call, leaving the whole budget to the search
 PY=${PY:-python3}
 if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
@@ -20,7 +21,7 @@ mkdir -p /tmp/eval
 # ungated choice can be recomputed from search.json (every trial's per-episode scores)
 LEFT=$(( TOTAL - 15 - SEARCH_S - ($(date +%s) - T0) ))
 echo "table budget $LEFT s"
-timeout $LEFT $PY scripts/evaluate.py --policy $POLICY --out-dir /tmp/eval/table4 --variants all \
+[ "${TABLE:-1}" = 1 ] && timeout $LEFT $PY scripts/evaluate.py --policy $POLICY --out-dir /tmp/eval/table4 --variants all \
   --custom span256:capacity=32,write_every=4 --episodes $EPISODES --batch 128 --compile-workers 16 --gif --no-progress $EVAL_ARGS 2>&1 | grep -v "^W0000\|warp" \
   | tee /tmp/eval/table4.log
 LEFT=$(( TOTAL - 15 - ($(date +%s) - T0) ))
