@@ -9,9 +9,7 @@ PY=${PY:-python3}
 # were measured in session 6; ENV_S=150 ROWS=... re-runs them)
 ROWS=${ROWS:-online}
 ENV_S=${ENV_S:-0}
-if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
-(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu.txt) 2>/dev/null
+. "$(dirname "$0")/prelude.sh"   # wheels, PYTHONPATH, $OUT/gpu.txt
 cat $OUT/gpu.txt
 if [ "$ENV_S" -gt 0 ]; then
   timeout $ENV_S $PY scripts/bench_envs.py --batches 16 64 256 1024 --out $OUT/bench_envs_gpu.json \

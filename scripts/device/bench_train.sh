@@ -4,9 +4,7 @@
 set -o pipefail
 T0=$(date +%s)
 PY=${PY:-python3}
-if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
-(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu.txt) 2>/dev/null
+. "$(dirname "$0")/prelude.sh"   # wheels, PYTHONPATH, $OUT/gpu.txt
 cat $OUT/gpu.txt
 timeout ${LIMIT:-540} $PY scripts/bench_train.py --batches ${BATCHES:-128 256} --dtypes ${DTYPES:-float32 bfloat16} \
   --steps ${STEPS:-50} --out-dir $OUT/bench_train 2>&1 | grep -v "^W0000\|warp" | tee $OUT/bench_train.log

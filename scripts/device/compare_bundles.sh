@@ -10,9 +10,7 @@ BATCH=${BATCH:-128}
 TOTAL=${TOTAL:-540}
 EVAL_ARGS=${EVAL_ARGS:-}
 PY=${PY:-python3}
-if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
-(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu.txt) 2>/dev/null
+. "$(dirname "$0")/prelude.sh"   # wheels, PYTHONPATH, $OUT/gpu.txt
 mkdir -p /tmp/cmp
 N=$(echo $POLICIES | wc -w); I=0
 for P in $POLICIES; do

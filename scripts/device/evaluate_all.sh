@@ -9,9 +9,7 @@ TOTAL=${TOTAL:-570}
 EVAL_ARGS=${EVAL_ARGS:-}    # passed to both evaluate.py calls, e.g. "--max-steps-scale 2"
 # TABLE=0 skips the Table IV call, leaving the whole budget to the search
 PY=${PY:-python3}
-if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
-(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu.txt) 2>/dev/null
+. "$(dirname "$0")/prelude.sh"   # wheels, PYTHONPATH, $OUT/gpu.txt
 mkdir -p /tmp/eval
 [ "${BENCH_ENVS:-1}" = 1 ] && timeout 100 $PY scripts/bench_envs.py --out /tmp/eval/bench_envs_gpu.json \
   2>&1 | grep -v "^W0000\|warp" | tee /tmp/eval/bench_envs.log

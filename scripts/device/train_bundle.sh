@@ -6,9 +6,7 @@ TOTAL=${TOTAL:-570}
 RUN=${RUN:-/tmp/run/pi05_small}
 STEPS=${STEPS:-$(( (TOTAL - 160) * 18 ))}   # ~19 steps/s measured; demos + compile ~130 s
 PY=${PY:-python3}
-if [ "${NO_INSTALL:-0}" = 0 ]; then $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .whl/*.whl || exit 1; fi
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 TF_CPP_MIN_LOG_LEVEL=2
-(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu.txt) 2>/dev/null
+. "$(dirname "$0")/prelude.sh"   # wheels, PYTHONPATH, $OUT/gpu.txt
 $PY -c "import jax, flax, orbax.checkpoint as o; print(jax.__version__, flax.__version__, o.__version__, jax.devices())" | tee -a $OUT/gpu.txt
 echo "budget $TOTAL s, $STEPS steps"
 $PY scripts/train.py --train.out-dir $RUN --train.steps $STEPS --train.batch-size ${BATCH:-128} \
