@@ -1,0 +1,150 @@
+"""What each evaluated episode's scene hid, recomputed from the evaluation's seeds, and the
+outcomes split by it.
+
+A packed evaluation (``EvalConfig.per_episode_seeds``, what ``scripts/evaluate.py`` runs) resets
+episode ``e`` of a task from :func:`~tempofit_jax.eval.harness.packed_episode_keys`, whatever
+batch row it ran in. Resetting the task's env from the same keys gives back every episode's
+start scene, so a stored ``results.json`` can be split by a fact of the scene without running
+it again: ``two_in_bin``'s cube count, ``return_to_pad``'s start pad, ``two_drawers``' open
+drawer, ``cup_shell_game``'s cube slot, ``button_sequence``'s order. These are the facts a
+memoryless policy cannot see once the task has hidden them, so the split shows what the
+policy does with each value (a memoryless policy that cannot tell two values apart must trade
+one off against the other).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tempofit_jax.eval.results import Results
+from tempofit_jax.eval.wilson import sign_test, wilson_interval
+
+# the scalar reset fact each memory task hides (``Task.sample``'s info)
+SCENE_KEYS = {
+    "stove_toggle": None,
+    "button_sequence": "instruction",
+    "cup_shell_game": "cube_slot",
+    "return_to_pad": "start_pad",
+    "two_drawers": "drawer",
+    "two_in_bin": "n_cubes",
+    "two_in_bin_open": "n_cubes",
+}
+
+
+def default_key(task: str) -> str:
+    """The hidden fact of ``task`` (:data:`SCENE_KEYS`); raises if it has none to split by."""
+    if task not in SCENE_KEYS:
+        raise ValueError(f"scene split: unknown task {task!r}; expected one of {sorted(SCENE_KEYS)}")
+    if SCENE_KEYS[task] is None:
+        raise ValueError(f"scene split: task {task!r} hides no discrete fact of its start scene "
+                         "(its ambiguity is in time); pass key= to split by another info field")
+    return SCENE_KEYS[task]
+
+
+def scene_values(env, seed: int, episodes: int, key: str) -> np.ndarray:
+    """``info[key]`` of episodes ``0 .. episodes-1`` of ``env``'s task at reset, in a packed
+    evaluation with seed base ``seed``. Only the reset's info is computed (under jit the
+    rendering is dead code). Raises if ``key`` is not a scalar field of the reset info."""
+    import jax
+
+    from tempofit_jax.eval.harness import packed_episode_keys
+
+    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
+        raise ValueError(f"scene_values: episodes must be an int >= 1, got {episodes!r}")
+    env_keys, _ = packed_episode_keys(int(seed), env.config.task, int(episodes))
+    info = jax.jit(jax.vmap(lambda k: env.reset(k).info))(env_keys)
+    if key not in info:
+        raise ValueError(f"scene_values: {env.config.task} has no reset info field {key!r}; "
+                         f"fields: {sorted(info)}")
+    v = np.asarray(info[key])
+    if v.shape != (episodes,):
+        raise ValueError(f"scene_values: info[{key!r}] of {env.config.task} is not one scalar per "
+                         f"episode (shape {v.shape[1:]} each)")
+    return v
+
+
+def _row(k: int, n: int, wins: int | None = None, losses: int | None = None) -> dict:
+    r = {"n": n, "successes": k, "rate": k / n, "ci95": list(wilson_interval(k, n))}
+    if wins is not None:
+        r.update(only_this=wins, only_base=losses, p=sign_test(wins, losses))
+    return r
+
+
+def split_by_value(results: Results, task: str, values: np.ndarray, base: str | None = None) -> dict:
+    """``{variant: {value: {"n", "successes", "rate", "ci95"}}}`` over the episodes of ``task``;
+    ``values[e]`` is episode ``e``'s scene fact. With ``base`` (a variant), every other variant's
+    rows also carry the paired split against it on the same episodes: ``only_this``,
+    ``only_base`` and the two-sided exact sign test ``p``. Raises if a variant has another
+    episode count, or ``base`` is not among the variants with the task."""
+    values = np.asarray(values)
+    succ = {}
+    for variant, per in results.items():
+        if task not in per:
+            continue
+        s = np.asarray(per[task].success, bool)
+        if s.shape != values.shape:
+            raise ValueError(f"split_by_value: {variant}/{task} has {s.size} episodes, the scene "
+                             f"values {values.size}")
+        succ[variant] = s
+    if not succ:
+        raise ValueError(f"split_by_value: no variant has task {task!r}")
+    if base is not None and base not in succ:
+        raise ValueError(f"split_by_value: base variant {base!r} not among {sorted(succ)} for task {task!r}")
+    out = {}
+    for variant, s in succ.items():
+        rows = {}
+        for val in np.unique(values):
+            m = values == val
+            k, n = int(s[m].sum()), int(m.sum())
+            if base is None or variant == base:
+                rows[val.item()] = _row(k, n)
+            else:
+                b = succ[base][m]
+                rows[val.item()] = _row(k, n, int((s[m] & ~b).sum()), int((b & ~s[m]).sum()))
+        out[variant] = rows
+    return out
+
+
+def pool_splits(splits: list[dict]) -> dict:
+    """Sum per-(variant, value) counts over several seed sets' splits (variants in all of them)."""
+    if not splits:
+        raise ValueError("pool_splits: nothing to pool")
+    variants = [v for v in splits[0] if all(v in s for s in splits)]
+    out = {}
+    for v in variants:
+        rows: dict = {}
+        for s in splits:
+            for val, r in s[v].items():
+                acc = rows.setdefault(val, [0, 0, 0, 0, "p" in r])
+                acc[0] += r["successes"]
+                acc[1] += r["n"]
+                if acc[4] and "p" in r:
+                    acc[2] += r["only_this"]
+                    acc[3] += r["only_base"]
+                else:
+                    acc[4] = False
+        out[v] = {val: _row(k, n, *((w, lo) if paired else ())) for val, (k, n, w, lo, paired) in sorted(rows.items())}
+    return out
+
+
+def split_table(split: dict, task: str, key: str) -> str:
+    """Markdown: one row per value, one column per variant (solved / n, rate, interval, and the
+    paired split against the base variant where the split has one)."""
+    variants = list(split)
+    values = sorted({val for v in variants for val in split[v]})
+    lines = [f"| {task}: {key} | " + " | ".join(f"`{v}`" for v in variants) + " |",
+             "|---|" + "---|" * len(variants)]
+    for val in values:
+        cells = []
+        for v in variants:
+            r = split[v].get(val)
+            if r is None:
+                cells.append("–")
+                continue
+            cell = (f"{r['successes']} / {r['n']} ({100 * r['rate']:.0f} % [{100 * r['ci95'][0]:.0f}, "
+                    f"{100 * r['ci95'][1]:.0f}])")
+            if "p" in r:
+                cell += f"; +{r['only_this']} / −{r['only_base']} (p = {r['p']:.2g})"
+            cells.append(cell)
+        lines.append(f"| {val} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
