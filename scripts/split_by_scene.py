@@ -51,7 +51,9 @@ def main(args: SplitArgs) -> dict:
             raise ValueError(f"{path}: task {args.task!r} has episode counts {sorted(counts)} across "
                              "variants (need one, and at least one variant with the task)")
         n = counts.pop()
-        values = scene_values(env, int(meta["seed"]), n, key)
+        if not isinstance(meta.get("seed"), int):
+            raise ValueError(f"{path}: meta.seed must be the evaluation's int seed base, got {meta.get('seed')!r}")
+        values = scene_values(env, meta["seed"], n, key)
         split = split_by_value(res, args.task, values, base=args.base)
         splits.append(split)
         report["runs"].append({"path": str(path), "seed": meta["seed"], "episodes": n, "split": split})

@@ -114,5 +114,10 @@ def test_split_by_scene_cli(tmp_path, counts):
     assert saved["key"] == "n_cubes" and len(saved["runs"]) == 2
     with pytest.raises(ValueError, match="not a packed evaluation"):
         mod.main(mod.SplitArgs(runs=(_write(tmp_path / "b.json", res, per_episode_seeds=False),)))
+    bad = json.loads(path.read_text())
+    del bad["meta"]["seed"]
+    (tmp_path / "c.json").write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match="meta.seed must be the evaluation's int seed base, got None"):
+        mod.main(mod.SplitArgs(runs=(tmp_path / "c.json",)))
     with pytest.raises(ValueError, match="give at least one results.json"):
         mod.main(mod.SplitArgs(runs=()))
