@@ -54,7 +54,8 @@ def main(args: SplitArgs) -> dict:
         if not isinstance(meta.get("seed"), int):
             raise ValueError(f"{path}: meta.seed must be the evaluation's int seed base, got {meta.get('seed')!r}")
         values = scene_values(env, meta["seed"], n, key)
-        split = split_by_value(res, args.task, values, base=args.base)
+        limit = (meta.get("max_steps") or {}).get(args.task)  # older results do not record it
+        split = split_by_value(res, args.task, values, base=args.base, limit=limit)
         splits.append(split)
         report["runs"].append({"path": str(path), "seed": meta["seed"], "episodes": n, "split": split})
         print(f"{path} (seed {meta['seed']}, {n} episodes)\n\n{split_table(split, args.task, key)}\n")

@@ -76,6 +76,21 @@ def test_split_by_value_counts_and_pairs():
     assert pooled["tf"][4]["p"] == pytest.approx(2 * 0.5 ** 4)
     md = split_table(pooled, "two_in_bin", "n_cubes")
     assert "| 4 | 2 / 6 (33 %" in md and "+4 / −0 (p = 0.12)" in md
+    # how the failures ended, with the step limit: lengths at the limit timed out, shorter ones
+    # ended early (by the subgoals met when they did)
+    ended = TaskResult("two_in_bin", (True, False, False, False, False, False), (90, 170, 120, 60, 170, 100),
+                       (3, 1, 2, 2, 0, 1), 3)
+    sp = split_by_value({"memoryless": {"two_in_bin": ended}}, "two_in_bin", values, limit=170)
+    assert (sp["memoryless"][3]["timed_out"], sp["memoryless"][3]["ended_early"]) == (0, 2)  # eps 2, 5
+    assert sp["memoryless"][3]["early_by_subgoals"] == {1: 1, 2: 1}
+    assert (sp["memoryless"][4]["timed_out"], sp["memoryless"][4]["ended_early"]) == (2, 1)  # 1, 4 | 3
+    assert sp["memoryless"][4]["early_by_subgoals"] == {2: 1}
+    both = pool_splits([sp, sp])["memoryless"][4]
+    assert (both["timed_out"], both["ended_early"], both["early_by_subgoals"]) == (4, 2, {2: 2})
+    assert "failed: 4 timed out, 2 ended early" in split_table(pool_splits([sp, sp]), "two_in_bin", "n_cubes")
+    assert "timed_out" not in pool_splits([sp, split])["memoryless"][4]  # one set without the limit
+    with pytest.raises(ValueError, match="exceed the step limit 100"):
+        split_by_value({"memoryless": {"two_in_bin": ended}}, "two_in_bin", values, limit=100)
     with pytest.raises(ValueError, match="has 6 episodes, the scene values 5"):
         split_by_value({"memoryless": {"two_in_bin": base}}, "two_in_bin", values[:5])
     with pytest.raises(ValueError, match=r"base variant 'x' not among \['memoryless', 'tf'\]"):

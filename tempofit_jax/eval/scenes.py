@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tempofit_jax.eval.results import Results
+from tempofit_jax.eval.results import Results, failure_split
 from tempofit_jax.eval.wilson import sign_test, wilson_interval
 
 # the scalar reset fact each memory task hides (``Task.sample``'s info)
@@ -63,19 +63,38 @@ def scene_values(env, seed: int, episodes: int, key: str) -> np.ndarray:
     return v
 
 
-def _row(k: int, n: int, wins: int | None = None, losses: int | None = None) -> dict:
+def _row(k: int, n: int, wins: int | None = None, losses: int | None = None, ends=None) -> dict:
     r = {"n": n, "successes": k, "rate": k / n, "ci95": list(wilson_interval(k, n))}
     if wins is not None:
         r.update(only_this=wins, only_base=losses, p=sign_test(wins, losses))
+    if ends is not None:
+        r.update(timed_out=ends[0], ended_early=ends[1], early_by_subgoals=ends[2])
     return r
 
 
-def split_by_value(results: Results, task: str, values: np.ndarray, base: str | None = None) -> dict:
+def _ends(r, limit, m) -> tuple | None:
+    """(timed out, ended early, {subgoals met: ended-early count}) of the episodes in mask ``m``."""
+    if limit is None:
+        return None
+    out, early = failure_split(r, limit)
+    early = early & m
+    by = {}
+    if r.subgoals:
+        g = np.asarray(r.subgoals)[early]
+        by = {int(k): int((g == k).sum()) for k in np.unique(g)}
+    return int((out & m).sum()), int(early.sum()), by
+
+
+def split_by_value(results: Results, task: str, values: np.ndarray, base: str | None = None,
+                   limit: int | None = None) -> dict:
     """``{variant: {value: {"n", "successes", "rate", "ci95"}}}`` over the episodes of ``task``;
     ``values[e]`` is episode ``e``'s scene fact. With ``base`` (a variant), every other variant's
     rows also carry the paired split against it on the same episodes: ``only_this``,
-    ``only_base`` and the two-sided exact sign test ``p``. Raises if a variant has another
-    episode count, or ``base`` is not among the variants with the task."""
+    ``only_base`` and the two-sided exact sign test ``p``. With ``limit`` (the task's step limit,
+    results' ``meta["max_steps"]``) the rows also say how the failures ended: ``timed_out``,
+    ``ended_early`` and ``early_by_subgoals`` ({subgoals met: episodes ended early with that
+    many}). Raises if a variant has another episode count, or ``base`` is not among the
+    variants with the task."""
     values = np.asarray(values)
     succ = {}
     for variant, per in results.items():
@@ -96,11 +115,12 @@ def split_by_value(results: Results, task: str, values: np.ndarray, base: str | 
         for val in np.unique(values):
             m = values == val
             k, n = int(s[m].sum()), int(m.sum())
+            ends = _ends(results[variant][task], limit, m)
             if base is None or variant == base:
-                rows[val.item()] = _row(k, n)
+                rows[val.item()] = _row(k, n, ends=ends)
             else:
                 b = succ[base][m]
-                rows[val.item()] = _row(k, n, int((s[m] & ~b).sum()), int((b & ~s[m]).sum()))
+                rows[val.item()] = _row(k, n, int((s[m] & ~b).sum()), int((b & ~s[m]).sum()), ends=ends)
         out[variant] = rows
     return out
 
@@ -115,21 +135,30 @@ def pool_splits(splits: list[dict]) -> dict:
         rows: dict = {}
         for s in splits:
             for val, r in s[v].items():
-                acc = rows.setdefault(val, [0, 0, 0, 0, "p" in r])
-                acc[0] += r["successes"]
-                acc[1] += r["n"]
-                if acc[4] and "p" in r:
-                    acc[2] += r["only_this"]
-                    acc[3] += r["only_base"]
-                else:
-                    acc[4] = False
-        out[v] = {val: _row(k, n, *((w, lo) if paired else ())) for val, (k, n, w, lo, paired) in sorted(rows.items())}
+                acc = rows.setdefault(val, {"k": 0, "n": 0, "w": 0, "l": 0, "paired": True,
+                                            "ends": [0, 0, {}], "has_ends": True})
+                acc["k"] += r["successes"]
+                acc["n"] += r["n"]
+                acc["paired"] &= "p" in r
+                if acc["paired"]:
+                    acc["w"] += r["only_this"]
+                    acc["l"] += r["only_base"]
+                acc["has_ends"] &= "timed_out" in r
+                if acc["has_ends"]:
+                    e = acc["ends"]
+                    e[0] += r["timed_out"]
+                    e[1] += r["ended_early"]
+                    for g, c in r["early_by_subgoals"].items():
+                        e[2][g] = e[2].get(g, 0) + c
+        out[v] = {val: _row(a["k"], a["n"], *((a["w"], a["l"]) if a["paired"] else (None, None)),
+                            ends=tuple(a["ends"]) if a["has_ends"] else None)
+                  for val, a in sorted(rows.items())}
     return out
 
 
 def split_table(split: dict, task: str, key: str) -> str:
-    """Markdown: one row per value, one column per variant (solved / n, rate, interval, and the
-    paired split against the base variant where the split has one)."""
+    """Markdown: one row per value, one column per variant (solved / n, rate, interval, how the
+    failures ended and the paired split against the base variant, where the split has them)."""
     variants = list(split)
     values = sorted({val for v in variants for val in split[v]})
     lines = [f"| {task}: {key} | " + " | ".join(f"`{v}`" for v in variants) + " |",
@@ -143,6 +172,8 @@ def split_table(split: dict, task: str, key: str) -> str:
                 continue
             cell = (f"{r['successes']} / {r['n']} ({100 * r['rate']:.0f} % [{100 * r['ci95'][0]:.0f}, "
                     f"{100 * r['ci95'][1]:.0f}])")
+            if "timed_out" in r:
+                cell += f"; failed: {r['timed_out']} timed out, {r['ended_early']} ended early"
             if "p" in r:
                 cell += f"; +{r['only_this']} / −{r['only_base']} (p = {r['p']:.2g})"
             cells.append(cell)
