@@ -23,7 +23,6 @@ Writes ``bench_eval.json`` and ``bench_eval.md`` to ``--out-dir``. A benchmark, 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import platform
 import statistics
@@ -75,8 +74,10 @@ def _jobs(a: Args, bundle, env, row: str):
 def main(a: Args) -> list[dict]:
     import jax
 
+    from tempofit_jax.convert.atomic import atomic_path
     from tempofit_jax.eval.bundle import load_bundle
     from tempofit_jax.eval.demo import BUNDLED_POLICY
+    from tempofit_jax.train.runinfo import write_json
 
     if a.runs < 2 or a.reps < 1:
         raise SystemExit(f"--runs must be >= 2 and --reps >= 1, got runs={a.runs}, reps={a.reps}")
@@ -110,8 +111,8 @@ def main(a: Args) -> list[dict]:
     host = {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
             "cpu_count": os.cpu_count(), "platform": platform.platform(), "jax": jax.__version__}
     a.out_dir.mkdir(parents=True, exist_ok=True)
-    (a.out_dir / "bench_eval.json").write_text(json.dumps({"host": host, "args": dataclasses.asdict(a) | {
-        "policy": str(a.policy), "out_dir": str(a.out_dir)}, "rows": out}, indent=1))
+    write_json({"host": host, "args": dataclasses.asdict(a) | {"policy": str(a.policy), "out_dir": str(a.out_dir)},
+                "rows": out}, a.out_dir / "bench_eval.json")
     lines = ["| row | batch | rollouts | in turn (s) | at once (s) | at once / in turn | same outcomes |",
              "|---|---|---|---|---|---|---|"]
     for r in out:
@@ -119,7 +120,8 @@ def main(a: Args) -> list[dict]:
                      f"{r['concurrent_median_s']:.1f} | {r['ratio_concurrent_over_sequential']:.2f} | "
                      f"{r['same_outcomes']} |")
     table = "\n".join(lines)
-    (a.out_dir / "bench_eval.md").write_text(table + "\n")
+    with atomic_path(a.out_dir / "bench_eval.md", force=True) as tmp:
+        tmp.write_text(table + "\n")
     print(table)
     return out
 

@@ -13,7 +13,7 @@ from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.envs.tasks import TASKS
 from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
-from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_hold_commit, check_replan_every, check_workers, evaluate
+from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_hold_commit, check_count, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 from tempofit_jax.eval.search import (SUPERSET_MODES, WRITE_STRIDES, check_gate, check_write_strides,
                                      layer_windows, search, search_superset)
@@ -192,7 +192,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         variants[name] = c
     check_replan_every(args.replan_every, bundle, "EvaluateArgs")
     check_hold_commit(args.hold_commit, bundle, "EvaluateArgs")
-    check_workers(args.run_workers, "EvaluateArgs.run_workers")
+    check_count(args.run_workers, "EvaluateArgs.run_workers")
     search_base = None
     if args.search_base is not None:
         try:

@@ -136,10 +136,10 @@ def check_hold_commit(hold_commit: int, bundle, where: str) -> None:
                          f"commitment runs one chunk), got {hold_commit}")
 
 
-def check_workers(workers, field: str) -> None:
-    """Refuse a thread count that is not an int >= 1, naming the field."""
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"{field} must be an int >= 1, got {workers!r}")
+def check_count(value, field: str) -> None:
+    """Refuse a count (episodes, threads) that is not an int >= 1, naming the field."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{field} must be an int >= 1, got {value!r}")
 
 
 def policy_fns(bundle, tempofit: TempoFitConfig, num_steps: int, noise_scale: float = 1.0):
@@ -340,9 +340,8 @@ class PackedTaskRunner:
         cfg = self.cfg
         seed = cfg.seed if seed is None else seed
         episodes = cfg.episodes if episodes is None else episodes
-        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-            raise ValueError(f"PackedTaskRunner.run: episodes must be an int >= 1, got {episodes!r}")
-        check_workers(workers, "PackedTaskRunner.run: workers")
+        check_count(episodes, "PackedTaskRunner.run: episodes")
+        check_count(workers, "PackedTaskRunner.run: workers")
         names = list(variants)
         rows = [(n, e) for n in names for e in range(episodes)]
         env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, episodes)
@@ -463,7 +462,7 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
     (e.g. to write them, so that a run cut short keeps what it measured). ``run_workers``: the
     packed batches of a task run up to that many at once in threads (same outcomes;
     :meth:`PackedTaskRunner.run`)."""
-    check_workers(run_workers, "evaluate: run_workers")
+    check_count(run_workers, "evaluate: run_workers")
     envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
     runners = RunnerCache() if runners is None else runners
     if pack:

@@ -47,11 +47,11 @@ def scene_values(env, seed: int, episodes: int, key: str) -> np.ndarray:
     rendering is dead code). Raises if ``key`` is not a scalar field of the reset info."""
     import jax
 
-    from tempofit_jax.eval.harness import packed_episode_keys
+    from tempofit_jax.eval.harness import check_count, packed_episode_keys
 
-    if isinstance(episodes, bool) or not isinstance(episodes, (int, np.integer)) or episodes < 1:
-        raise ValueError(f"scene_values: episodes must be an int >= 1, got {episodes!r}")
-    env_keys, _ = packed_episode_keys(int(seed), env.config.task, int(episodes))
+    episodes = int(episodes) if isinstance(episodes, np.integer) else episodes  # e.g. a NumPy length
+    check_count(episodes, "scene_values: episodes")
+    env_keys, _ = packed_episode_keys(int(seed), env.config.task, episodes)
     info = jax.jit(jax.vmap(lambda k: env.reset(k).info))(env_keys)
     if key not in info:
         raise ValueError(f"scene_values: {env.config.task} has no reset info field {key!r}; "
@@ -72,11 +72,12 @@ def _row(k: int, n: int, wins: int | None = None, losses: int | None = None, end
     return r
 
 
-def _ends(r, limit, m) -> tuple | None:
-    """(timed out, ended early, {subgoals met: ended-early count}) of the episodes in mask ``m``."""
-    if limit is None:
+def _ends(r, split, m) -> tuple | None:
+    """(timed out, ended early, {subgoals met: ended-early count}) of the episodes in mask ``m``;
+    ``split``: ``failure_split(r, limit)``, or None when the limit is unknown."""
+    if split is None:
         return None
-    out, early = failure_split(r, limit)
+    out, early = split
     early = early & m
     by = {}
     if r.subgoals:
@@ -111,11 +112,13 @@ def split_by_value(results: Results, task: str, values: np.ndarray, base: str | 
         raise ValueError(f"split_by_value: base variant {base!r} not among {sorted(succ)} for task {task!r}")
     out = {}
     for variant, s in succ.items():
+        r = results[variant][task]
+        fails = None if limit is None else failure_split(r, limit)
         rows = {}
         for val in np.unique(values):
             m = values == val
             k, n = int(s[m].sum()), int(m.sum())
-            ends = _ends(results[variant][task], limit, m)
+            ends = _ends(r, fails, m)
             if base is None or variant == base:
                 rows[val.item()] = _row(k, n, ends=ends)
             else:
