@@ -186,14 +186,11 @@ class Policy:
         return None
 
     # ------------------------------------------------------------------ step
-    def step_fn(self, params, state: PolicyState, obs: Observation, acting: Array | None = None
-                ) -> tuple[Array, PolicyState]:
-        """The pure (un-jitted) step; ``step`` is its jitted, state-donating form.
-
-        ``acting``: None (every episode executes this call's chunk), or bool [B] from a rollout
-        that drops some chunks (``envs.rollout.HoldCommit``: False where an episode runs a
-        committed chunk). With ``TempoFitConfig.write_on="act"`` (or a row's
-        ``MemoryKnobs.write_act``) those episodes do not store this frame."""
+    def prefix_fn(self, params, state: PolicyState, obs: Observation, acting: Array | None = None):
+        """The prefix half of :meth:`step_fn`: the prefix pass (with the TempoFit hook when the
+        state keeps a memory) and the memory write; returns ``(PrefixCache, state')`` with the
+        state's rng untouched. The cache is what the action expert reads; diagnostics that ask
+        what memory changes there (``eval.alias_probe``) call this instead of the whole step."""
         b = obs.tokenized_prompt.shape[0]
         want = self._batch_size(state)
         if want is not None and want != b:
@@ -201,7 +198,6 @@ class Policy:
                 f"policy_step: obs.tokenized_prompt has batch {b} but the PolicyState was made for "
                 f"batch_size {want}"
             )
-        rng, noise_rng = jax.random.split(state.rng)
         frames = state.frames
         if frames is not None:
             obs, frames = self._stack_frames(obs, frames)
@@ -211,18 +207,6 @@ class Policy:
         elif state.knobs is not None:
             raise ValueError("policy_step: PolicyState.knobs is set but the policy keeps no TempoFit memory")
         cache, _, hook_aux = pi0.prefix_pass(params, self.prefix_config, obs, kv_hook=hook)
-        cfg = self.model_config
-        shape = (cfg.action_horizon, cfg.action_dim)
-        if state.episode_id is None:
-            noise = jax.random.normal(noise_rng, (b,) + shape, jnp.float32)
-        else:
-            check_array("policy_step: PolicyState.episode_id", state.episode_id, (b,), jnp.int32)
-            noise = jax.vmap(lambda e: jax.random.normal(jax.random.fold_in(noise_rng, e), shape, jnp.float32))(
-                state.episode_id)
-        if self.noise_scale != 1.0:
-            noise = noise * jnp.float32(self.noise_scale)
-        actions = pi0.sample_from_cache(params, self.prefix_config, cache, noise, num_steps=self.num_steps,
-                                       unroll=self.sampler_unroll)
         memory = state.memory
         if hook is not None:
             k_new, v_new = hook.collect_writes(hook_aux)
@@ -235,7 +219,32 @@ class Policy:
                 elif self.tempofit.write_on == "act":
                     keep = acting
             memory = mstate.write(memory, k_new, v_new, cache.mask, every=every, keep=keep)
-        return actions, state.replace(memory=memory, frames=frames, rng=rng)
+        return cache, state.replace(memory=memory, frames=frames)
+
+    def step_fn(self, params, state: PolicyState, obs: Observation, acting: Array | None = None
+                ) -> tuple[Array, PolicyState]:
+        """The pure (un-jitted) step; ``step`` is its jitted, state-donating form.
+
+        ``acting``: None (every episode executes this call's chunk), or bool [B] from a rollout
+        that drops some chunks (``envs.rollout.HoldCommit``: False where an episode runs a
+        committed chunk). With ``TempoFitConfig.write_on="act"`` (or a row's
+        ``MemoryKnobs.write_act``) those episodes do not store this frame."""
+        rng, noise_rng = jax.random.split(state.rng)
+        cache, state = self.prefix_fn(params, state, obs, acting)
+        b = obs.tokenized_prompt.shape[0]
+        cfg = self.model_config
+        shape = (cfg.action_horizon, cfg.action_dim)
+        if state.episode_id is None:
+            noise = jax.random.normal(noise_rng, (b,) + shape, jnp.float32)
+        else:
+            check_array("policy_step: PolicyState.episode_id", state.episode_id, (b,), jnp.int32)
+            noise = jax.vmap(lambda e: jax.random.normal(jax.random.fold_in(noise_rng, e), shape, jnp.float32))(
+                state.episode_id)
+        if self.noise_scale != 1.0:
+            noise = noise * jnp.float32(self.noise_scale)
+        actions = pi0.sample_from_cache(params, self.prefix_config, cache, noise, num_steps=self.num_steps,
+                                       unroll=self.sampler_unroll)
+        return actions, state.replace(rng=rng)
 
     def _traced_step(self, params, state, obs, acting=None):
         self.trace_count += 1  # runs at trace time only

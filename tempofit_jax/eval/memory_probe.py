@@ -83,6 +83,27 @@ def _capture_fn(bundle):
     return capture
 
 
+def inject_window(cur_k, cur_v, cur_m, hist_k, hist_v, hist_m, t, tau, tf: TempoFitConfig):
+    """What the hook does at one layer, window by window: key-to-key retrieval over the history
+    (with FGTB when ``tf.fgtb``), then the residual load (norm-preserving for
+    ``"residual_norm"``). cur_k, cur_v: [W, S, K, H], cur_m: [W, S]; hist_*: [W, C, S, ...]
+    (newest slot first); t: [W] the current call's index, tau: [W, C] the slots' call indices.
+    Returns (K~, V~, K_ctx, weights [W, K, S, C, S], applied-token mask [W, S])."""
+    s, kh = cur_k.shape[1], cur_k.shape[2]
+    bias = None
+    if tf.fgtb:
+        bias = retrieval.fgtb_bias(t, tau, retrieval.alibi_slopes(kh), tf.beta, tf.resolved_alpha_s(s))
+    # kk_retrieve's two steps, so the weights it reads out with are the ones measured
+    w_g = retrieval.retrieval_weights(cur_k[:, :, :, None, :], hist_k, hist_m, bias)  # [W,K,1,S,C,S]
+    k_ctx, v_ctx = retrieval._read_out(w_g, hist_k, hist_v, cur_k.dtype)
+    has = jnp.any(hist_m, axis=(1, 2))
+    apply = injection.injection_mask(cur_m, has)
+    norm = tf.injection == "residual_norm"
+    k_new = injection.residual_load(cur_k, k_ctx, apply, preserve_norm=norm, epsilon=tf.epsilon)
+    v_new = injection.residual_load(cur_v, v_ctx, apply, preserve_norm=norm, epsilon=tf.epsilon)
+    return k_new, v_new, k_ctx, w_g[:, :, 0], apply
+
+
 def _window_stats(k, v, mask, tf: TempoFitConfig):
     """Metrics for one layer over windows. k, v: [W, C+1, S, K, H] (index 0 = current frame,
     then newest to oldest history), mask: [W, C+1, S]."""
@@ -95,18 +116,7 @@ def _window_stats(k, v, mask, tf: TempoFitConfig):
     kw = tf.write_every
     t = jnp.full((w_,), c * kw, jnp.int32)
     tau = jnp.broadcast_to(kw * jnp.arange(c - 1, -1, -1, dtype=jnp.int32)[None], (w_, c))
-    bias = None
-    if tf.fgtb:
-        bias = retrieval.fgtb_bias(t, tau, retrieval.alibi_slopes(kh), tf.beta, tf.resolved_alpha_s(s))
-    # kk_retrieve's two steps, so the weights it reads out with are the ones measured
-    w_g = retrieval.retrieval_weights(cur_k[:, :, :, None, :], hist_k, hist_m, bias)  # [W,K,1,S,C,S]
-    k_ctx, v_ctx = retrieval._read_out(w_g, hist_k, hist_v, cur_k.dtype)
-    has = jnp.any(hist_m, axis=(1, 2))
-    wts = w_g[:, :, 0]  # [W,K,S,C,S]
-    apply = injection.injection_mask(cur_m, has)
-    norm = tf.injection == "residual_norm"
-    k_new = injection.residual_load(cur_k, k_ctx, apply, preserve_norm=norm, epsilon=tf.epsilon)
-    v_new = injection.residual_load(cur_v, v_ctx, apply, preserve_norm=norm, epsilon=tf.epsilon)
+    k_new, v_new, k_ctx, wts, apply = inject_window(cur_k, cur_v, cur_m, hist_k, hist_v, hist_m, t, tau, tf)
 
     ent = -jnp.sum(jnp.where(wts > 0, wts * jnp.log(jnp.where(wts > 0, wts, 1.0)), 0.0), axis=(-2, -1))
     eff = jnp.exp(ent)  # [W,K,S]

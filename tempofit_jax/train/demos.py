@@ -83,7 +83,7 @@ _TAKEOVER_SEED_SALT = 0x7A4E0
 
 def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int | None = None,
                   perturb: ActionPerturbation | None = None, takeover: Takeover | None = None,
-                  resync: bool = False, holds: str = "count"):
+                  resync: bool = False, holds: str = "count", info: bool = False):
     """``record(rng) -> dict`` of one jitted batch of expert episodes (``envs.rollout`` with
     ``record=True``), device arrays:
 
@@ -105,6 +105,9 @@ def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int
 
     ``holds``: how the expert ends its waits (``envs.expert``): ``"count"`` after fixed step
     counts, ``"visible"`` once the state has settled (needs ``replan_every == 1``).
+
+    ``info``: also return "info", the privileged task state before each step (leaves
+    [T,B,...]), for diagnostics that need the hidden facts behind each frame.
     """
     check_demo_perturbation(perturb, replan_every, "make_recorder")
     if env.token_table is None:
@@ -124,6 +127,8 @@ def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int
                "tokens": table[instr], "token_mask": mtable[instr], "success": r.success}
         if takeover is not None:
             out["driven"] = r.driven
+        if info:
+            out["info"] = r.info
         return out
 
     return jax.jit(record)
@@ -134,7 +139,8 @@ def demos_to_numpy(rec: dict, task_index: int, episode_offset: int, *, only_succ
     ``only_successful=False``, all) episodes, time-major per episode.
 
     Returns {"images": {cam: [N,H,W,3]}, "proprio", "tokens", "token_mask", "actions",
-    "episode_id" [N], "task" [N]} with episode ids ``episode_offset + e``.
+    "episode_id" [N], "task" [N]} with episode ids ``episode_offset + e`` (and "driven" [N],
+    "info" {key: [N, ...]} when the recording has them).
     """
     rec = jax.device_get(rec)
     valid, success = np.asarray(rec["valid"]), np.asarray(rec["success"])
@@ -155,6 +161,7 @@ def demos_to_numpy(rec: dict, task_index: int, episode_offset: int, *, only_succ
         "episode_id": (episode_offset + bi).astype(np.int64),
         "task": np.full(ti.shape, task_index, np.int32),
         **({"driven": take(rec["driven"])} if "driven" in rec else {}),
+        **({"info": jax.tree.map(take, rec["info"])} if "info" in rec else {}),
     }
 
 
