@@ -8,12 +8,16 @@ holds? (``tempofit_jax/eval/alias_probe.py``; training-free, the expert drives.)
 Prints a table per offset (policy calls after the decision) with a row per decoder layer;
 writes ``alias_probe.json`` and ``alias_probe.md``. ``--custom NAME:field=value,...`` probes
 another memory (e.g. ``span256:capacity=32,write_every=4``) instead of TempoFit full.
+``--driver memoryless`` (or ``tempofit``: with the probed memory) replays the policy's own
+episodes, solved or not, at the protocol's re-planning period, instead of the expert's: the
+states where a policy actually fails.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -35,6 +39,8 @@ class Args:
       folds: cross-validation folds (grouped by episode).
       custom: the memory to probe, as a variant spec (default TempoFit full).
       replan_every: control steps between two policy calls (the protocol's K).
+      driver: who drives the replayed episodes: the scripted expert, or the policy itself
+        (memoryless, or with the probed memory).
     """
 
     policy: Path = BUNDLED_POLICY
@@ -46,6 +52,7 @@ class Args:
     folds: int = 5
     custom: str | None = None
     replan_every: int = EVAL_REPLAN_EVERY
+    driver: Literal["expert", "memoryless", "tempofit"] = "expert"
 
 
 def main(a: Args) -> None:
@@ -54,12 +61,12 @@ def main(a: Args) -> None:
     import numpy as np
     from tqdm import tqdm
 
-    from tempofit_jax.config import TempoFitConfig
+    from tempofit_jax.config import MEMORYLESS, TempoFitConfig
     from tempofit_jax.convert.atomic import atomic_path
     from tempofit_jax.eval import alias_probe as ap
     from tempofit_jax.eval.bundle import load_bundle
     from tempofit_jax.eval.variants import describe, parse_variant_spec
-    from tempofit_jax.train.demos import concat_demos, demos_to_numpy, make_recorder
+    from tempofit_jax.train.demos import concat_demos, make_recorder
     from tempofit_jax.train.runinfo import write_json
 
     if a.episodes < 2 * a.folds or a.batch < 1:
@@ -68,29 +75,49 @@ def main(a: Args) -> None:
     name, tf = ("full", TempoFitConfig()) if a.custom is None else parse_variant_spec(a.custom)
     b = load_bundle(a.policy)
     env = b.make_env("two_in_bin")
-    rec = make_recorder(env, a.batch, replan_every=a.replan_every, info=True)
-    parts, n_batches = [], -(-a.episodes // a.batch)
-    for j in tqdm(range(n_batches), desc="expert episodes"):
-        parts.append(demos_to_numpy(rec(jax.random.fold_in(jax.random.key(a.seed), j)), 0, j * a.batch))
-    parts = [p for p in parts if p is not None]
-    info = {k: np.concatenate([p["info"][k] for p in parts]) for k in ("step", "in_bin", "n_cubes")}
+    n_batches = -(-a.episodes // a.batch)
+    if a.driver == "expert":
+        run, make_state = make_recorder(env, a.batch, replan_every=a.replan_every, info=True), None
+    else:
+        from tempofit_jax.envs.rollout import make_rollout
+        from tempofit_jax.eval.harness import policy_fns
+
+        pol, policy_fn, reset_fn = policy_fns(b, MEMORYLESS if a.driver == "memoryless" else tf,
+                                              b.model.num_flow_steps)
+        run = jax.jit(make_rollout(env, policy_fn, a.batch, replan_every=a.replan_every, reset_fn=reset_fn,
+                                   privileged=True, record=True, jit=False))
+        params = jax.tree.map(jnp.asarray, b.params)
+        make_state = lambda key: (params, pol.init_state(a.batch, jax.random.fold_in(key, 1)),
+                                  jnp.zeros((a.batch,), bool))
+    print(f"recording {n_batches} x {a.batch} episodes driven by the {a.driver} ...", flush=True)
+    parts, info, success = ap.recorded_episodes(env, run, a.batch, n_batches, a.seed, make_state)
     episode_id = np.concatenate([p["episode_id"] for p in parts])
-    for p in parts:
-        p.pop("info")
     data = jax.tree.map(jnp.asarray, concat_demos(parts))
     calls = ap.decision_calls(episode_id, info["step"], info["in_bin"], info["n_cubes"], a.replan_every)
     n_calls = int(calls.call.max()) + a.offsets
     with tqdm(total=n_calls, desc=f"replay ({name})") as bar:
         rep = ap.replay_features(b, data, calls, tempofit=tf, replan_every=a.replan_every, offsets=a.offsets,
                                  progress=bar.update)
-    report = ap.alias_report(rep, calls, n_folds=a.folds, seed=a.seed)
+    report = ap.alias_report(rep, calls, n_folds=a.folds, seed=a.seed, agreement=a.driver == "expert")
+    ids = np.unique(episode_id)  # episode ids are batch-major: j * batch + e, all kept
+    solved = dict(zip(ids.tolist(), success[ids].tolist()))
+    probed_ids = episode_id[calls.start]
+    outcome = {int(v): {"probed": int(np.sum(calls.label == v)),
+                        "solved": int(sum(solved[i] for i in probed_ids[calls.label == v]))}
+               for v in np.unique(calls.label)}
+    n_by_count = {int(v): int(np.sum(info["n_cubes"][np.r_[True, episode_id[1:] != episode_id[:-1]]] == v))
+                  for v in np.unique(info["n_cubes"])}
     a.out_dir.mkdir(parents=True, exist_ok=True)
     write_json({"policy": str(a.policy), "seed": a.seed, "episodes": a.episodes, "probed": int(calls.call.size),
+                "driver": a.driver, "episodes_by_count": n_by_count, "outcome_of_probed": outcome,
+                "solved": int(success.sum()),
                 "replan_every": a.replan_every, "variant": name, "tempofit": dataclasses.asdict(tf),
                 "decision_call": {"mean": float(calls.call.mean()), "by_count": {
                     int(v): float(calls.call[calls.label == v].mean()) for v in np.unique(calls.label)}},
                 **report}, a.out_dir / "alias_probe.json")
-    table = f"variant {name}: {describe(tf, b.model.depth)}\n\n" + ap.markdown(report)
+    table = (f"variant {name}: {describe(tf, b.model.depth)}; driver {a.driver}; {success.size} episodes "
+             f"(by count {n_by_count}), {int(success.sum())} solved; probed (reached the decision) by count: "
+             f"{outcome}\n\n" + ap.markdown(report))
     with atomic_path(a.out_dir / "alias_probe.md", force=True) as tmp:
         tmp.write_text(table + "\n")
     print(table)

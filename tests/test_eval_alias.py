@@ -205,3 +205,39 @@ def test_replay_refuses_bad_arguments(setup):
         ap.replay_features(b, data, calls, tempofit=tf, replan_every=2, offsets=0)
     with pytest.raises(ValueError, match="layers"):
         ap.replay_features(b, data, calls, tempofit=tf, replan_every=2, layers=(9,))
+
+
+def test_ridge_from_the_gram_equals_the_feature_form():
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(20, 40)) * 3 + 1
+    y = np.sign(rng.normal(size=20))
+    tr, te = np.arange(14), np.arange(14, 20)
+    for lam in (1e-3, 0.5, 10.0):
+        np.testing.assert_allclose(ap._ridge_predict_gram(x @ x.T, tr, te, y[tr], lam, 40),
+                                   ap._ridge_predict(x[tr], y[tr], x[te], lam), rtol=1e-8, atol=1e-8)
+
+
+def test_recorded_policy_episodes_keep_every_frame_with_its_info(setup):
+    from tempofit_jax.envs.rollout import make_rollout
+    from tempofit_jax.eval.harness import policy_fns
+    from tempofit_jax.train.demos import concat_demos
+
+    b = setup[0]
+    env = b.make_env("two_in_bin", max_steps=6)
+    pol, policy_fn, reset_fn = policy_fns(b, MEMORYLESS, 2)
+    run = jax.jit(make_rollout(env, policy_fn, 2, replan_every=2, reset_fn=reset_fn, privileged=True,
+                               record=True, jit=False))
+    params = jax.tree.map(jnp.asarray, b.params)
+    state = lambda key: (params, pol.init_state(2, key), jnp.zeros((2,), bool))
+    parts, info, success = ap.recorded_episodes(env, run, 2, 2, 7, state)
+    assert success.shape == (4,) and len(parts) == 2
+    eid = np.concatenate([p["episode_id"] for p in parts])
+    np.testing.assert_array_equal(eid, np.repeat(np.arange(4), 6))  # every episode runs all 6 steps
+    np.testing.assert_array_equal(info["step"], np.tile(np.arange(6), 4))
+    assert set(np.unique(info["n_cubes"]).tolist()) <= {3, 4}
+    assert info["objects"].shape == (24, 4, 3)
+    # the first batch again, by hand: its frames are the recorded observations
+    r = run(state(jax.random.fold_in(jax.random.key(7), 0)), jax.random.fold_in(jax.random.key(7), 0))
+    cam = b.model.camera_names[0]
+    np.testing.assert_array_equal(parts[0]["images"][cam][:6], np.asarray(r.frames[cam])[:, 0])
+    concat_demos(parts)  # a valid FrameData

@@ -100,6 +100,33 @@ def reach_call(call, capacity: int, write_every: int) -> np.ndarray:
     return np.maximum(newest - (capacity - 1) * write_every, 0)
 
 
+def recorded_episodes(env, run, batch: int, n_batches: int, seed: int, policy_state=None):
+    """Frames of ``n_batches`` recorded batches (every episode, solved or not) with the task's
+    privileged info per frame. ``run``: a jitted ``make_rollout(..., record=True,
+    privileged=True)`` (``policy_state`` its state, made per batch by a callable of the batch
+    key) or a ``train.demos.make_recorder(..., info=True)`` (``policy_state`` None).
+
+    Returns (parts for ``train.demos.concat_demos``, info {key: [N, ...]}, success bool per
+    episode in episode-id order)."""
+    from tempofit_jax.train.demos import demos_to_numpy
+
+    parts, success = [], []
+    for j in range(n_batches):
+        key = jax.random.fold_in(jax.random.key(seed), j)
+        if policy_state is None:
+            rec = run(key)
+        else:
+            r = run(policy_state(key), key)
+            instr = r.final_state.obs["instruction"]
+            rec = {"images": r.frames, "proprio": r.proprio, "actions": r.actions, "valid": ~r.done,
+                   "tokens": env.token_table[instr], "token_mask": env.mask_table[instr], "success": r.success,
+                   "info": r.info}
+        success.append(np.asarray(rec["success"]))
+        parts.append(demos_to_numpy(rec, 0, j * batch, only_successful=False))
+    info = jax.tree.map(lambda *x: np.concatenate(x), *[p.pop("info") for p in parts])
+    return parts, info, np.concatenate(success)
+
+
 # ---------------------------------------------------------------- the linear read-out
 def grouped_folds(groups, n_folds: int, seed: int = 0) -> np.ndarray:
     """A fold index per sample; all samples of a group share it (groups shuffled, dealt round)."""
@@ -125,6 +152,20 @@ def _ridge_predict(x_tr, y_tr, x_te, lam: float) -> np.ndarray:
     return (b @ a.T / a.shape[1]) @ alpha + ym
 
 
+def _ridge_predict_gram(gram, tr, te, y_tr, lam: float, d: int) -> np.ndarray:
+    """:func:`_ridge_predict` from the linear kernel ``gram = x xᵀ`` of all samples (float64):
+    the training mean is removed and the global scale taken in kernel space, so a read-out
+    costs O(n²) instead of O(n·d) per fold and λ."""
+    g_tt, g_et = gram[np.ix_(tr, tr)], gram[np.ix_(te, tr)]
+    r, m = g_tt.mean(1), g_tt.mean()
+    k_tt = g_tt - r[:, None] - r[None, :] + m
+    k_et = g_et - g_et.mean(1)[:, None] - r[None, :] + m
+    norm = max(np.trace(k_tt) / k_tt.shape[0], 1e-24)  # = d · scale², the dual Gram's divisor
+    ym = y_tr.mean()
+    alpha = np.linalg.solve(k_tt / norm + lam * np.eye(k_tt.shape[0]), y_tr - ym)
+    return (k_et / norm) @ alpha + ym
+
+
 def balanced_accuracy(y, pred) -> float:
     """Mean over the two classes (+1 / -1) of the share predicted right."""
     y, pred = np.asarray(y), np.asarray(pred)
@@ -142,22 +183,24 @@ def decode(x, label, groups, *, n_folds: int = 5, lambdas=LAMBDAS, seed: int = 0
     if vals.size != 2:
         raise ValueError(f"decode: label must take exactly two values, got {vals.tolist()}")
     y = np.where(lab == vals[1], 1.0, -1.0)
+    groups = np.asarray(groups)
+    gram, d = x @ x.T, x.shape[1]
     folds = grouped_folds(groups, n_folds, seed)
     pred = np.zeros_like(y)
     chosen = []
     for f in range(n_folds):
-        tr, te = folds != f, folds == f
-        inner = grouped_folds(np.asarray(groups)[tr], min(n_folds, np.unique(np.asarray(groups)[tr]).size), seed + 1 + f)
+        tr, te = np.flatnonzero(folds != f), np.flatnonzero(folds == f)
+        inner = grouped_folds(groups[tr], min(n_folds, np.unique(groups[tr]).size), seed + 1 + f)
         scores = []
         for lam in lambdas:
-            p = np.zeros(int(tr.sum()))
+            p = np.zeros(tr.size)
             for g in range(inner.max() + 1):
-                itr, ite = inner != g, inner == g
-                p[ite] = np.sign(_ridge_predict(x[tr][itr], y[tr][itr], x[tr][ite], lam))
+                itr, ite = tr[inner != g], tr[inner == g]
+                p[inner == g] = np.sign(_ridge_predict_gram(gram, itr, ite, y[itr], lam, d))
             scores.append(balanced_accuracy(y[tr], p))
         lam = lambdas[int(np.argmax(scores))]
         chosen.append(lam)
-        pred[te] = np.sign(_ridge_predict(x[tr], y[tr], x[te], lam))
+        pred[te] = np.sign(_ridge_predict_gram(gram, tr, te, y[tr], lam, d))
     pred[pred == 0] = 1.0
     correct = int(np.sum(pred == y))
     lo, hi = wilson_interval(correct, y.size)
@@ -273,9 +316,10 @@ def chunk_cosine(a, b) -> np.ndarray:
     return np.sum(a * b, -1) / np.maximum(np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1), 1e-12)
 
 
-def alias_report(replay: dict, calls: DecisionCalls, *, n_folds: int = 5, seed: int = 0) -> dict:
-    """Decoding accuracy per offset, source and layer, and the policies' agreement with the
-    expert per offset and label. Offsets where fewer than ``2 · n_folds`` episodes still run,
+def alias_report(replay: dict, calls: DecisionCalls, *, n_folds: int = 5, seed: int = 0,
+                 agreement: bool = True) -> dict:
+    """Decoding accuracy per offset, source and layer, and (``agreement``: the replayed actions
+    are the expert's) the policies' agreement with the expert per offset and label. Offsets where fewer than ``2 · n_folds`` episodes still run,
     or a label has under ``n_folds`` of them, are skipped."""
     feats, acts, valid = replay["features"], replay["actions"], replay["valid"]
     out = {"layers": list(replay["layers"]), "offsets": []}
@@ -289,7 +333,7 @@ def alias_report(replay: dict, calls: DecisionCalls, *, n_folds: int = 5, seed: 
             for s in SOURCES:
                 row["decode"][s] = {int(l): decode(feats[s][o][m][:, li], lab, groups, n_folds=n_folds, seed=seed)
                                     for li, l in enumerate(replay["layers"])}
-        for s in ("memoryless", "tempofit"):
+        for s in ("memoryless", "tempofit") if agreement else ():
             cos = chunk_cosine(acts[s][o][m], acts["expert"][o][m])
             row["agreement"][s] = {int(v): float(np.median(cos[lab == v])) for v in counts}
         out["offsets"].append(row)
@@ -312,7 +356,8 @@ def markdown(report: dict) -> str:
                     cells.append(f"{d['balanced_accuracy']:.2f} ({d['correct']}/{d['n']})")
                 lines.append(f"| {l} | " + " | ".join(cells) + " |")
             lines.append("")
-        agree = "; ".join(f"{s}: " + ", ".join(f"{v} cubes {c:.2f}" for v, c in sorted(a.items()))
-                          for s, a in row["agreement"].items())
-        lines += [f"median cosine with the expert's chunk: {agree}", ""]
+        if row["agreement"]:
+            agree = "; ".join(f"{s}: " + ", ".join(f"{v} cubes {c:.2f}" for v, c in sorted(a.items()))
+                              for s, a in row["agreement"].items())
+            lines += [f"median cosine with the expert's chunk: {agree}", ""]
     return "\n".join(lines)
