@@ -98,7 +98,9 @@ def main(a: Args) -> None:
     with tqdm(total=n_calls, desc=f"replay ({name})") as bar:
         rep = ap.replay_features(b, data, calls, tempofit=tf, replan_every=a.replan_every, offsets=a.offsets,
                                  progress=bar.update)
-    report = ap.alias_report(rep, calls, n_folds=a.folds, seed=a.seed, agreement=a.driver == "expert")
+    inputs = ap.input_features(data, calls, replan_every=a.replan_every, offsets=a.offsets)
+    report = ap.alias_report(rep, calls, n_folds=a.folds, seed=a.seed, agreement=a.driver == "expert",
+                             inputs=inputs)
     ids = np.unique(episode_id)  # episode ids are batch-major: j * batch + e, all kept
     solved = dict(zip(ids.tolist(), success[ids].tolist()))
     probed_ids = episode_id[calls.start]

@@ -241,3 +241,17 @@ def test_recorded_policy_episodes_keep_every_frame_with_its_info(setup):
     cam = b.model.camera_names[0]
     np.testing.assert_array_equal(parts[0]["images"][cam][:6], np.asarray(r.frames[cam])[:, 0])
     concat_demos(parts)  # a valid FrameData
+
+
+def test_input_features_and_report_read_the_probed_frames(setup):
+    b, data, calls, tf, rep = setup
+    inp = ap.input_features(data, calls, replan_every=2, offsets=2)
+    cam = b.model.camera_names[0]
+    f = calls.start + np.minimum((calls.call + 1) * 2, calls.length - 1)
+    np.testing.assert_array_equal(inp[f"camera:{cam}"][1], np.asarray(data.images[cam])[f].reshape(3, -1))
+    np.testing.assert_array_equal(inp["proprio"][0], np.asarray(data.state)[calls.start + calls.call * 2])
+    # three episodes cannot fill two folds per label: the read-outs are skipped, the rest reported
+    r = ap.alias_report(rep, calls, n_folds=2, inputs=inp)
+    assert [row["episodes"] for row in r["offsets"]] == rep["valid"].sum(1).tolist()
+    assert all(not row["decode"] and not row["inputs"] for row in r["offsets"])
+    assert set(r["offsets"][0]["agreement"]) == {"memoryless", "tempofit"}

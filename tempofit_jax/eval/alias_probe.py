@@ -308,6 +308,21 @@ def replay_features(bundle, data, calls: DecisionCalls, *, tempofit: TempoFitCon
     return {"features": out_f, "actions": out_a, "layers": layers, "valid": valid}
 
 
+def input_features(data, calls: DecisionCalls, *, replan_every: int, offsets: int) -> dict:
+    """The raw inputs at the probed calls: {"camera:<name>": uint8 pixels [offsets, E, H·W·3],
+    "proprio": [offsets, E, Ds]}, to read the count from what the policy is given before any
+    layer (``alias_report(..., inputs=...)``)."""
+    out = {f"camera:{c}": [] for c in data.images}
+    out["proprio"] = []
+    for o in range(offsets):
+        f = calls.start + np.minimum((calls.call + o) * replan_every, calls.length - 1)
+        for c, im in data.images.items():
+            x = np.asarray(im[f])
+            out[f"camera:{c}"].append(x.reshape(x.shape[0], -1))
+        out["proprio"].append(np.asarray(data.state[f]))
+    return {k: np.stack(v) for k, v in out.items()}
+
+
 def chunk_cosine(a, b) -> np.ndarray:
     """Cosine between two action chunks' position parts (all but the last, gripper, dimension),
     flattened over the horizon: [..., H, A] x2 -> [...]."""
@@ -317,9 +332,10 @@ def chunk_cosine(a, b) -> np.ndarray:
 
 
 def alias_report(replay: dict, calls: DecisionCalls, *, n_folds: int = 5, seed: int = 0,
-                 agreement: bool = True) -> dict:
+                 agreement: bool = True, inputs: dict | None = None) -> dict:
     """Decoding accuracy per offset, source and layer, and (``agreement``: the replayed actions
-    are the expert's) the policies' agreement with the expert per offset and label. Offsets where fewer than ``2 · n_folds`` episodes still run,
+    are the expert's) the policies' agreement with the expert per offset and label; with
+    ``inputs`` (:func:`input_features`) also per raw input. Offsets where fewer than ``2 · n_folds`` episodes still run,
     or a label has under ``n_folds`` of them, are skipped."""
     feats, acts, valid = replay["features"], replay["actions"], replay["valid"]
     out = {"layers": list(replay["layers"]), "offsets": []}
@@ -327,9 +343,12 @@ def alias_report(replay: dict, calls: DecisionCalls, *, n_folds: int = 5, seed: 
         m = valid[o]
         lab = calls.label[m]
         counts = {int(v): int(np.sum(lab == v)) for v in np.unique(lab)}
-        row = {"offset": o, "episodes": int(m.sum()), "labels": counts, "decode": {}, "agreement": {}}
+        row = {"offset": o, "episodes": int(m.sum()), "labels": counts, "decode": {}, "agreement": {},
+               "inputs": {}}
         if len(counts) == 2 and min(counts.values()) >= n_folds:
             groups = np.flatnonzero(m)
+            for name, x in (inputs or {}).items():
+                row["inputs"][name] = decode(x[o][m], lab, groups, n_folds=n_folds, seed=seed)
             for s in SOURCES:
                 row["decode"][s] = {int(l): decode(feats[s][o][m][:, li], lab, groups, n_folds=n_folds, seed=seed)
                                     for li, l in enumerate(replay["layers"])}
@@ -356,6 +375,8 @@ def markdown(report: dict) -> str:
                     cells.append(f"{d['balanced_accuracy']:.2f} ({d['correct']}/{d['n']})")
                 lines.append(f"| {l} | " + " | ".join(cells) + " |")
             lines.append("")
+        if row["inputs"]:
+            lines += ["inputs: " + ", ".join(f"{k} {d['balanced_accuracy']:.2f}" for k, d in row["inputs"].items()), ""]
         if row["agreement"]:
             agree = "; ".join(f"{s}: " + ", ".join(f"{v} cubes {c:.2f}" for v, c in sorted(a.items()))
                               for s, a in row["agreement"].items())
