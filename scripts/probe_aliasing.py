@@ -101,14 +101,12 @@ def main(a: Args) -> None:
     inputs = ap.input_features(data, calls, replan_every=a.replan_every, offsets=a.offsets)
     report = ap.alias_report(rep, calls, n_folds=a.folds, seed=a.seed, agreement=a.driver == "expert",
                              inputs=inputs)
-    ids = np.unique(episode_id)  # episode ids are batch-major: j * batch + e, all kept
-    solved = dict(zip(ids.tolist(), success[ids].tolist()))
-    probed_ids = episode_id[calls.start]
+    probed_ids = episode_id[calls.start]  # ids are j * batch + e, every episode kept: success's index
     outcome = {int(v): {"probed": int(np.sum(calls.label == v)),
-                        "solved": int(sum(solved[i] for i in probed_ids[calls.label == v]))}
+                        "solved": int(success[probed_ids[calls.label == v]].sum())}
                for v in np.unique(calls.label)}
-    n_by_count = {int(v): int(np.sum(info["n_cubes"][np.r_[True, episode_id[1:] != episode_id[:-1]]] == v))
-                  for v in np.unique(info["n_cubes"])}
+    n_cubes = info["n_cubes"][ap.episode_bounds(episode_id)[0]]
+    n_by_count = {int(v): int(np.sum(n_cubes == v)) for v in np.unique(n_cubes)}
     a.out_dir.mkdir(parents=True, exist_ok=True)
     write_json({"policy": str(a.policy), "seed": a.seed, "episodes": a.episodes, "probed": int(calls.call.size),
                 "driver": a.driver, "episodes_by_count": n_by_count, "outcome_of_probed": outcome,

@@ -92,6 +92,12 @@ def decision_calls(episode_id, step, in_bin, n_cubes, replan_every: int) -> Deci
     return DecisionCalls(**{k: np.asarray(v, np.int64) for k, v in out.items()})
 
 
+def call_frames(calls: DecisionCalls, call, replan_every: int) -> np.ndarray:
+    """Frame index of call ``call`` (per episode, [E] or a scalar) of each probed episode; calls
+    past an episode's end give its last frame."""
+    return calls.start + np.minimum(np.asarray(call) * replan_every, calls.length - 1)
+
+
 def reach_call(call, capacity: int, write_every: int) -> np.ndarray:
     """The oldest call a memory of ``capacity`` slots at write stride k holds when call ``call``
     retrieves: the stored calls are 0, k, 2k, ... before ``call``; the last C of them."""
@@ -108,7 +114,7 @@ def recorded_episodes(env, run, batch: int, n_batches: int, seed: int, policy_st
 
     Returns (parts for ``train.demos.concat_demos``, info {key: [N, ...]}, success bool per
     episode in episode-id order)."""
-    from tempofit_jax.train.demos import demos_to_numpy
+    from tempofit_jax.train.demos import demos_to_numpy, rollout_record
 
     parts, success = [], []
     for j in range(n_batches):
@@ -116,11 +122,7 @@ def recorded_episodes(env, run, batch: int, n_batches: int, seed: int, policy_st
         if policy_state is None:
             rec = run(key)
         else:
-            r = run(policy_state(key), key)
-            instr = r.final_state.obs["instruction"]
-            rec = {"images": r.frames, "proprio": r.proprio, "actions": r.actions, "valid": ~r.done,
-                   "tokens": env.token_table[instr], "token_mask": env.mask_table[instr], "success": r.success,
-                   "info": r.info}
+            rec = rollout_record(run(policy_state(key), key), env, info=True)
         success.append(np.asarray(rec["success"]))
         parts.append(demos_to_numpy(rec, 0, j * batch, only_successful=False))
     info = jax.tree.map(lambda *x: np.concatenate(x), *[p.pop("info") for p in parts])
@@ -264,19 +266,18 @@ def replay_features(bundle, data, calls: DecisionCalls, *, tempofit: TempoFitCon
     def probe_tf(params, cache, noise):
         return feats(cache), sample(params, pol_tf, cache, noise)
 
+    def ml_cache(params, obs):
+        return pol_ml.prefix_fn(params, pol_ml.init_state(e, jax.random.key(0)), obs)[0]
+
     @jax.jit
     def probe_ml(params, obs, noise):
-        cache, _ = pol_ml.prefix_fn(params, pol_ml.init_state(e, jax.random.key(0)), obs)
+        cache = ml_cache(params, obs)
         return feats(cache), sample(params, pol_ml, cache, noise)
 
-    @jax.jit
-    def reach_feats(params, obs):
-        cache, _ = pol_ml.prefix_fn(params, pol_ml.init_state(e, jax.random.key(0)), obs)
-        return feats(cache)
+    reach_feats = jax.jit(lambda params, obs: feats(ml_cache(params, obs)))
 
     horizon, adim = model.action_horizon, model.action_dim
-    last = calls.length - 1
-    frame_of = lambda c: calls.start + np.minimum(np.asarray(c) * replan_every, last)
+    frame_of = lambda c: call_frames(calls, c, replan_every)
     state = pol_tf.init_state(e, jax.random.key(seed))
     n_calls = int(calls.call.max()) + offsets
     out_f, out_a = {}, {}
@@ -300,7 +301,7 @@ def replay_features(bundle, data, calls: DecisionCalls, *, tempofit: TempoFitCon
     reach, expert = [], []
     for o in range(offsets):
         at = calls.call + o
-        valid[o] = at * replan_every <= last
+        valid[o] = at * replan_every < calls.length
         expert.append(np.asarray(_batch_at(bundle, data, frame_of(at))["actions"]))
         r = reach_call(at, tempofit.capacity, tempofit.write_every)
         reach.append(np.asarray(reach_feats(params, _batch_at(bundle, data, frame_of(r))["obs"])))
@@ -315,7 +316,7 @@ def input_features(data, calls: DecisionCalls, *, replan_every: int, offsets: in
     out = {f"camera:{c}": [] for c in data.images}
     out["proprio"] = []
     for o in range(offsets):
-        f = calls.start + np.minimum((calls.call + o) * replan_every, calls.length - 1)
+        f = call_frames(calls, calls.call + o, replan_every)
         for c, im in data.images.items():
             x = np.asarray(im[f])
             out[f"camera:{c}"].append(x.reshape(x.shape[0], -1))

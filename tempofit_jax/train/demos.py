@@ -117,21 +117,27 @@ def make_recorder(env, n_episodes: int, *, replan_every: int = 5, max_steps: int
     run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
                        max_steps=max_steps, privileged=True, record=True, jit=False, perturb=perturb,
                        takeover=takeover)
-    table, mtable = env.token_table, env.mask_table
-
     def record(rng, driver_state=None):
         ps = expert_state(n_episodes) if takeover is None else (expert_state(n_episodes), driver_state)
         r = run(ps, rng)
-        instr = r.final_state.obs["instruction"]
-        out = {"images": r.frames, "proprio": r.proprio, "actions": r.actions, "valid": ~r.done,
-               "tokens": table[instr], "token_mask": mtable[instr], "success": r.success}
+        out = rollout_record(r, env, info=info)
         if takeover is not None:
             out["driven"] = r.driven
-        if info:
-            out["info"] = r.info
         return out
 
     return jax.jit(record)
+
+
+def rollout_record(r, env, *, info: bool = False) -> dict:
+    """A recorded ``RolloutResult`` (``record=True``; ``privileged=True`` for ``info``) -> the
+    dict :func:`make_recorder` returns and :func:`demos_to_numpy` reads (without "driven"), the
+    episodes' task segments looked up in ``env``'s token tables."""
+    instr = r.final_state.obs["instruction"]
+    out = {"images": r.frames, "proprio": r.proprio, "actions": r.actions, "valid": ~r.done,
+           "tokens": env.token_table[instr], "token_mask": env.mask_table[instr], "success": r.success}
+    if info:
+        out["info"] = r.info
+    return out
 
 
 def demos_to_numpy(rec: dict, task_index: int, episode_offset: int, *, only_successful: bool = True) -> dict:
