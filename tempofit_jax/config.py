@@ -78,6 +78,14 @@ class TempoFitConfig:
         chunks of the calls in between; with "act" their frames (the same still view, mostly)
         are not stored either, so a hold takes one slot of the C, not one per call. Without a
         commitment every call acts and the two are the same.
+      write_novelty: 0 (the paper) stores every call the stride and ``write_on`` allow; a value
+        d in (0, 2] stores a frame only when it differs from the episode's newest stored frame
+        by at least d: the per-token cosine distance ``1 − cos(K_t, K_last)`` of the pre-RoPE
+        keys at the lowest memory layer (which no injection has touched), averaged over the KV
+        heads and the prefix tokens valid in both (``memory.state.novelty``; an episode's first
+        frame is always stored). A robot that
+        waits, or holds still at home, then fills no slots with copies of one view, and the C
+        slots keep the last C *distinct* frames instead of the last C calls. Not in the paper.
     """
 
     enabled: bool = True
@@ -93,12 +101,17 @@ class TempoFitConfig:
     retrieval_impl: RetrievalImpl = "dense"
     write_every: int = 1
     write_on: WriteOn = "call"
+    write_novelty: float = 0.0
 
     def __post_init__(self):
         if self.capacity < 1:
             raise ValueError(f"TempoFitConfig.capacity must be >= 1, got {self.capacity}")
         if not isinstance(self.write_every, int) or isinstance(self.write_every, bool) or self.write_every < 1:
             raise ValueError(f"TempoFitConfig.write_every must be an int >= 1, got {self.write_every!r}")
+        if (not isinstance(self.write_novelty, (int, float)) or isinstance(self.write_novelty, bool)
+                or not 0.0 <= self.write_novelty <= 2.0):
+            raise ValueError(f"TempoFitConfig.write_novelty must be a number in [0, 2] (a cosine distance; "
+                             f"0 = store every call), got {self.write_novelty!r}")
         if self.write_on not in ("call", "act"):
             raise ValueError(f"TempoFitConfig.write_on must be 'call' or 'act', got {self.write_on!r}")
         if self.retrieval not in ("kk", "qk"):

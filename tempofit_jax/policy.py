@@ -218,6 +218,14 @@ class Policy:
                     keep = acting | ~state.knobs.write_act
                 elif self.tempofit.write_on == "act":
                     keep = acting
+            if self.tempofit.write_novelty > 0:  # store only frames unlike the newest stored one
+                kn = state.knobs
+                thr = self.tempofit.write_novelty if kn is None else kn.write_novelty
+                # at the lowest memory layer the row injects at: keys no injection has touched
+                low = None if kn is None else jnp.argmax(kn.layer_on, axis=1).astype(jnp.int32)
+                nov = mstate.novelty(memory, k_new, cache.mask, low)
+                fresh = (jnp.asarray(thr, jnp.float32) <= 0) | (nov >= thr)
+                keep = fresh if keep is None else keep & fresh
             memory = mstate.write(memory, k_new, v_new, cache.mask, every=every, keep=keep)
         return cache, state.replace(memory=memory, frames=frames)
 

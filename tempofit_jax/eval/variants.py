@@ -95,12 +95,14 @@ def describe(cfg, depth: int) -> str:
     return (f"L={lay} C={cfg.capacity} β={cfg.beta:g} {cfg.retrieval} "
             f"{cfg.injection}{'' if cfg.fgtb else ' no-FGTB'}"
             f"{'' if cfg.write_every == 1 else f' write every {cfg.write_every}'}"
-            f"{'' if cfg.write_on == 'call' else ' write on act'}")
+            f"{'' if cfg.write_on == 'call' else ' write on act'}"
+            f"{'' if not cfg.write_novelty else f' write if novel ≥ {cfg.write_novelty:g}'}")
 
 
 _SPEC_KINDS = {"enabled": "bool", "layers": "layers", "capacity": "int", "beta": "float", "alpha_s": "float|none",
                "retrieval": "str", "fgtb": "bool", "injection": "str", "epsilon": "float", "store": "str",
-               "retrieval_impl": "str", "write_every": "int", "write_on": "str"}
+               "retrieval_impl": "str", "write_every": "int", "write_on": "str",
+               "write_novelty": "float"}
 
 
 def _spec_value(spec: str, key: str, raw: str):

@@ -23,6 +23,11 @@ row behaves exactly like its own variant:
                                               the rollout drops (``acting`` False) is not
                                               stored; "call" (False): every frame is
   ``preserve_norm``  bool [B]                 ``injection`` = residual_norm (True) / residual
+  ``write_novelty``  float32 [B]              ``write_novelty`` = d: the row stores a frame only
+                                              when ``memory.state.novelty`` >= d (0: always),
+                                              at the row's lowest ``layer_on`` layer; computed
+                                              only when the superset's own ``write_novelty``
+                                              is > 0 (its rows' largest)
   =================  =======================  ==============================================
 
 A row with no layer on is the memoryless policy (the prefix pass is bit-identical to it: the
@@ -64,6 +69,7 @@ class MemoryKnobs:
     preserve_norm: Array  # [B] bool
     write_every: Array  # [B] int32, >= 1
     write_act: Array  # [B] bool
+    write_novelty: Array  # [B] float32, 0 = every frame the stride and write_act allow
 
     @property
     def batch_size(self) -> int:
@@ -77,6 +83,7 @@ class MemoryKnobs:
         check_array("MemoryKnobs.preserve_norm", self.preserve_norm, (batch_size,), jnp.bool_)
         check_array("MemoryKnobs.write_every", self.write_every, (batch_size,), jnp.int32)
         check_array("MemoryKnobs.write_act", self.write_act, (batch_size,), jnp.bool_)
+        check_array("MemoryKnobs.write_novelty", self.write_novelty, (batch_size,), jnp.float32)
 
 
 def _static_key(cfg: TempoFitConfig) -> tuple:
@@ -95,7 +102,8 @@ def superset_config(configs, depth: int) -> TempoFitConfig:
     entries are skipped: any superset runs them). Raises if two cannot share one compile.
 
     Its own ``write_every`` is 1 and ``write_on`` "call"; with knobs every row writes at its own
-    stride and on its own ``write_on``."""
+    stride and on its own ``write_on``. Its ``write_novelty`` is the rows' largest: > 0 makes the
+    compiled policy compute the novelty, and each row gates on its own threshold."""
     on = [c for c in configs if c.enabled]
     if not on:
         raise ValueError("superset_config: no enabled TempoFitConfig among the configs")
@@ -109,7 +117,7 @@ def superset_config(configs, depth: int) -> TempoFitConfig:
     injection = "concat" if on[0].injection == "concat" else "residual_norm"
     return dataclasses.replace(on[0], layers=tuple(layers), capacity=max(c.capacity for c in on),
                                fgtb=True, injection=injection, beta=0.0, write_every=1,
-                               write_on="call")
+                               write_on="call", write_novelty=max(c.write_novelty for c in on))
 
 
 def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
@@ -124,6 +132,7 @@ def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
     preserve = np.ones((n,), bool)
     every = np.ones((n,), np.int32)
     act = np.zeros((n,), bool)
+    novel = np.zeros((n,), np.float32)
     for b, c in enumerate(rows):
         if not c.enabled:
             continue
@@ -140,6 +149,12 @@ def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
         preserve[b] = c.injection == "residual_norm"
         every[b] = c.write_every
         act[b] = c.write_on == "act"
+        if c.write_novelty > 0 and not superset.write_novelty > 0:
+            raise ValueError(f"knobs_for: row {b} gates its writes on novelty (write_novelty "
+                             f"{c.write_novelty}) but the superset {superset} does not compute it "
+                             "(its write_novelty is 0)")
+        novel[b] = c.write_novelty
     return MemoryKnobs(layer_on=jnp.asarray(layer_on), beta=jnp.asarray(beta),
                        capacity=jnp.asarray(capacity), preserve_norm=jnp.asarray(preserve),
-                       write_every=jnp.asarray(every), write_act=jnp.asarray(act))
+                       write_every=jnp.asarray(every), write_act=jnp.asarray(act),
+                       write_novelty=jnp.asarray(novel))

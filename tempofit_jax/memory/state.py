@@ -179,6 +179,36 @@ def write(mem: KVMemory, k_new: Array, v_new: Array, token_mask: Array, *, every
     )
 
 
+def novelty(mem: KVMemory, k_new: Array, token_mask: Array, layer: Array | None = None) -> Array:
+    """float32 [B]: how far this frame's keys are from the episode's newest stored frame
+    (``TempoFitConfig.write_novelty``): ``1 − cos`` per prefix token and KV head between
+    ``k_new`` [M, B, S, K, H] and the stored keys of the slot with the largest τ, at one memory
+    layer, averaged over the heads and the tokens valid in both frames (``token_mask`` [B, S]
+    and that slot's ``token_valid``). ``layer``: the memory-layer row per episode (int32 [B];
+    None: row 0, the lowest memory layer). At the lowest layer that injects, no injection has
+    touched the keys yet, so the novelty is a function of the two frames alone. Tokens sit at
+    fixed places of the prefix (a camera patch, a prompt position), so a change anywhere in
+    the view moves its own tokens' keys. ``+inf`` where the episode has no stored frame yet
+    (nothing to be a copy of) or no token is valid in both."""
+    m, b, c, s, kh, h = mem.k.shape
+    check_array("memory.novelty: k_new", k_new, (m, b, s, kh, h), kind="float")
+    check_array("memory.novelty: token_mask", token_mask, (b, s), jnp.bool_)
+    rows = jnp.arange(b)
+    if layer is None:
+        layer = jnp.zeros((b,), jnp.int32)
+    check_array("memory.novelty: layer", layer, (b,), jnp.int32)
+    newest = jnp.argmax(jnp.where(mem.slot_valid, mem.tau, -1), axis=1)  # [B]
+    last = mem.k[layer, rows, newest].astype(jnp.float32)  # [B, S, K, H]
+    cur = k_new[layer, rows].astype(jnp.float32)
+    norms = jnp.linalg.norm(cur, axis=-1) * jnp.linalg.norm(last, axis=-1)
+    cos = jnp.sum(cur * last, -1) / jnp.maximum(norms, 1e-12)  # [B, S, K]
+    both = token_mask & mem.token_valid[rows, newest]  # [B, S]
+    n = jnp.sum(both, axis=1).astype(jnp.float32) * kh
+    mean_cos = jnp.sum(cos * both[:, :, None], axis=(1, 2)) / jnp.maximum(n, 1.0)
+    ok = jnp.any(mem.slot_valid, axis=1) & (n > 0)
+    return jnp.where(ok, 1.0 - mean_cos, jnp.inf)
+
+
 def newer_frames(mem: KVMemory) -> Array:
     """int32 [B, C]: how many valid frames of the episode are newer than the one in each slot
     (0 = its newest stored frame). ``newer_frames(mem) < c`` marks the newest ``c`` stored frames,
