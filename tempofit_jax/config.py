@@ -82,11 +82,11 @@ class TempoFitConfig:
         d in (0, 2] stores a frame only when it differs from the episode's newest stored frame
         by at least d: the per-token cosine distance ``1 − cos(K_t, K_last)`` of the pre-RoPE
         keys at the lowest memory layer (which no injection has touched; with ``store="fused"``
-        both sides are the injected keys that layer stores), averaged over the KV
-        heads and the prefix tokens valid in both (``memory.state.novelty``; an episode's first
-        frame is always stored). A robot that
-        waits, or holds still at home, then fills no slots with copies of one view, and the C
-        slots keep the last C *distinct* frames instead of the last C calls. Not in the paper.
+        both sides are the injected keys that layer stores), averaged over the KV heads and the
+        prefix tokens valid in both (``memory.state.novelty``; an episode's first frame is always
+        stored). A robot that waits, or holds still at home, then fills no slots with copies of
+        one view, and the C slots keep the last C *distinct* frames instead of the last C calls.
+        Not in the paper.
     """
 
     enabled: bool = True
