@@ -403,3 +403,24 @@ def test_extra_demos_aggregate_earlier_rounds(first_run, tmp_path):
     with pytest.raises(ValueError, match="ss2.npz.*supersample=2.*DataConfig.supersample"):
         run(other, echo=lambda s: None)
     assert not (tmp_path / "other").exists()
+
+
+def test_demo_counts_fill_whole_batches():
+    """Demos run in fixed-shape batches, so a count that is not a whole number of batches is
+    refused up front (session 32's round asked for 192 learner-first episodes per task with
+    batches of 128 and got 256), naming the field and the counts it could have."""
+    from tempofit_jax.train.demos import LearnerTakeover, generate_demos
+
+    ok = DataConfig(episodes_per_task=256, envs_per_batch=128, replan_every=1, takeover_episodes_per_task=96)
+    assert (ok.episodes_per_task, ok.takeover_episodes_per_task) == (256, 96)  # 96 < 128: one batch of 96
+    assert DataConfig(episodes_per_task=5, envs_per_batch=5).episodes_per_task == 5
+    with pytest.raises(ValueError, match=r"DataConfig.takeover_episodes_per_task=192 .*envs_per_batch=128.*"
+                                         r"256 episodes would be simulated; ask for 128 or 256"):
+        DataConfig(episodes_per_task=128, envs_per_batch=128, replan_every=1, takeover_episodes_per_task=192)
+    with pytest.raises(ValueError, match=r"DataConfig.episodes_per_task=100 .*envs_per_batch=48.*ask for 96 or 144"):
+        DataConfig(episodes_per_task=100)
+    with pytest.raises(ValueError, match=r"generate_demos: episodes_per_task=3 .*envs_per_batch=2"):
+        generate_demos({}, 3, 2, 0)  # refused before any env is touched
+    tk = LearnerTakeover(policy_fn=None, init_state=None, episodes_per_task=5, replan_every=2, max_frac=0.5)
+    with pytest.raises(ValueError, match=r"generate_demos: takeover.episodes_per_task=5 .*envs_per_batch=4"):
+        generate_demos({}, 4, 4, 0, takeover=tk)

@@ -66,6 +66,20 @@ def get_config(name: str, **overrides) -> Pi0Config:
     return get_model_config(name, **overrides)
 
 
+def check_whole_batches(n: int, envs_per_batch: int, field: str) -> None:
+    """Demos run in batches of one fixed shape, ``min(envs_per_batch, n)`` episodes each (one
+    compile per task and kind), so ``n`` episodes must fill whole batches: otherwise the last
+    batch would simulate more episodes than were asked for. ``n == 0`` (none) passes."""
+    if n <= 0:
+        return
+    b = min(envs_per_batch, n)
+    if n % b:
+        lo, hi = n - n % b, n - n % b + b
+        raise ValueError(f"{field}={n} is not a whole number of batches of envs_per_batch={envs_per_batch}: "
+                         f"the demos run in fixed-shape batches, so {hi} episodes would be simulated; "
+                         f"ask for {lo} or {hi}, or set envs_per_batch to a divisor of {n}")
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     """The expert demos the policy learns from (generated with the suite's MJX envs).
@@ -73,7 +87,9 @@ class DataConfig:
     Attributes:
       tasks: suite tasks (multi-task training, conditioned on the instruction).
       episodes_per_task: expert episodes rolled out per task (failed ones are dropped).
-      envs_per_batch: episodes simulated in parallel per rollout call.
+      envs_per_batch: episodes simulated in parallel per rollout call; ``episodes_per_task``
+        and ``takeover_episodes_per_task`` must each be a whole number of such batches (a
+        count below it is one batch of that size).
       replan_every: expert re-planning period (control steps per expert call).
       seed: base seed of the demo episodes (task i uses ``fold_in(key(seed), i)``); the eval
         seeds are disjoint from it.
@@ -145,6 +161,8 @@ class DataConfig:
         if self.episodes_per_task < 1 or self.envs_per_batch < 1:
             raise ValueError(f"DataConfig: episodes_per_task and envs_per_batch must be >= 1, got "
                              f"{self.episodes_per_task}, {self.envs_per_batch}")
+        for name in ("episodes_per_task", "takeover_episodes_per_task"):
+            check_whole_batches(getattr(self, name), self.envs_per_batch, f"DataConfig.{name}")
         if self.replan_every < 1:
             raise ValueError(f"DataConfig.replan_every must be >= 1, got {self.replan_every}")
         if self.perturb_prob > 0:

@@ -226,6 +226,11 @@ def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed
     ``fold_in(key(seed ^ 0x7A4E0), i)`` (their own stream; the expert episodes are unchanged).
     ``holds``: how the expert ends its waits (:func:`make_recorder`), for both kinds of episode.
     """
+    from tempofit_jax.train.configs import check_whole_batches
+
+    check_whole_batches(episodes_per_task, envs_per_batch, "generate_demos: episodes_per_task")
+    if takeover is not None:
+        check_whole_batches(takeover.episodes_per_task, envs_per_batch, "generate_demos: takeover.episodes_per_task")
     parts, stats, offset = [], [], 0
     b = min(envs_per_batch, episodes_per_task)
     recorders = compile_recorders(envs, b, replan_every=replan_every, workers=compile_workers, perturb=perturb,
