@@ -235,7 +235,7 @@ def test_demo_holds_of_a_bundle(tmp_path):
     from tempofit_jax.eval.bundle import demo_holds
     from tempofit_jax.eval.demo import BUNDLED_POLICY
 
-    assert demo_holds(BUNDLED_POLICY) == "count"  # stage 9 records it (stages up to 5 predate the field)
+    assert demo_holds(BUNDLED_POLICY) == "count"  # stage 10 records it (stages up to 5 predate the field)
     assert demo_holds(tmp_path) == "count"  # no train_config.json
     for value in ("visible", "count"):
         (tmp_path / "train_config.json").write_text(json.dumps({"data": {"expert_holds": value}}))
