@@ -136,3 +136,42 @@ def test_split_by_scene_cli(tmp_path, counts):
         mod.main(mod.SplitArgs(runs=(tmp_path / "c.json",)))
     with pytest.raises(ValueError, match="give at least one results.json"):
         mod.main(mod.SplitArgs(runs=()))
+
+
+def test_split_by_scene_across_two_runs(tmp_path, counts):
+    """``--across VARIANT``: two runs of the same scenes (e.g. two bundles), paired scene by scene
+    per value of the hidden fact, pooled over seed sets; runs of other scenes are refused."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "split_by_scene", Path(__file__).resolve().parents[1] / "scripts" / "split_by_scene.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    three = counts == 3
+    odd = np.arange(24) % 2 == 1
+    old = _write(tmp_path / "old.json", {"memoryless": {"two_in_bin": _result(three)}})
+    new = _write(tmp_path / "new.json", {"memoryless": {"two_in_bin": _result(odd)},
+                                         "tempofit": {"two_in_bin": _result(np.ones(24))}})
+    rep = mod.main(mod.SplitArgs(runs=(old, new, old, new), task="two_in_bin", across="memoryless"))
+    assert rep["across"] == "memoryless" and len(rep["runs"]) == 2
+    for val, m in ((3, three), (4, ~three)):
+        row = rep["runs"][0]["split"]["other"][val]
+        assert row["successes"] == int((odd & m).sum()) and row["n"] == int(m.sum())
+        assert (row["only_this"], row["only_base"]) == (int((odd & m & ~three).sum()), int((three & m & ~odd).sum()))
+        assert rep["runs"][0]["split"]["base"][val]["successes"] == int((three & m).sum())
+        pooled = rep["pooled"]["other"][val]
+        assert (pooled["n"], pooled["only_this"]) == (2 * row["n"], 2 * row["only_this"])
+        assert math.isclose(pooled["p"], _sign_p(2 * row["only_this"], 2 * row["only_base"]))
+    with pytest.raises(ValueError, match="give BASE OTHER pairs of results.json, got 3 files"):
+        mod.main(mod.SplitArgs(runs=(old, new, old), across="memoryless"))
+    elsewhere = _write(tmp_path / "seed2.json", {"memoryless": {"two_in_bin": _result(odd)}}, seed=SEED + 1)
+    with pytest.raises(ValueError, match="are not the same scenes: meta.seed 10000 against 10001"):
+        mod.main(mod.SplitArgs(runs=(old, elsewhere), across="memoryless"))
+    with pytest.raises(ValueError, match=r"old.json: no variant 'tempofit' with task 'two_in_bin'"):
+        mod.main(mod.SplitArgs(runs=(old, new), across="tempofit"))
+
+
+def _sign_p(a, b):  # two-sided exact sign test, re-derived
+    n, k = a + b, min(a, b)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
