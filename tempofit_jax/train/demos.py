@@ -18,7 +18,6 @@ show the way back from the learner's own mistakes.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, Callable
 
 import jax
@@ -26,6 +25,7 @@ import numpy as np
 
 from tempofit_jax.envs.expert import expert_state, make_expert
 from tempofit_jax.envs.rollout import ActionPerturbation, HoldCommit, Takeover, check_demo_perturbation, make_rollout
+from tempofit_jax.train.configs import check_whole_batches
 from tempofit_jax.train.data import FrameData, make_frame_data
 
 
@@ -226,8 +226,6 @@ def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed
     ``fold_in(key(seed ^ 0x7A4E0), i)`` (their own stream; the expert episodes are unchanged).
     ``holds``: how the expert ends its waits (:func:`make_recorder`), for both kinds of episode.
     """
-    from tempofit_jax.train.configs import check_whole_batches
-
     check_whole_batches(episodes_per_task, envs_per_batch, "generate_demos: episodes_per_task")
     if takeover is not None:
         check_whole_batches(takeover.episodes_per_task, envs_per_batch, "generate_demos: takeover.episodes_per_task")
@@ -243,7 +241,7 @@ def generate_demos(envs: dict, episodes_per_task: int, envs_per_batch: int, seed
         jobs.append(("takeover", trecs, takeover.episodes_per_task, bt, seed ^ _TAKEOVER_SEED_SALT))
     for i, name in enumerate(envs):
         for kind, recs, n_eps, bk, sd in jobs:
-            n_batches = math.ceil(n_eps / bk)
+            n_batches = n_eps // bk  # whole batches (checked above)
             keys = jax.random.split(jax.random.fold_in(jax.random.key(sd), i), n_batches)
             kept = frames = solved = driven = 0
             for j in range(n_batches):
