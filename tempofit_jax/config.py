@@ -8,6 +8,7 @@ Sections:
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 # ---------------------------------------------------------------------------------------------
@@ -87,6 +88,14 @@ class TempoFitConfig:
         stored). A robot that waits, or holds still at home, then fills no slots with copies of
         one view, and the C slots keep the last C *distinct* frames instead of the last C calls.
         Not in the paper.
+      gain: γ, the strength of the residual loading: ``x~ = x + γ·ctx`` before the rescale.
+        1 is the paper. 0 is a **placebo**: the row keeps, retrieves and writes its memory and
+        runs the whole TempoFit program, but injects nothing, so it acts as the memoryless
+        policy up to float32 rounding (with ``residual_norm`` the rescale of ``x`` to ``‖x‖``
+        is the identity). Against memoryless it measures how many episodes a perturbation of
+        rounding size alone flips in closed loop -- the noise floor a paired TempoFit figure
+        has to clear; values between 0 and 1 give a dose-response curve. Residual injections
+        only (``concat`` needs 1). Not in the paper.
     """
 
     enabled: bool = True
@@ -103,6 +112,7 @@ class TempoFitConfig:
     write_every: int = 1
     write_on: WriteOn = "call"
     write_novelty: float = 0.0
+    gain: float = 1.0
 
     def __post_init__(self):
         if self.capacity < 1:
@@ -113,6 +123,13 @@ class TempoFitConfig:
                 or not 0.0 <= self.write_novelty <= 2.0):
             raise ValueError(f"TempoFitConfig.write_novelty must be a number in [0, 2] (a cosine distance; "
                              f"0 = store every call), got {self.write_novelty!r}")
+        if (not isinstance(self.gain, (int, float)) or isinstance(self.gain, bool)
+                or not math.isfinite(self.gain) or self.gain < 0):
+            raise ValueError(f"TempoFitConfig.gain must be a finite number >= 0 (1 = the paper, 0 = "
+                             f"placebo), got {self.gain!r}")
+        if self.injection == "concat" and self.gain != 1:
+            raise ValueError(f"TempoFitConfig.gain scales the residual loading; injection='concat' "
+                             f"needs gain=1, got {self.gain!r}")
         if self.write_on not in ("call", "act"):
             raise ValueError(f"TempoFitConfig.write_on must be 'call' or 'act', got {self.write_on!r}")
         if self.retrieval not in ("kk", "qk"):

@@ -46,6 +46,9 @@ def test_specs_build_the_configs_they_name():
     ("x:injection=sum", "injection must be 'residual_norm', 'residual' or 'concat', got 'sum'"),
     ("x:capacity=0", "capacity must be >= 1, got 0"),
     ("x:store=fused,injection=concat", "store='fused' is undefined"),
+    ("x:gain=-1", r"gain must be a finite number >= 0 \(1 = the paper, 0 = placebo\), got -1.0"),
+    ("x:gain=nan", "gain must be a finite number"),
+    ("x:gain=0.5,injection=concat", "injection='concat' needs gain=1, got 0.5"),
 ])
 def test_bad_specs_are_refused_naming_the_part(spec, match):
     with pytest.raises(ValueError, match=match):
@@ -56,3 +59,11 @@ def test_describe_names_the_layers():
     assert describe(TempoFitConfig(layers=(1,)), 4).startswith("L=1 C=8")
     assert describe(TempoFitConfig(layers=(2, 3, 4)), 12).startswith("L=2-4 ")
     assert describe(TempoFitConfig(layers=(0, 4, 8)), 12).startswith("L=0,4,8 ")
+
+
+def test_placebo_row_is_tempofit_without_injection():
+    p = all_variants(12)["placebo"]
+    assert p == dataclasses.replace(TempoFitConfig(), gain=0.0) and p.enabled
+    assert describe(p, 12) == "L=3-5 C=8 β=0.25 kk residual_norm gain 0 (placebo)"
+    assert parse_variant_spec("dose:gain=0.5")[1].gain == 0.5
+    assert describe(parse_variant_spec("dose:gain=0.5")[1], 12).endswith("residual_norm gain 0.5")

@@ -15,17 +15,18 @@ B, S, K, H = 2, 6, 2, 8
 EPS = 1e-6
 
 
-def ref_residual(x, ctx, apply, preserve_norm, eps):
-    """float64, per (b, s, head): K~ = K + K_ctx; K~ <- K~ * ||K|| / max(||K~||, eps)."""
+def ref_residual(x, ctx, apply, preserve_norm, eps, gain=1.0):
+    """float64, per (b, s, head): K~ = K + γ_b K_ctx; K~ <- K~ * ||K|| / max(||K~||, eps)."""
     x = np.asarray(x, np.float64)
     ctx = np.asarray(ctx, np.float64)
+    gain = np.broadcast_to(np.asarray(gain, np.float64), (x.shape[0],))
     out = x.copy()
     for b in range(x.shape[0]):
         for s in range(x.shape[1]):
             if not apply[b, s]:
                 continue
             for h in range(x.shape[2]):
-                f = x[b, s, h] + ctx[b, s, h]
+                f = x[b, s, h] + gain[b] * ctx[b, s, h]
                 if preserve_norm:
                     f = f * np.linalg.norm(x[b, s, h]) / max(np.linalg.norm(f), eps)
                 out[b, s, h] = f
@@ -95,6 +96,26 @@ def test_bfloat16_keeps_dtype_and_norm():
     np.testing.assert_allclose(n_out, n_x, rtol=2e-2)
 
 
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), preserve=st.booleans(), g=st.floats(0.0, 4.0))
+def test_gain_scales_the_context_scalar_and_per_episode(load, seed, preserve, g):
+    x, ctx, apply = inputs(seed)
+    got = load(x, ctx, apply, preserve_norm=preserve, epsilon=EPS, gain=jnp.float32(g))
+    np.testing.assert_allclose(got, ref_residual(x, ctx, apply, preserve, EPS, np.float32(g)), rtol=1e-5, atol=1e-6)
+    per_row = np.array([g, 1.0 - g / 4], np.float32)  # one γ per episode
+    got = load(x, ctx, apply, preserve_norm=preserve, epsilon=EPS, gain=per_row)
+    np.testing.assert_allclose(got, ref_residual(x, ctx, apply, preserve, EPS, per_row), rtol=1e-5, atol=1e-6)
+
+
+def test_placebo_gain_returns_the_current_kv(load):
+    """γ = 0: nothing injected; the plain residual is x exactly, the rescale x to rounding."""
+    x, ctx, apply = inputs(6, 1.0)
+    np.testing.assert_array_equal(load(x, ctx, apply, preserve_norm=False, epsilon=EPS, gain=0.0), x)
+    got = np.asarray(load(x, ctx, apply, preserve_norm=True, epsilon=EPS, gain=np.zeros(B, np.float32)))
+    np.testing.assert_allclose(got, x, rtol=1e-6, atol=1e-7)
+    assert not np.allclose(np.asarray(load(x, ctx, apply, preserve_norm=True, epsilon=EPS)), x)  # γ = 1 injects
+
+
 def test_injection_mask():
     tok = np.array([[True, True, False], [True, False, True]])
     has = np.array([False, True])
@@ -120,5 +141,11 @@ def test_bad_input_errors_name_the_field():
         I.residual_load(x, ctx[..., :4], apply)
     with pytest.raises(ValueError, match=r"residual_load: apply: expected dtype bool, got float32"):
         I.residual_load(x, ctx, apply.astype(np.float32))
+    with pytest.raises(ValueError, match=r"residual_load: gain: expected shape \(2,\), got \(3,\)"):
+        I.residual_load(x, ctx, apply, gain=np.ones(3, np.float32))
+    with pytest.raises(ValueError, match=r"residual_load: gain: expected dtype float32, got float64"):
+        I.residual_load(x, ctx, apply, gain=np.ones(B))
+    with pytest.raises(ValueError, match=r"residual_load: gain must be >= 0, got -0.5"):
+        I.residual_load(x, ctx, apply, gain=-0.5)
     with pytest.raises(ValueError, match=r"concat_context: positions: expected an int dtype"):
         I.concat_context(ctx, ctx, np.zeros((B, S), np.float32), apply)

@@ -256,3 +256,42 @@ def test_write_refuses_a_stride_array_of_the_wrong_shape_or_dtype():
     np.testing.assert_array_equal(np.asarray(out.slot_valid), [[True, True, False], [True, False, False]])
     np.testing.assert_array_equal(np.asarray(out.t), [2, 2])
     assert float(out.k[0, 1, 0].max()) == 1.0 and float(out.k[0, 0, 1].max()) == 2.0
+
+
+GAIN_ROWS = {  # the residual loading's strength γ as a knob; 0 is the placebo (nothing injected)
+    "base": BASE,
+    "gain_half": dataclasses.replace(BASE, gain=0.5),
+    "placebo": dataclasses.replace(BASE, gain=0.0),
+    "memoryless": MEMORYLESS,
+    "gain2_no_norm": dataclasses.replace(BASE, gain=2.0, injection="residual", layers=(2,)),
+}
+
+
+@pytest.fixture(scope="module")
+def packed_gain(params, observations):
+    sup = superset_config(GAIN_ROWS.values(), DEPTH)
+    assert sup.gain == 1.0  # the rows' gains come from the knobs
+    knobs = knobs_for(sup, list(GAIN_ROWS.values()), DEPTH)
+    np.testing.assert_array_equal(np.asarray(knobs.gain), [1.0, 0.5, 0.0, 1.0, 2.0])
+    policy = make_policy(CFG, sup, num_steps=2)
+    acts = run(policy, params, observations, knobs=knobs)
+    assert policy.trace_count == 1
+    return acts
+
+
+@pytest.mark.parametrize("name", ["gain_half", "gain2_no_norm"])
+def test_gain_rows_act_as_their_own_variant(name, packed_gain, params, observations):
+    static = run(make_policy(CFG, GAIN_ROWS[name], num_steps=2), params, observations)
+    np.testing.assert_allclose(packed_gain[list(GAIN_ROWS).index(name)], static[list(GAIN_ROWS).index(name)],
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_placebo_is_memoryless_and_gain_is_a_dose(packed_gain, params, observations):
+    """γ = 0 keeps and retrieves memory but acts as memoryless (to rounding), compiled alone or as
+    a row; γ = 0.5 acts as neither memoryless nor γ = 1."""
+    row = {n: packed_gain[i] for i, n in enumerate(GAIN_ROWS)}
+    np.testing.assert_allclose(row["placebo"], row["memoryless"], rtol=1e-5, atol=1e-5)
+    alone = run(make_policy(CFG, GAIN_ROWS["placebo"], num_steps=2), params, observations)[0]
+    np.testing.assert_allclose(alone, row["memoryless"], rtol=1e-5, atol=1e-5)
+    assert np.abs(row["gain_half"][1:] - row["memoryless"][1:]).max() > 1e-4
+    assert np.abs(row["gain_half"][1:] - row["base"][1:]).max() > 1e-4

@@ -67,11 +67,13 @@ def paper_variants(depth: int, base: TempoFitConfig | None = None, *, betas=BETA
 def all_variants(depth: int, base: TempoFitConfig | None = None, *, frame_stacks=FRAME_STACKS,
                  write_strides=WRITE_STRIDES) -> dict:
     """:func:`paper_variants`, the frame-stacking baselines ``framestack_<k>`` and, beyond the
-    paper, ``write_every_<k>``: TempoFit full storing every k-th frame (C slots span C·k calls)."""
+    paper, ``write_every_<k>``: TempoFit full storing every k-th frame (C slots span C·k calls),
+    and ``placebo``: TempoFit full with ``gain=0`` (memory kept, retrieved and written, nothing
+    injected), the null row: its paired difference from memoryless is rounding alone."""
     base = TempoFitConfig() if base is None else base
     strides = {f"write_every_{k}": dataclasses.replace(base, write_every=k) for k in write_strides}
     return {**paper_variants(depth, base), **{f"framestack_{k}": FrameStacking(k) for k in frame_stacks},
-            **strides}
+            **strides, "placebo": dataclasses.replace(base, gain=0.0)}
 
 
 def select(variants: dict[str, TempoFitConfig], names) -> dict[str, TempoFitConfig]:
@@ -96,13 +98,14 @@ def describe(cfg, depth: int) -> str:
             f"{cfg.injection}{'' if cfg.fgtb else ' no-FGTB'}"
             f"{'' if cfg.write_every == 1 else f' write every {cfg.write_every}'}"
             f"{'' if cfg.write_on == 'call' else ' write on act'}"
-            f"{'' if not cfg.write_novelty else f' write if novel ≥ {cfg.write_novelty:g}'}")
+            f"{'' if not cfg.write_novelty else f' write if novel ≥ {cfg.write_novelty:g}'}"
+            f"{'' if cfg.gain == 1 else f' gain {cfg.gain:g}' + (' (placebo)' if cfg.gain == 0 else '')}")
 
 
 _SPEC_KINDS = {"enabled": "bool", "layers": "layers", "capacity": "int", "beta": "float", "alpha_s": "float|none",
                "retrieval": "str", "fgtb": "bool", "injection": "str", "epsilon": "float", "store": "str",
                "retrieval_impl": "str", "write_every": "int", "write_on": "str",
-               "write_novelty": "float"}
+               "write_novelty": "float", "gain": "float"}
 
 
 def _spec_value(spec: str, key: str, raw: str):

@@ -104,8 +104,9 @@ class TempoFitHook:
             return HookResult(k=k, v=v, extra_k=ek, extra_v=ev, extra_positions=ep, extra_mask=em,
                               aux=MemoryWrite(k, v))
         norm = (cfg.injection == "residual_norm") if kn is None else kn.preserve_norm
-        k_new = injection.residual_load(k, k_ctx, apply, preserve_norm=norm, epsilon=cfg.epsilon)
-        v_new = injection.residual_load(v, v_ctx, apply, preserve_norm=norm, epsilon=cfg.epsilon)
+        gain = cfg.gain if kn is None else kn.gain
+        k_new = injection.residual_load(k, k_ctx, apply, preserve_norm=norm, epsilon=cfg.epsilon, gain=gain)
+        v_new = injection.residual_load(v, v_ctx, apply, preserve_norm=norm, epsilon=cfg.epsilon, gain=gain)
         stored = MemoryWrite(k, v) if cfg.store == "raw" else MemoryWrite(k_new, v_new)
         return HookResult(k=k_new, v=v_new, aux=stored)
 

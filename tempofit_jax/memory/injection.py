@@ -25,9 +25,10 @@ def injection_mask(token_mask: Array, has_history: Array) -> Array:
 
 
 def residual_load(
-    x: Array, ctx: Array, apply: Array, *, preserve_norm: bool = True, epsilon: float = 1e-6
+    x: Array, ctx: Array, apply: Array, *, preserve_norm: bool = True, epsilon: float = 1e-6,
+    gain: float | Array = 1.0,
 ) -> Array:
-    """``x~ = x + ctx``, optionally rescaled per token and head to the original L2 norm.
+    """``x~ = x + γ·ctx``, optionally rescaled per token and head to the original L2 norm.
 
     With ``preserve_norm``: ``x~ ← x~ · ‖x‖ / max(‖x~‖, ε)``, norms over the head dim H, so
     each (token, head) vector of the result has the norm of the current one.
@@ -39,6 +40,8 @@ def residual_load(
       preserve_norm: rescale to ``‖x‖`` (the paper's norm-preserving residual loading): a
         bool, or a bool [B] array choosing per episode (the ``MemoryKnobs`` sweep).
       epsilon: ε of ``max(‖x~‖, ε)``.
+      gain: γ >= 0 (``TempoFitConfig.gain``; 1 = the paper, 0 = placebo): a float, or a
+        float32 [B] array, one γ per episode (the ``MemoryKnobs`` sweep).
 
     Returns:
       [B, S, K, H] in the dtype of ``x``.
@@ -47,7 +50,14 @@ def residual_load(
     check_array("residual_load: ctx", ctx, x.shape, kind="float")
     check_array("residual_load: apply", apply, x.shape[:2], jnp.bool_)
     xf = x.astype(jnp.float32)
-    fused = xf + ctx.astype(jnp.float32)
+    if getattr(gain, "ndim", 0) >= 1:
+        check_array("residual_load: gain", gain, x.shape[:1], jnp.float32)
+        gain = gain[:, None, None, None]
+    elif not isinstance(gain, jax.Array):
+        gain = float(gain)
+        if not gain >= 0:  # also refuses NaN
+            raise ValueError(f"residual_load: gain must be >= 0, got {gain}")
+    fused = xf + gain * ctx.astype(jnp.float32)
     per_episode = getattr(preserve_norm, "ndim", 0) >= 1
     if not per_episode:
         preserve_norm = bool(preserve_norm)

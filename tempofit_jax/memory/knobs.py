@@ -28,6 +28,8 @@ row behaves exactly like its own variant:
                                               at the row's lowest ``layer_on`` layer; computed
                                               only when the superset's own ``write_novelty``
                                               is > 0 (its rows' largest)
+  ``gain``           float32 [B]              ``gain`` = γ of the residual loading (0: the
+                                              placebo row, memoryless up to rounding)
   =================  =======================  ==============================================
 
 A row with no layer on is the memoryless policy (the prefix pass is bit-identical to it: the
@@ -70,6 +72,7 @@ class MemoryKnobs:
     write_every: Array  # [B] int32, >= 1
     write_act: Array  # [B] bool
     write_novelty: Array  # [B] float32, 0 = every frame the stride and write_act allow
+    gain: Array  # [B] float32, γ of the residual loading (1 = the paper)
 
     @property
     def batch_size(self) -> int:
@@ -84,6 +87,7 @@ class MemoryKnobs:
         check_array("MemoryKnobs.write_every", self.write_every, (batch_size,), jnp.int32)
         check_array("MemoryKnobs.write_act", self.write_act, (batch_size,), jnp.bool_)
         check_array("MemoryKnobs.write_novelty", self.write_novelty, (batch_size,), jnp.float32)
+        check_array("MemoryKnobs.gain", self.gain, (batch_size,), jnp.float32)
 
 
 def _static_key(cfg: TempoFitConfig) -> tuple:
@@ -117,7 +121,7 @@ def superset_config(configs, depth: int) -> TempoFitConfig:
     injection = "concat" if on[0].injection == "concat" else "residual_norm"
     return dataclasses.replace(on[0], layers=tuple(layers), capacity=max(c.capacity for c in on),
                                fgtb=True, injection=injection, beta=0.0, write_every=1,
-                               write_on="call", write_novelty=max(c.write_novelty for c in on))
+                               write_on="call", write_novelty=max(c.write_novelty for c in on), gain=1.0)
 
 
 def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
@@ -133,6 +137,7 @@ def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
     every = np.ones((n,), np.int32)
     act = np.zeros((n,), bool)
     novel = np.zeros((n,), np.float32)
+    gain = np.ones((n,), np.float32)
     for b, c in enumerate(rows):
         if not c.enabled:
             continue
@@ -154,7 +159,8 @@ def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
                              f"{c.write_novelty}) but the superset {superset} does not compute it "
                              "(its write_novelty is 0)")
         novel[b] = c.write_novelty
+        gain[b] = c.gain
     return MemoryKnobs(layer_on=jnp.asarray(layer_on), beta=jnp.asarray(beta),
                        capacity=jnp.asarray(capacity), preserve_norm=jnp.asarray(preserve),
                        write_every=jnp.asarray(every), write_act=jnp.asarray(act),
-                       write_novelty=jnp.asarray(novel))
+                       write_novelty=jnp.asarray(novel), gain=jnp.asarray(gain))
