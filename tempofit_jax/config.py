@@ -90,12 +90,12 @@ class TempoFitConfig:
         Not in the paper.
       gain: γ, the strength of the residual loading: ``x~ = x + γ·ctx`` before the rescale.
         1 is the paper. 0 is a **placebo**: the row keeps, retrieves and writes its memory and
-        runs the whole TempoFit program, but injects nothing, so it acts as the memoryless
-        policy up to float32 rounding (with ``residual_norm`` the rescale of ``x`` to ``‖x‖``
-        is the identity). Against memoryless it measures how many episodes a perturbation of
-        rounding size alone flips in closed loop -- the noise floor a paired TempoFit figure
-        has to clear; values between 0 and 1 give a dose-response curve. Residual injections
-        only (``concat`` needs 1). Not in the paper.
+        runs the whole TempoFit program, but ``x + 0·ctx`` is ``x`` and its rescale to ``‖x‖`` is
+        exactly 1 (for ``‖x‖ >= ε``), so it acts as the memoryless policy bit for bit: a check
+        that keeping and retrieving memory alone changes nothing, and that every paired
+        difference of a TempoFit row comes from what it injects. Values between give a
+        dose-response curve (a small γ is a perturbation that points where the history
+        does). Residual injections only (``concat`` needs 1). Not in the paper.
     """
 
     enabled: bool = True

@@ -108,11 +108,11 @@ def test_gain_scales_the_context_scalar_and_per_episode(load, seed, preserve, g)
 
 
 def test_placebo_gain_returns_the_current_kv(load):
-    """γ = 0: nothing injected; the plain residual is x exactly, the rescale x to rounding."""
+    """γ = 0: nothing injected; x + 0·ctx is x, and its rescale to ‖x‖ is exactly 1 (‖x‖ >= ε)."""
     x, ctx, apply = inputs(6, 1.0)
     np.testing.assert_array_equal(load(x, ctx, apply, preserve_norm=False, epsilon=EPS, gain=0.0), x)
     got = np.asarray(load(x, ctx, apply, preserve_norm=True, epsilon=EPS, gain=np.zeros(B, np.float32)))
-    np.testing.assert_allclose(got, x, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(got, x)
     assert not np.allclose(np.asarray(load(x, ctx, apply, preserve_norm=True, epsilon=EPS)), x)  # γ = 1 injects
 
 

@@ -287,10 +287,12 @@ def test_gain_rows_act_as_their_own_variant(name, packed_gain, params, observati
 
 
 def test_placebo_is_memoryless_and_gain_is_a_dose(packed_gain, params, observations):
-    """γ = 0 keeps and retrieves memory but acts as memoryless (to rounding), compiled alone or as
-    a row; γ = 0.5 acts as neither memoryless nor γ = 1."""
+    """γ = 0 keeps and retrieves memory but acts as memoryless (its K/V are the current ones bit
+    for bit, ``test_placebo_gain_returns_the_current_kv``; rows at other batch positions may
+    still round differently), as a row or compiled alone; γ = 0.5 acts as neither memoryless
+    nor γ = 1."""
     row = {n: packed_gain[i] for i, n in enumerate(GAIN_ROWS)}
-    np.testing.assert_allclose(row["placebo"], row["memoryless"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(row["placebo"], row["memoryless"], rtol=1e-6, atol=1e-6)
     alone = run(make_policy(CFG, GAIN_ROWS["placebo"], num_steps=2), params, observations)[0]
     np.testing.assert_allclose(alone, row["memoryless"], rtol=1e-5, atol=1e-5)
     assert np.abs(row["gain_half"][1:] - row["memoryless"][1:]).max() > 1e-4

@@ -69,7 +69,7 @@ def all_variants(depth: int, base: TempoFitConfig | None = None, *, frame_stacks
     """:func:`paper_variants`, the frame-stacking baselines ``framestack_<k>`` and, beyond the
     paper, ``write_every_<k>``: TempoFit full storing every k-th frame (C slots span C·k calls),
     and ``placebo``: TempoFit full with ``gain=0`` (memory kept, retrieved and written, nothing
-    injected), the null row: its paired difference from memoryless is rounding alone."""
+    injected), the null row: it must act as memoryless, bit for bit."""
     base = TempoFitConfig() if base is None else base
     strides = {f"write_every_{k}": dataclasses.replace(base, write_every=k) for k in write_strides}
     return {**paper_variants(depth, base), **{f"framestack_{k}": FrameStacking(k) for k in frame_stacks},

@@ -29,7 +29,7 @@ row behaves exactly like its own variant:
                                               only when the superset's own ``write_novelty``
                                               is > 0 (its rows' largest)
   ``gain``           float32 [B]              ``gain`` = γ of the residual loading (0: the
-                                              placebo row, memoryless up to rounding)
+                                              placebo row, memoryless bit for bit)
   =================  =======================  ==============================================
 
 A row with no layer on is the memoryless policy (the prefix pass is bit-identical to it: the
