@@ -272,7 +272,7 @@ def make_sharded_rollout(env, policy_fn: Callable, n_episodes: int, mesh: Mesh, 
             field = path[0].name if hasattr(path[0], "name") else str(path[0])
             if field == "policy_state":
                 return None  # filled below
-            axis = 1 if field in ("frames", "actions", "done", "proprio", "info", "executed") else 0
+            axis = 1 if field in ("frames", "actions", "done", "proprio", "info", "executed", "driven") else 0
             return _leaf_episode_sharding(path, x, mesh, b, axis)
 
         res = jax.tree_util.tree_map_with_path(by_path, result._replace(policy_state=None))

@@ -6,12 +6,14 @@ import numpy as np
 from tempofit_jax.envs.expert import _plan_one, expert_state, seen
 
 
-def replay_expert_plan(env, res, holds: str = "count") -> int:
+def replay_expert_plan(env, res, holds: str = "count", plan_index: list | None = None) -> int:
     """Re-plan every recorded step of ``res`` (a privileged, recorded expert rollout of ``env``)
     with a one-step planner, threading the plan position and the view one step back, and
     assert that it reproduces every recorded action of the live episodes (up to float rounding
     of targets at a held waypoint). Returns how often ``Task.resync`` would have moved the plan
-    position on the way (0: resync is a fixed point of the expert's own episodes)."""
+    position on the way (0: resync is a fixed point of the expert's own episodes).
+    ``plan_index``: a list that receives, per replayed step, the plan position (waypoint index,
+    int [B]) the expert stood at before that step's action."""
     task = env.task
     plan1 = lambda inf, i, c, p, k: _plan_one(task, env.config.max_delta, 1, 1, False, inf, i, c, holds, p, k)
 
@@ -30,6 +32,8 @@ def replay_expert_plan(env, res, holds: str = "count") -> int:
         if not live.any():
             break
         info = jax.tree.map(lambda x: np.asarray(x[t]), res.info)
+        if plan_index is not None:
+            plan_index.append(np.asarray(idx))
         mv, a, idx, count, calm, prev = step(info, idx, count, prev, calm)
         moved += int(np.asarray(mv)[live].sum())
         np.testing.assert_allclose(np.asarray(a)[live], res.actions[t][live], atol=1e-3,

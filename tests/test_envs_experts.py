@@ -149,14 +149,40 @@ def test_finished_episodes_stop(run):
             assert int(res.final_state.metrics["length"][b]) == L
 
 
-def test_resync_is_a_fixed_point_of_the_experts_own_plan(run):
+@pytest.fixture(scope="module")
+def replayed(run):
+    """The expert's plan replayed one step at a time: (resync moves, plan position [T', B])."""
+    env, res = run
+    index = []
+    moved = replay_expert_plan(env, res, plan_index=index)
+    return moved, np.stack(index)
+
+
+def test_memory_decision_follows_the_first_stage(run, replayed):
+    """``Task.decision_waypoint`` (where ``eval --handover`` hands the episode to the policy):
+    in every successful expert episode the plan reaches it, and the first step it stands there
+    has met exactly ``Task.decision_subgoal`` subgoals, the next not before the following
+    step (the first stage is done, what comes next is the memory's to tell)."""
+    env, res = run
+    _, idx = replayed
+    w, k = env.task.decision_waypoint, env.task.decision_subgoal
+    assert w is not None and 1 <= k < env.n_subgoals, (w, k)
+    g = np.asarray(res.info["subgoals"])
+    for b in np.flatnonzero(res.success):
+        at = np.flatnonzero(idx[:, b] >= w)
+        assert at.size, f"episode {b}: the plan never reached waypoint {w}"
+        t = int(at[0])
+        assert g[t, b] == k and (t == 0 or g[t - 1, b] <= k), (b, t, g[max(t - 1, 0):t + 2, b])
+
+
+def test_resync_is_a_fixed_point_of_the_experts_own_plan(run, replayed):
     """Replaying the expert's planner one step at a time on the recorded states reproduces every
     recorded action (the episodes were planned 5 steps at a time: the planner's own target
     integrator is the env's, up to float rounding of the targets at a held waypoint), and at every step ``Task.resync`` keeps the plan position it had
     reached: resyncing never changes the expert's own episodes (it acts only on states a
     learner drove to)."""
-    env, res = run
-    moved = replay_expert_plan(env, res)
+    env, _ = run
+    moved, _ = replayed
     assert moved == 0, f"{env.config.task}: resync moved the expert's own plan {moved} times"
 
 

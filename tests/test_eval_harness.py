@@ -251,3 +251,34 @@ def test_agreement_run_labels_the_evaluations_own_episodes(bundle, env, cache):
         go(7, reset_keys=keys, policy_key=k_pol)
     with pytest.raises(ValueError, match="go together"):
         go(reset_keys=keys)
+
+
+def test_handover_leads_every_variant_to_the_memory_decision(bundle, env, cache):
+    """``EvalConfig.handover``: the expert drives each episode to the task's memory decision
+    (stove toggle: the switch pressed, the hand home again), then the policy acts. Packed
+    memoryless and TempoFit rows meet it at the same step with the stove on; the step survives
+    the JSON round trip."""
+    from tempofit_jax.eval.cli import handover_summary
+    from tempofit_jax.eval.results import TaskResult
+
+    cfg = dataclasses.replace(CFG, max_steps=40, handover=True)
+    res = evaluate(bundle, {"memoryless": MEMORYLESS, "tempofit": TF}, cfg, envs={TASK: env}, pack=True)
+    ml, tf = res["memoryless"][TASK], res["tempofit"][TASK]
+    assert ml.handover == tf.handover and ml.handed_over == 2
+    assert all(20 <= h < 40 for h in ml.handover), ml.handover
+    assert min(ml.subgoals) >= env.task.decision_subgoal and min(tf.subgoals) >= env.task.decision_subgoal
+    plain, _ = cache.get(bundle, env, TF, CFG).run()  # the policy acting throughout records no handover
+    assert plain.handover == () and plain.handed_over is None
+    assert TaskResult.from_json(json.loads(json.dumps(tf.to_json()))) == tf
+    assert f"`{TASK}` 2 of 2 at step" in handover_summary(res)
+
+
+def test_bad_handover_configs_are_refused():
+    with pytest.raises(ValueError, match="handover .* does not combine with hold_commit=10"):
+        EvalConfig(handover=True, hold_commit=10, replan_every=2)
+    with pytest.raises(ValueError, match="EvalConfig.guide_holds"):
+        EvalConfig(handover=True, guide_holds="sometimes")
+    with pytest.raises(ValueError, match="handover needs the env"):
+        EvalConfig(handover=True).rollout_kwargs()
+    with pytest.raises(ValueError, match="handover must be a bool"):
+        EvalConfig(handover=1)

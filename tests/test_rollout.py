@@ -479,3 +479,72 @@ def test_bad_hold_commit_raises(env):
     check_hold_commit(AH, bundle, "EvaluateArgs")
     with pytest.raises(ValueError, match=r"EvaluateArgs.hold_commit must be at most 5 .* got 6"):
         check_hold_commit(AH + 1, bundle, "EvaluateArgs")
+
+
+HANDOVER = np.array([0, 3, 7, 1000])  # the step each episode's guide is ready from (1000: never)
+
+
+def _guide_fn(state, obs):
+    """A guide whose every action is (0.4, -0.3, 0.2, 0.6) and whose state counts its calls per
+    episode (it must be called every control step)."""
+    n = obs["proprio"].shape[0]
+    chunk = jnp.broadcast_to(jnp.array([0.4, -0.3, 0.2, 0.6], jnp.float32), (n, 2, 4))
+    assert "info" in obs  # privileged, with or without the rollout's own ``privileged``
+    return chunk, {"calls": state["calls"] + 1}
+
+
+def _guided(env, ready_fn):
+    from tempofit_jax.envs.rollout import Guide
+
+    guide = Guide(_guide_fn, lambda n: {"calls": jnp.zeros(n, jnp.int32)}, ready_fn)
+    run = make_rollout(env, _policy, B, replan_every=K, reset_fn=_reset, record=True, guide=guide)
+    ps = {"calls": jnp.zeros(B, jnp.int32), "resets": jnp.zeros(B, jnp.int32)}
+    return jax.device_get(run(ps, jax.random.key(0)))
+
+
+@pytest.fixture(scope="module")
+def guided(env):
+    """Each guide is ready at its handover step only (``==``): handing over must latch."""
+    return _guided(env, lambda s: s["calls"] == jnp.asarray(HANDOVER))
+
+
+def test_guide_leads_then_the_policy_acts(guided, result):
+    """Before an episode's handover step the guide's action is executed; from it on (though
+    the guide is ready at that step only: handing over latches) the policy's chunks are. The
+    policy is called as usual throughout (its labels are the unguided run's), and
+    ``handover`` / ``driven`` record the switch."""
+    r = guided
+    T = r.actions.shape[0]
+    t = np.arange(T)[:, None]
+    np.testing.assert_array_equal(r.handover, np.where(HANDOVER < MAX, HANDOVER, -1))
+    live = ~r.done
+    led = (t < HANDOVER[None]) & live
+    np.testing.assert_array_equal(r.driven, led)
+    np.testing.assert_allclose(r.executed[led], np.broadcast_to([0.4, -0.3, 0.2, 0.6], (led.sum(), 4)), atol=0)
+    after = live & ~led
+    np.testing.assert_array_equal(r.executed[after], r.actions[after])
+    np.testing.assert_array_equal(r.actions, result.actions)  # the policy saw every call
+    np.testing.assert_array_equal(r.policy_state["calls"], result.policy_state["calls"])
+    # episode 0 was handed over at once: the unguided episode, state for state
+    np.testing.assert_array_equal(r.proprio[:, 0], result.proprio[:, 0])
+    np.testing.assert_array_equal(r.final_state.info["target"][0], result.final_state.info["target"][0])
+    # the guide's lead moved the others (+x, -y, +z from home)
+    assert r.final_state.info["target"][3, 1] < result.final_state.info["target"][3, 1]
+
+
+def test_bad_guide_raises(env):
+    from tempofit_jax.envs.rollout import Guide, HoldCommit
+
+    g = Guide(_guide_fn, lambda n: {"calls": jnp.zeros(n, jnp.int32)}, lambda s: s["calls"] >= 0)
+    for kw, what in ((dict(hold_commit=HoldCommit(6)), "hold_commit"), (dict(perturb=ActionPerturbation()), "perturb"),
+                     (dict(ensemble=TemporalEnsemble(0.1), replan_every=1), "ensemble")):
+        with pytest.raises(ValueError, match=f"guide does not combine with {what}"):
+            make_rollout(env, _policy, B, **{"replan_every": K, **kw}, guide=g)
+    with pytest.raises(ValueError, match="Guide.ready_fn must be callable"):
+        make_rollout(env, _policy, B, replan_every=K, guide=g._replace(ready_fn=3))
+    with pytest.raises(ValueError, match="guide must be a Guide"):
+        make_rollout(env, _policy, B, replan_every=K, guide=(1, 2, 3))
+    bad_ready = g._replace(ready_fn=lambda s: jnp.ones((B + 1,), bool))
+    with pytest.raises(ValueError, match=r"Guide.ready_fn must return bool \[B=4\]"):
+        make_rollout(env, _policy, B, replan_every=K, guide=bad_ready)(
+            {"calls": jnp.zeros(B, jnp.int32), "resets": jnp.zeros(B, jnp.int32)}, jax.random.key(0))

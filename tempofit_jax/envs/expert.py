@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tempofit_jax.envs import scene as S
+from tempofit_jax.envs.rollout import Guide
 
 REACH_TOL = 1e-5
 HOLDS = ("count", "visible", "visible+m")
@@ -211,3 +212,17 @@ def hold_statistics(info: dict, actions, valid, *, move_tol: float = 1e-6,
     return {"steps": int(valid.sum()), "wait": float(wait.sum() / n),
             "wait_at_rest": float((wait & rest).sum() / n), "restarts": int(restart.sum()),
             "restarts_from_rest": int(blind.sum()), "longest_wait": int(longest)}
+
+
+def make_guide(env, holds: str = "count"):
+    """The task's scripted expert as an ``envs.rollout.Guide`` that hands each episode over at
+    the task's memory decision: from the first step its plan stands at
+    ``Task.decision_waypoint`` (the first stage done, ``Task.decision_subgoal`` subgoals met,
+    the view no longer telling what comes next). It re-plans every control step; ``holds`` as
+    in :func:`make_expert` (pass the hold mode of the demos the policy learned from)."""
+    w = getattr(env.task, "decision_waypoint", None)
+    if w is None:
+        raise ValueError(f"make_guide: task {env.config.task!r} has no memory decision "
+                         f"(Task.decision_waypoint is None)")
+    fn, _ = make_expert(env, horizon=1, advance=1, holds=holds)
+    return Guide(policy_fn=fn, init_fn=expert_state, ready_fn=lambda state: state["idx"] >= w)

@@ -34,6 +34,13 @@ few steps from the same still frame re-samples the wait, committing executes the
 chunk predicted. Training-free and memoryless, like the re-planning interval itself. The
 policy sees ``obs_batch["acting"]`` (bool [B]): False where the episode will drop this call's
 chunk, so a memory can leave those frames out (``TempoFitConfig.write_on="act"``).
+
+``guide`` (a :class:`Guide`) is the reverse of a takeover, for evaluation: a scripted expert
+drives each episode up to the task's memory decision while the rollout's policy is called as
+usual on every frame (its memory sees them all) and its chunks are dropped; from the first step
+the guide is ready on, the policy acts. Every variant then meets the decision in the same state,
+with the same past on screen, so the episode's outcome measures what its memory does there,
+not whether the policy got that far by itself.
 """
 
 from __future__ import annotations
@@ -111,6 +118,29 @@ class Takeover(NamedTuple):
                 raise ValueError(f"Takeover.hold_commit must be a HoldCommit or None, got "
                                  f"{type(self.hold_commit).__name__}")
             self.hold_commit.check(self.replan_every)
+
+
+class Guide(NamedTuple):
+    """An expert drives every episode until it is ready to hand over, then the policy acts.
+
+    ``policy_fn(guide_state, obs_batch) -> (chunk [B, AH >= 1, A], guide_state)`` is called
+    every control step with privileged observations (``obs["info"]``) and its first action is
+    executed while the episode is guided; ``init_fn(B)`` is its initial state and
+    ``ready_fn(guide_state) -> bool [B]`` says, before each step, which episodes it would hand
+    over now. Handing over latches: from the first step an episode is ready on, its actions are
+    the policy's for the rest of the episode (``RolloutResult.handover`` records that step,
+    -1 where it never came). ``envs.expert.make_guide`` builds the one that hands over at the
+    task's memory decision (``Task.decision_waypoint``).
+    """
+
+    policy_fn: Callable
+    init_fn: Callable
+    ready_fn: Callable
+
+    def check(self) -> None:
+        for name in ("policy_fn", "init_fn", "ready_fn"):
+            if not callable(getattr(self, name)):
+                raise ValueError(f"Guide.{name} must be callable, got {type(getattr(self, name)).__name__}")
 
 
 class TemporalEnsemble(NamedTuple):
@@ -249,8 +279,10 @@ class RolloutResult(NamedTuple):
     (the proprio observed before each step); info: None or the privileged info before each
     step, leaves [T, B, ...] (recorded when both ``record`` and ``privileged``); executed: None
     or float32 [T, B, action_dim] the actions applied (differs from ``actions`` only under
-    ``perturb`` or ``takeover``); driven: None or bool [T, B] the steps a takeover's learner
-    drove (recorded with ``takeover``)."""
+    ``perturb``, ``takeover`` or ``guide``); driven: None or bool [T, B] the steps a takeover's
+    learner (or a guide) drove (recorded with ``takeover`` or ``guide``); handover: None or
+    int32 [B] the control step from which a ``guide`` left the episode to the policy (-1 = it
+    never did)."""
 
     success: jax.Array
     length: jax.Array
@@ -263,13 +295,15 @@ class RolloutResult(NamedTuple):
     info: Any = None
     executed: Any = None
     driven: Any = None
+    handover: Any = None
 
 
 def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int = 5,
                  reset_fn: Callable | None = None, max_steps: int | None = None,
                  privileged: bool = False, record: bool = False, jit: bool = True,
                  perturb: ActionPerturbation | None = None, takeover: Takeover | None = None,
-                 ensemble: TemporalEnsemble | None = None, hold_commit: HoldCommit | None = None):
+                 ensemble: TemporalEnsemble | None = None, hold_commit: HoldCommit | None = None,
+                 guide: Guide | None = None):
     """Build ``run(policy_state, rng) -> RolloutResult`` (jitted once; call it many times).
 
     ``rng``: one key (split into the B episodes' reset keys) or a [B] array of reset keys.
@@ -292,6 +326,9 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
       hold_commit: optional :class:`HoldCommit` (not with ``ensemble`` or ``takeover``; a
         takeover's learner has its own, ``Takeover.hold_commit``): execute a chunk that starts
         with a hold for ``hold_commit.steps`` steps before re-planning.
+      guide: optional :class:`Guide` (not with ``perturb``, ``takeover``, ``ensemble`` or
+        ``hold_commit``): it drives each episode until it hands over; the policy is called as
+        usual throughout and acts from then on.
     """
     if replan_every < 1:
         raise ValueError(f"rollout: replan_every must be >= 1, got {replan_every}")
@@ -314,6 +351,15 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
             raise ValueError("rollout: hold_commit does not combine with temporal ensembling or a takeover "
                              "(both decide the executed actions themselves; a takeover's learner commits "
                              "with Takeover.hold_commit)")
+    if guide is not None:
+        if not isinstance(guide, Guide):
+            raise ValueError(f"rollout: guide must be a Guide or None, got {type(guide).__name__}")
+        guide.check()
+        other = [n for n, v in (("perturb", perturb), ("takeover", takeover), ("ensemble", ensemble),
+                                ("hold_commit", hold_commit)) if v is not None]
+        if other:
+            raise ValueError(f"rollout: a guide does not combine with {', '.join(other)} (the guide decides "
+                             "the executed actions until it hands over; the policy's chunks then run plainly)")
     max_steps = env.max_steps if max_steps is None else int(max_steps)
     if not 1 <= max_steps <= env.max_steps:
         raise ValueError(
@@ -392,6 +438,19 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
         def tick(carry, a_ex):
             states, pz = carry
             a, ex = a_ex
+            if guide is not None:  # the guide plans on every state and leads until it is ready
+                gs, handover = pz
+                ready = jnp.asarray(guide.ready_fn(gs), bool)
+                c, gs = guide.policy_fn(gs, dict(states.obs, info=states.info))
+                if c.ndim != 3 or c.shape[0] != n_episodes or c.shape[2] != adim:
+                    raise ValueError(f"rollout: Guide.policy_fn must return an action chunk of shape "
+                                     f"[B={n_episodes}, AH >= 1, {adim}], got {c.shape}")
+                if ready.shape != (n_episodes,):
+                    raise ValueError(f"rollout: Guide.ready_fn must return bool [B={n_episodes}], got "
+                                     f"shape {ready.shape}")
+                handover = jnp.where((handover < 0) & ready & ~states.done, states.info["step"], handover)
+                ex = jnp.where((handover < 0)[:, None], c[:, 0].astype(jnp.float32), ex)
+                pz = (gs, handover)
             a = jnp.where(states.done[:, None], 0.0, a)
             ex = jnp.where(states.done[:, None], 0.0, ex)
             if perturb is not None:
@@ -401,8 +460,9 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
                 pz = (keys, left, direction)
             out = None
             if record:
+                dr = driven if guide is None else (pz[1] < 0) & ~states.done
                 out = (states.obs["images"], states.obs["proprio"], a, states.done,
-                       states.info if privileged else None, ex, driven)
+                       states.info if privileged else None, ex, dr)
             return (step_b(states, ex), pz), out
 
         (states, pz), out = jax.lax.scan(tick, (states, pz),
@@ -429,6 +489,8 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
             obs = dict(observe(states), acting=jnp.ones((n_episodes,), bool))
             return hold_commit_init(n_episodes, jax.eval_shape(fn, state, obs)[0].shape[1], adim)
         pz = None
+        if guide is not None:  # (guide state, handover step [B]; -1 = still guided)
+            pz = (guide.init_fn(n_episodes), jnp.full((n_episodes,), -1, jnp.int32))
         if perturb is not None:
             pkeys = jax.vmap(lambda k: jax.random.fold_in(k, _PERTURB_SALT))(keys)
             pz = (pkeys, jnp.zeros((n_episodes,), jnp.int32), jnp.zeros((n_episodes, 4), jnp.float32))
@@ -442,28 +504,29 @@ def make_rollout(env, policy_fn: Callable, n_episodes: int, *, replan_every: int
             horizon = jax.eval_shape(policy_fn, policy_state, observe(states))[0].shape[1]
             ez = ensemble_init(n_episodes, horizon, adim)
         hz = None if hold_commit is None else commit_init(policy_fn, policy_state)
-        (states, ps, _, _, _, _), out = jax.lax.scan(call, (states, policy_state, pz, dz, ez, hz), None,
-                                                     length=n_calls)
+        (states, ps, pz_end, _, _, _), out = jax.lax.scan(call, (states, policy_state, pz, dz, ez, hz),
+                                                          None, length=n_calls)
         frames = actions = dones = proprio = info = executed = driven = None
         if record:
             imgs, prop, acts, dn, inf, ex, dr = out
             flat = lambda x: x.reshape((n_calls * replan_every,) + x.shape[2:])
             frames, info = jax.tree.map(flat, imgs), jax.tree.map(flat, inf)
             actions, dones, proprio, executed = flat(acts), flat(dn), flat(prop), flat(ex)
-            driven = flat(dr) if takeover is not None else None
+            driven = flat(dr) if (takeover is not None or guide is not None) else None
         length = jnp.where(states.done, states.metrics["length"], states.info["step"])
+        handover = None if guide is None else pz_end[1]
         return RolloutResult(states.metrics["success"], length, states, ps, frames, actions, dones,
-                             proprio, info, executed, driven)
+                             proprio, info, executed, driven, handover)
 
     return jax.jit(run) if jit else run
 
 
 def rollout(policy_fn, policy_state, env, rng, n_episodes, *, replan_every: int = 5,
             reset_fn=None, max_steps=None, privileged=False, record=False,
-            perturb=None, takeover=None, ensemble=None, hold_commit=None) -> RolloutResult:
+            perturb=None, takeover=None, ensemble=None, hold_commit=None, guide=None) -> RolloutResult:
     """One-shot ``make_rollout(...)(policy_state, rng)`` (compiles each call: prefer
     ``make_rollout`` in loops)."""
     run = make_rollout(env, policy_fn, n_episodes, replan_every=replan_every, reset_fn=reset_fn,
                        max_steps=max_steps, privileged=privileged, record=record, perturb=perturb,
-                       takeover=takeover, ensemble=ensemble, hold_commit=hold_commit)
+                       takeover=takeover, ensemble=ensemble, hold_commit=hold_commit, guide=guide)
     return run(policy_state, rng)

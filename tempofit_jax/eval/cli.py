@@ -8,6 +8,8 @@ import os
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
+
 from tempofit_jax.config import TempoFitConfig
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.envs.tasks import TASKS
@@ -54,6 +56,12 @@ class EvaluateArgs:
         translation norm < ``hold_tol``) executes N steps of it before re-planning
         (``envs.rollout.HoldCommit``; N a multiple of ``replan_every`` above it, ≤ the horizon).
       hold_tol: see ``hold_commit``.
+      handover: the task's scripted expert drives each episode up to its memory decision (the
+        first stage done, e.g. the button pressed in ``return_to_pad``; ``Task.decision_waypoint``)
+        while the policy is called on every frame (its memory sees them) and its chunks are
+        dropped; then the policy acts (``envs.rollout.Guide``). Every variant meets the decision in
+        the same state with the same past: success then measures the memory at the decision,
+        not whether the policy reached it. Not with ``hold_commit`` or ``temporal_ensemble``.
       replan_every: control steps executed from each action chunk before the policy is called
         again (openpi's ``replan_steps``; 1 ≤ it ≤ the policy's action horizon). One policy call
         is one frame of TempoFit memory, so it also sets the frame gap in control steps.
@@ -117,6 +125,7 @@ class EvaluateArgs:
     temporal_ensemble: float | None = None
     hold_commit: int = 0
     hold_tol: float = 0.15
+    handover: bool = False
     replan_every: int = EVAL_REPLAN_EVERY
     search: bool = False
     search_widths: tuple[int, ...] = (2, 3, 4)
@@ -158,6 +167,19 @@ def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: s
     return line + "."
 
 
+def handover_summary(results) -> str:
+    """One line on an ``--handover`` run: where the expert left the episodes to the policy."""
+    per = {}
+    for res in results.values():
+        for t, r in res.items():
+            if r.handover:
+                steps = [h for h in r.handover if h >= 0]
+                per[t] = (r.handed_over, r.n, float(np.mean(steps)) if steps else float("nan"))
+    parts = [f"`{t}` {k} of {n} at step {m:.0f} on average" for t, (k, n, m) in per.items()]
+    return ("Handover: the expert led each episode to its task's memory decision and the policy acted "
+            "from there (the same state and past for every variant): " + "; ".join(parts) + ".")
+
+
 def step_limits(args: EvaluateArgs) -> dict[str, dict]:
     """task -> the ``EnvConfig`` override of its episode limit ({} = the task's default)."""
     if args.max_steps is not None and args.max_steps_scale is not None:
@@ -177,7 +199,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     """Evaluate, search (optional), write the reports; returns (results, search result or None)."""
     from tqdm.auto import tqdm
 
-    from tempofit_jax.eval.bundle import load_bundle
+    from tempofit_jax.eval.bundle import demo_holds, load_bundle
 
     bundle = bundle or load_bundle(args.policy)
     depth = bundle.model.depth
@@ -213,7 +235,9 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, replan_every=args.replan_every,
                      noise_scale=args.noise_scale, temporal_ensemble=args.temporal_ensemble,
-                     hold_commit=args.hold_commit, hold_tol=args.hold_tol, devices=args.devices, fsdp=args.fsdp, per_episode_seeds=pack)
+                     hold_commit=args.hold_commit, hold_tol=args.hold_tol, devices=args.devices, fsdp=args.fsdp,
+                     per_episode_seeds=pack, handover=args.handover,
+                     guide_holds=demo_holds(bundle.path) if bundle.path is not None else "count")
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     limits = step_limits(args)
@@ -261,6 +285,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
 
     lines = [markdown_table(results, limits=limits_used), "", "Variants:", ""]
     lines += [f"- `{n}`: {describe(c, depth)}" for n, c in variants.items()]
+    if cfg.handover:
+        lines += ["", handover_summary(results)]
     ctrl = control_summary(results)
     if ctrl:
         lines += ["", ctrl]

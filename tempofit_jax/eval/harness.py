@@ -27,6 +27,7 @@ import numpy as np
 from tempofit_jax import sharding
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
+from tempofit_jax.envs.expert import make_guide, parse_holds
 from tempofit_jax.envs.rollout import HoldCommit, TemporalEnsemble, check_ensemble, make_rollout
 from tempofit_jax.eval.results import Results, TaskResult
 from tempofit_jax.eval.variants import FrameStacking, is_memoryless
@@ -67,6 +68,13 @@ class EvalConfig:
         and flow-noise stream per episode id) instead of per batch; outcomes then do not depend
         on the batch size or on which episodes share a batch. Packed evaluation needs it (and
         sets it), so that packed and unpacked variants meet the same episodes.
+      handover: the scripted expert drives each episode up to the task's memory decision
+        (``Task.decision_waypoint``: the first stage done, what comes next no longer in view)
+        while the policy is called on every frame as usual (its memory sees them all) and its
+        chunks are dropped; from there the policy acts (``envs.rollout.Guide``). Every variant
+        meets the decision in the same state with the same past, so success measures what the
+        memory does there. Not with ``temporal_ensemble`` or ``hold_commit``.
+      guide_holds: the expert's hold mode while it drives (``envs.expert``; the bundle's demos').
     """
 
     tasks: tuple[str, ...] = TASK_NAMES
@@ -83,6 +91,8 @@ class EvalConfig:
     devices: int | None = None
     fsdp: int = 1
     per_episode_seeds: bool = False
+    handover: bool = False
+    guide_holds: str = "count"
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in TASK_NAMES]
@@ -100,6 +110,12 @@ class EvalConfig:
             if self.temporal_ensemble is not None:
                 raise ValueError("EvalConfig: hold_commit and temporal_ensemble both decide the executed "
                                  "actions; use one")
+        if not isinstance(self.handover, bool):
+            raise ValueError(f"EvalConfig.handover must be a bool, got {self.handover!r}")
+        parse_holds(self.guide_holds, "EvalConfig.guide_holds")
+        if self.handover and (self.hold_commit or self.temporal_ensemble is not None):
+            raise ValueError(f"EvalConfig: handover (the expert leads to the memory decision) does not combine "
+                             f"with hold_commit={self.hold_commit} or temporal_ensemble={self.temporal_ensemble}")
 
     def ensemble(self) -> TemporalEnsemble | None:
         return None if self.temporal_ensemble is None else TemporalEnsemble(self.temporal_ensemble)
@@ -113,11 +129,13 @@ class EvalConfig:
         records."""
         return {t: int(min(envs[t].max_steps, self.max_steps or envs[t].max_steps)) for t in self.tasks}
 
-    def rollout_kwargs(self) -> dict:
+    def rollout_kwargs(self, env=None) -> dict:
         """The ``make_rollout`` keywords of this config (re-planning, step budget, ensembling,
-        hold commitment)."""
+        hold commitment, and with ``handover`` the expert's lead to ``env``'s memory decision)."""
+        if self.handover and env is None:
+            raise ValueError("EvalConfig.rollout_kwargs: handover needs the env (its task's expert leads)")
         return dict(replan_every=self.replan_every, max_steps=self.max_steps, ensemble=self.ensemble(),
-                    hold_commit=self.commit())
+                    hold_commit=self.commit(), guide=make_guide(env, self.guide_holds) if self.handover else None)
 
 
 def check_replan_every(replan_every: int, bundle, where: str) -> None:
@@ -202,7 +220,7 @@ class TaskRunner:
 
     def _run_fn(self, record: bool):
         if record not in self._runs:
-            kw = dict(self.cfg.rollout_kwargs(), reset_fn=self.reset_fn, record=record)
+            kw = dict(self.cfg.rollout_kwargs(self.env), reset_fn=self.reset_fn, record=record)
             if self.mesh is None:
                 self._runs[record] = make_rollout(self.env, self.policy_fn, self.b, **kw)
             else:
@@ -252,7 +270,7 @@ class TaskRunner:
             raise ValueError("TaskRunner.run: pass record_episode or record_all, not both")
         if record_episode is not None and not 0 <= record_episode < cfg.episodes:
             raise ValueError(f"record_episode must be in [0, {cfg.episodes}), got {record_episode}")
-        succ, length, goals, frames = [], [], [], ([] if record_all else None)
+        succ, length, goals, hand, frames = [], [], [], [], ([] if record_all else None)
         wipe_mask = jax.numpy.full((b,), bool(wipe))
         for j, (k_env, k_pol, eps) in enumerate(self._batches(seed)):
             record = record_all or (record_episode is not None and j == record_episode // b)
@@ -261,6 +279,8 @@ class TaskRunner:
             succ.append(sharding.to_host(r.success))
             length.append(sharding.to_host(r.length))
             goals.append(sharding.to_host(r.final_state.metrics["subgoals"]))
+            if r.handover is not None:
+                hand.append(sharding.to_host(r.handover))
             if record:
                 host = {c: sharding.to_host(v) for c, v in r.frames.items()}
                 rows = range(b) if record_all else (record_episode % b,)
@@ -274,8 +294,9 @@ class TaskRunner:
         s = np.concatenate(succ)[: cfg.episodes]
         l = np.concatenate(length)[: cfg.episodes]
         g = np.concatenate(goals)[: cfg.episodes]
+        h = tuple(int(x) for x in np.concatenate(hand)[: cfg.episodes]) if hand else ()
         return TaskResult(self.env.config.task, tuple(bool(x) for x in s), tuple(int(x) for x in l),
-                          tuple(int(x) for x in g), self.env.n_subgoals), frames
+                          tuple(int(x) for x in g), self.env.n_subgoals, h), frames
 
 
 def packed_episode_keys(seed: int, task: str, episodes: int):
@@ -303,7 +324,7 @@ class PackedTaskRunner:
         self.b = cfg.batch
         self.policy, self.policy_fn, self.reset_fn = policy_fns(bundle, superset, cfg.num_flow_steps, cfg.noise_scale)
         self.depth = bundle.model.depth
-        self._run = make_rollout(env, self.policy_fn, self.b, reset_fn=self.reset_fn, **cfg.rollout_kwargs())
+        self._run = make_rollout(env, self.policy_fn, self.b, reset_fn=self.reset_fn, **cfg.rollout_kwargs(env))
 
     def _args(self, rows, env_keys, k_pol):
         """Rollout arguments of one batch of (config, episode) rows (padded to ``b``)."""
@@ -349,21 +370,25 @@ class PackedTaskRunner:
 
         def one(chunk):
             r = self._run(*self._args([(variants[n], e) for n, e in chunk], env_keys, k_pol))
-            return np.asarray(r.success), np.asarray(r.length), np.asarray(r.final_state.metrics["subgoals"])
+            h = None if r.handover is None else np.asarray(r.handover)
+            return np.asarray(r.success), np.asarray(r.length), np.asarray(r.final_state.metrics["subgoals"]), h
 
-        succ, length, goals = {}, {}, {}
+        succ, length, goals, hand = {}, {}, {}, {}
         with ThreadPoolExecutor(max_workers=max(1, min(workers, len(chunks)))) as pool:
             done = 0
-            for chunk, (s_, l_, g_) in zip(chunks, pool.map(one, chunks)):  # in order
+            for chunk, (s_, l_, g_, h_) in zip(chunks, pool.map(one, chunks)):  # in order
                 for j, (n, e) in enumerate(chunk):
                     succ[(n, e)], length[(n, e)], goals[(n, e)] = bool(s_[j]), int(l_[j]), int(g_[j])
+                    if h_ is not None:
+                        hand[(n, e)] = int(h_[j])
                 done += len(chunk)
                 if progress is not None:
                     progress(done, len(rows))
         task = self.env.config.task
         eps = range(episodes)
         return {n: TaskResult(task, tuple(succ[(n, e)] for e in eps), tuple(length[(n, e)] for e in eps),
-                              tuple(goals[(n, e)] for e in eps), self.env.n_subgoals) for n in names}
+                              tuple(goals[(n, e)] for e in eps), self.env.n_subgoals,
+                              tuple(hand[(n, e)] for e in eps) if hand else ()) for n in names}
 
 
 def split_packable(variants: dict, depth: int, superset: TempoFitConfig | None = None):

@@ -345,9 +345,14 @@ def pool_seed_sets(parts: list[tuple[Results, dict]], *, variant_order=None, tas
             if len(n_sub) > 1:
                 raise ValueError(f"pool_seed_sets: ({v}, {t}) has {sorted(n_sub)} subgoals in different sets")
             keep_sub = all(r.subgoals for r in rs)
+            led = {bool(r.handover) for r in rs}
+            if len(led) > 1:
+                raise ValueError(f"pool_seed_sets: ({v}, {t}) ran with the expert's handover in some seed sets "
+                                 f"and without it in others; those are different protocols")
             out[v][t] = TaskResult(t, tuple(x for r in rs for x in r.success), tuple(x for r in rs for x in r.length),
                                    tuple(x for r in rs for x in r.subgoals) if keep_sub else (),
-                                   n_sub.pop() if keep_sub else 0)
+                                   n_sub.pop() if keep_sub else 0,
+                                   tuple(x for r in rs for x in r.handover))
     meta = {"seeds": seeds, "parts": len(parts), "packed": next(iter(plans))[1], **_step_limits(parts, tasks),
             "episodes_per_task": sorted({r.n for per in out.values() for r in per.values()}),
             "episodes_per_seed": {str(s): sorted({r.n for per in sets[s].values() for r in per.values()}) for s in seeds}}

@@ -15,7 +15,9 @@ class TaskResult:
 
     success: [N] bool per episode; length: [N] int control steps until success / the limit;
     subgoals: [N] int, how many of the task's ``n_subgoals`` ordered subgoals each episode met
-    (graded progress; empty when not recorded).
+    (graded progress; empty when not recorded); handover: [N] int, the control step from which
+    the policy acted after the expert led the episode to the task's memory decision (``eval
+    --handover``; -1: the expert never got there), empty when the policy acted throughout.
     """
 
     task: str
@@ -23,6 +25,7 @@ class TaskResult:
     length: tuple[int, ...]
     subgoals: tuple[int, ...] = ()
     n_subgoals: int = 0
+    handover: tuple[int, ...] = ()
 
     def __post_init__(self):
         if len(self.success) != len(self.length) or not self.success:
@@ -34,6 +37,16 @@ class TaskResult:
                               or not all(0 <= g <= self.n_subgoals for g in self.subgoals)):
             raise ValueError(f"TaskResult({self.task}): subgoals must be N={len(self.success)} counts in "
                              f"[0, n_subgoals={self.n_subgoals}], got {self.subgoals}")
+        if self.handover and (len(self.handover) != len(self.success) or min(self.handover) < -1
+                              or any(h > l for h, l in zip(self.handover, self.length))):
+            raise ValueError(f"TaskResult({self.task}): handover must be N={len(self.success)} steps in "
+                             f"[-1, the episode's length], got {self.handover}")
+
+    @property
+    def handed_over(self) -> int | None:
+        """Episodes the expert led to the memory decision and left to the policy (None: no
+        handover was run)."""
+        return None if not self.handover else int(sum(h >= 0 for h in self.handover))
 
     @property
     def subgoal_frac(self) -> float | None:
@@ -70,12 +83,15 @@ class TaskResult:
         if self.subgoals:
             out.update(subgoals=[int(g) for g in self.subgoals], n_subgoals=self.n_subgoals,
                        subgoal_frac=self.subgoal_frac)
+        if self.handover:
+            out.update(handover=[int(h) for h in self.handover], handed_over=self.handed_over)
         return out
 
     @staticmethod
     def from_json(d: dict) -> "TaskResult":
         return TaskResult(d["task"], tuple(bool(s) for s in d["success"]), tuple(int(l) for l in d["length"]),
-                          tuple(int(g) for g in d.get("subgoals", ())), int(d.get("n_subgoals", 0)))
+                          tuple(int(g) for g in d.get("subgoals", ())), int(d.get("n_subgoals", 0)),
+                          tuple(int(h) for h in d.get("handover", ())))
 
 
 Results = dict[str, dict[str, TaskResult]]  # variant -> task -> outcomes

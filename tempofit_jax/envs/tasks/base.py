@@ -131,6 +131,13 @@ class Task:
     # ordered subgoals (graded progress, CALVIN-style "how far did it get"); the last is success
     n_subgoals: int = 1
 
+    # The memory decision (``envs.rollout.Guide``, ``eval --handover``): the expert's plan
+    # position (waypoint index) from which the rest of the task depends on something no frame
+    # shows any more; by then the expert has met ``decision_subgoal`` of the ordered subgoals and
+    # not the next one. None: the task has no such point.
+    decision_waypoint: int | None = None
+    decision_subgoal: int = 0
+
     def subgoals(self, info: dict) -> jax.Array:
         """bool [n_subgoals]: which of the task's ordered subgoal conditions hold at this step.
         The env counts how many were met in order (``info["subgoals"]``); the last condition

@@ -96,6 +96,9 @@ class PutTwoInBin(B.Task):
         return info
 
     n_subgoals = 3
+    # memory decision: two cubes dropped; the opaque bin hides how many are in (the control's does not)
+    decision_waypoint = 12
+    decision_subgoal = 2
 
     def subgoals(self, info):
         """one cube in the bin; two cubes in the bin; success ("done" pressed at two)."""

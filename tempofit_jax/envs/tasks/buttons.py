@@ -56,6 +56,9 @@ class ButtonSequence(B.Task):
         return info
 
     n_subgoals = 3
+    # memory decision: one button pressed, the hand home; springing buttons show no progress
+    decision_waypoint = 4
+    decision_subgoal = 1
 
     def subgoals(self, info):
         """the first, second and third button of the order pressed (the third is success)."""

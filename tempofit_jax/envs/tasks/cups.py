@@ -80,6 +80,9 @@ class CupShellGame(B.Task):
         return info
 
     n_subgoals = 3
+    # memory decision: the cube covered, the hand home; identical cups hide which covers it
+    decision_waypoint = 9
+    decision_subgoal = 1
 
     def subgoals(self, info):
         """the cube covered by a cup; the cube lifted after that (found again); success."""

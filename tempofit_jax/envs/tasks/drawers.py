@@ -100,6 +100,9 @@ class TwoDrawers(B.Task):
         return info
 
     n_subgoals = 4
+    # memory decision: the button pressed; closed drawers hide which one holds the cube
+    decision_waypoint = 17
+    decision_subgoal = 3
 
     def subgoals(self, info):
         """the cube released inside the open drawer; that drawer closed; the button pressed;

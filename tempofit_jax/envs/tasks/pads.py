@@ -60,6 +60,9 @@ class ReturnToPad(B.Task):
         return info
 
     n_subgoals = 3
+    # memory decision: the button pressed; the cube on the tray hides which pad it left
+    decision_waypoint = 11
+    decision_subgoal = 2
 
     def subgoals(self, info):
         """the cube put on the tray; the button pressed; success (the cube back on its pad)."""

@@ -63,6 +63,9 @@ class StoveToggle(B.Task):
         return info
 
     n_subgoals = 3
+    # memory decision: the switch pressed, the hand home; that frame equals the start frame
+    decision_waypoint = 4
+    decision_subgoal = 1
 
     def subgoals(self, info):
         """stove on; the pot lifted while it is on; success."""
