@@ -175,6 +175,22 @@ def test_memory_decision_follows_the_first_stage(run, replayed):
         assert g[t, b] == k and (t == 0 or g[t - 1, b] <= k), (b, t, g[max(t - 1, 0):t + 2, b])
 
 
+def test_expert_decides_right_after_the_decision_point(run, replayed):
+    """``info["decision"]`` (``Task.decision`` latched by the env): 0 until the plan reaches the
+    memory decision, then the expert, which knows the hidden state, commits right (1) in every
+    episode it solves, and the latch never changes after."""
+    env, res = run
+    _, idx = replayed
+    d = np.asarray(res.info["decision"])
+    final = np.asarray(res.final_state.metrics["decision"])
+    for b in np.flatnonzero(res.success):
+        t = int(np.flatnonzero(idx[:, b] >= env.task.decision_waypoint)[0])
+        assert np.all(d[:t, b] == 0), (b, t, d[:t, b])
+        assert final[b] == 1 and set(np.unique(d[t:, b])) <= {0, 1}, (b, final[b])
+        first = t + int(np.flatnonzero(d[t:, b] != 0)[0]) if (d[t:, b] != 0).any() else None
+        assert first is None or np.all(d[first:, b] == 1)
+
+
 def test_resync_is_a_fixed_point_of_the_experts_own_plan(run, replayed):
     """Replaying the expert's planner one step at a time on the recorded states reproduces every
     recorded action (the episodes were planned 5 steps at a time: the planner's own target

@@ -267,6 +267,7 @@ def test_handover_leads_every_variant_to_the_memory_decision(bundle, env, cache)
     assert ml.handover == tf.handover and ml.handed_over == 2
     assert all(20 <= h < 40 for h in ml.handover), ml.handover
     assert min(ml.subgoals) >= env.task.decision_subgoal and min(tf.subgoals) >= env.task.decision_subgoal
+    assert len(ml.decision) == len(tf.decision) == 2  # recorded (a random policy rarely commits in 10 steps)
     plain, _ = cache.get(bundle, env, TF, CFG).run()  # the policy acting throughout records no handover
     assert plain.handover == () and plain.handed_over is None
     assert TaskResult.from_json(json.loads(json.dumps(tf.to_json()))) == tf

@@ -197,3 +197,27 @@ def test_plot_with_all_zero_and_all_one_cells(tmp_path):
            "b": {"stove_toggle": TaskResult("stove_toggle", (True,) * 7, (5,) * 7)}}
     bar_plot(res, tmp_path / "edge.png")
     assert (tmp_path / "edge.png").exists()
+
+
+def test_decisions_and_handover_in_results_and_tables(tmp_path):
+    """Per-episode memory decisions and handover steps: counted, paired, tabled, round-tripped;
+    bad values refused naming the field."""
+    from tempofit_jax.eval.results import paired_decisions
+
+    ml = TaskResult("return_to_pad", (False,) * 5, (190,) * 5, (2,) * 5, 3, (98,) * 5, (1, -1, 0, -1, 1))
+    tf = TaskResult("return_to_pad", (False,) * 4 + (True,), (190,) * 4 + (150,), (2,) * 4 + (3,), 3, (98,) * 5,
+                    (1, 1, 1, 0, 1))
+    assert ml.decisions == (2, 2, 1) and tf.decisions == (4, 0, 1) and tf.handed_over == 5
+    assert paired_decisions(ml, tf) == (2, 0) and paired_decisions(tf, ml) == (0, 2)
+    res = {"memoryless": {"return_to_pad": ml}, "tempofit": {"return_to_pad": tf}}
+    write_json(res, tmp_path / "d.json")
+    assert results_from_json(json.loads((tmp_path / "d.json").read_text())["results"]) == res
+    md = markdown_table(res)
+    assert "| return_to_pad | 2 / 2 / 1 | 4 / 0 / 1 |" in md
+    assert "Right choices paired against `memoryless`" in md and "| return_to_pad | +2 / -0 (p = 0.500) |" in md
+    with pytest.raises(ValueError, match="decision must be"):
+        TaskResult("x", (True, False), (1, 2), decision=(1, 2))
+    with pytest.raises(ValueError, match="handover must be"):
+        TaskResult("x", (True, False), (1, 2), handover=(0, 5))
+    with pytest.raises(ValueError, match="both results need per-episode decisions"):
+        paired_decisions(TaskResult("x", (True,), (1,)), ml)

@@ -41,7 +41,8 @@ class EnvState:
     """One episode's state (add a leading batch axis under vmap).
 
     data: ``mjx.Data``; obs: see module docstring; reward: float32 [] (1 on the success step);
-    done: bool []; metrics: {"success": bool [], "length": int32 [], "subgoals": int32 []};
+    done: bool []; metrics: {"success": bool [], "length": int32 [], "subgoals": int32 [],
+    "decision": int32 [] (the memory decision, ``Task.decision``: 1 right, -1 wrong, 0 none yet)};
     info: privileged task state ({"step", "target", "grip", "objects", ...}).
     """
 
@@ -160,7 +161,9 @@ class Env:
         info.update(self.view.read(data.qpos))
         info = self.task.update(info, self.config)
         info["subgoals"] = self._advance_subgoals(jnp.int32(0), info)
-        metrics = {"success": jnp.bool_(False), "length": jnp.int32(0), "subgoals": info["subgoals"]}
+        info["decision"] = self._latch_decision(jnp.int32(0), info)
+        metrics = {"success": jnp.bool_(False), "length": jnp.int32(0), "subgoals": info["subgoals"],
+                   "decision": info["decision"]}
         return EnvState(data=data, obs=self._observe(data, info), reward=jnp.float32(0.0),
                         done=jnp.bool_(False), metrics=metrics, info=info)
 
@@ -193,9 +196,11 @@ class Env:
         info.update(self.view.read(data.qpos))
         info = self.task.update(info, self.config)
         info["subgoals"] = self._advance_subgoals(state.info["subgoals"], info)
+        info["decision"] = self._latch_decision(state.info["decision"], info)
         success = info["success"]
         done = success | info["failure"] | (info["step"] >= self.max_steps)
-        metrics = {"success": success, "length": info["step"], "subgoals": info["subgoals"]}
+        metrics = {"success": success, "length": info["step"], "subgoals": info["subgoals"],
+                   "decision": info["decision"]}
         new = EnvState(data=data, obs=self._observe(data, info),
                        reward=success.astype(jnp.float32), done=done, metrics=metrics, info=info)
         return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
@@ -203,6 +208,17 @@ class Env:
     @property
     def n_subgoals(self) -> int:
         return int(self.task.n_subgoals)
+
+    def _latch_decision(self, decided, info) -> jax.Array:
+        """int32 []: the memory decision (``Task.decision``) the episode committed to first,
+        once it met ``Task.decision_subgoal`` subgoals: 1 right, -1 wrong, 0 not yet (always 0
+        for a task without a decision)."""
+        if getattr(self.task, "decision_waypoint", None) is None:
+            return jnp.zeros((), jnp.int32)
+        right, wrong = self.task.decision(info)
+        now = jnp.where(right, 1, jnp.where(wrong, -1, 0))
+        open_ = (decided == 0) & (info["subgoals"] >= self.task.decision_subgoal)
+        return jnp.where(open_, now, decided).astype(jnp.int32)
 
     def _advance_subgoals(self, done, info) -> jax.Array:
         """int32 []: how many of the task's ordered subgoals have been met, in order, so far

@@ -270,7 +270,7 @@ class TaskRunner:
             raise ValueError("TaskRunner.run: pass record_episode or record_all, not both")
         if record_episode is not None and not 0 <= record_episode < cfg.episodes:
             raise ValueError(f"record_episode must be in [0, {cfg.episodes}), got {record_episode}")
-        succ, length, goals, hand, frames = [], [], [], [], ([] if record_all else None)
+        succ, length, goals, hand, dec, frames = [], [], [], [], [], ([] if record_all else None)
         wipe_mask = jax.numpy.full((b,), bool(wipe))
         for j, (k_env, k_pol, eps) in enumerate(self._batches(seed)):
             record = record_all or (record_episode is not None and j == record_episode // b)
@@ -279,6 +279,7 @@ class TaskRunner:
             succ.append(sharding.to_host(r.success))
             length.append(sharding.to_host(r.length))
             goals.append(sharding.to_host(r.final_state.metrics["subgoals"]))
+            dec.append(sharding.to_host(r.final_state.metrics["decision"]))
             if r.handover is not None:
                 hand.append(sharding.to_host(r.handover))
             if record:
@@ -295,8 +296,9 @@ class TaskRunner:
         l = np.concatenate(length)[: cfg.episodes]
         g = np.concatenate(goals)[: cfg.episodes]
         h = tuple(int(x) for x in np.concatenate(hand)[: cfg.episodes]) if hand else ()
+        d = tuple(int(x) for x in np.concatenate(dec)[: cfg.episodes])
         return TaskResult(self.env.config.task, tuple(bool(x) for x in s), tuple(int(x) for x in l),
-                          tuple(int(x) for x in g), self.env.n_subgoals, h), frames
+                          tuple(int(x) for x in g), self.env.n_subgoals, h, d), frames
 
 
 def packed_episode_keys(seed: int, task: str, episodes: int):
@@ -370,15 +372,17 @@ class PackedTaskRunner:
 
         def one(chunk):
             r = self._run(*self._args([(variants[n], e) for n, e in chunk], env_keys, k_pol))
+            m = r.final_state.metrics
             h = None if r.handover is None else np.asarray(r.handover)
-            return np.asarray(r.success), np.asarray(r.length), np.asarray(r.final_state.metrics["subgoals"]), h
+            return np.asarray(r.success), np.asarray(r.length), np.asarray(m["subgoals"]), h, np.asarray(m["decision"])
 
-        succ, length, goals, hand = {}, {}, {}, {}
+        succ, length, goals, hand, dec = {}, {}, {}, {}, {}
         with ThreadPoolExecutor(max_workers=max(1, min(workers, len(chunks)))) as pool:
             done = 0
-            for chunk, (s_, l_, g_, h_) in zip(chunks, pool.map(one, chunks)):  # in order
+            for chunk, (s_, l_, g_, h_, d_) in zip(chunks, pool.map(one, chunks)):  # in order
                 for j, (n, e) in enumerate(chunk):
                     succ[(n, e)], length[(n, e)], goals[(n, e)] = bool(s_[j]), int(l_[j]), int(g_[j])
+                    dec[(n, e)] = int(d_[j])
                     if h_ is not None:
                         hand[(n, e)] = int(h_[j])
                 done += len(chunk)
@@ -388,7 +392,8 @@ class PackedTaskRunner:
         eps = range(episodes)
         return {n: TaskResult(task, tuple(succ[(n, e)] for e in eps), tuple(length[(n, e)] for e in eps),
                               tuple(goals[(n, e)] for e in eps), self.env.n_subgoals,
-                              tuple(hand[(n, e)] for e in eps) if hand else ()) for n in names}
+                              tuple(hand[(n, e)] for e in eps) if hand else (),
+                              tuple(dec[(n, e)] for e in eps)) for n in names}
 
 
 def split_packable(variants: dict, depth: int, superset: TempoFitConfig | None = None):

@@ -352,7 +352,8 @@ def pool_seed_sets(parts: list[tuple[Results, dict]], *, variant_order=None, tas
             out[v][t] = TaskResult(t, tuple(x for r in rs for x in r.success), tuple(x for r in rs for x in r.length),
                                    tuple(x for r in rs for x in r.subgoals) if keep_sub else (),
                                    n_sub.pop() if keep_sub else 0,
-                                   tuple(x for r in rs for x in r.handover))
+                                   tuple(x for r in rs for x in r.handover),
+                                   tuple(x for r in rs for x in r.decision) if all(r.decision for r in rs) else ())
     meta = {"seeds": seeds, "parts": len(parts), "packed": next(iter(plans))[1], **_step_limits(parts, tasks),
             "episodes_per_task": sorted({r.n for per in out.values() for r in per.values()}),
             "episodes_per_seed": {str(s): sorted({r.n for per in sets[s].values() for r in per.values()}) for s in seeds}}

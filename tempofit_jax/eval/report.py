@@ -8,8 +8,8 @@ import os
 import numpy as np
 
 from tempofit_jax.convert.atomic import atomic_path
-from tempofit_jax.eval.results import (Results, failure_split, paired_subgoals, paired_successes, pooled,
-                                      results_to_json)
+from tempofit_jax.eval.results import (Results, failure_split, paired_decisions, paired_subgoals, paired_successes,
+                                      pooled, results_to_json)
 from tempofit_jax.eval.wilson import sign_test
 
 
@@ -83,6 +83,16 @@ def markdown_table(results: Results, *, lengths: bool = True, limits: dict[str, 
                 timeout, early = failure_split(results[v][t], int(limits[t]))
                 cells.append(f"{results[v][t].successes} / {int(timeout.sum())} / {int(early.sum())}")
             out.append(f"| {t} (limit {int(limits[t])}) | " + " | ".join(cells) + " |\n")
+    if all(results[v][t].decision for v in variants for t in tasks):
+        out.append("\nAt the memory decision (`Task.decision`, the first commitment once the first stage is "
+                   "done): chose right / chose wrong / never chose (or never got there).\n\n" + head)
+        for t in tasks:
+            out.append(f"| {t} | " + " | ".join("{} / {} / {}".format(*results[v][t].decisions) for v in variants)
+                       + " |\n")
+        if len(variants) > 1:
+            out.append(_paired_table(results, tasks, paired_decisions,
+                                     f"Right choices paired against `{variants[0]}`: episodes only the column's "
+                                     f"variant chose right / only `{variants[0]}` did, two-sided exact sign test p."))
     if len(variants) > 1:
         out.append(_paired_table(results, tasks, paired_successes,
                                  f"Successes paired against `{variants[0]}`: episodes only the column's variant "

@@ -17,7 +17,10 @@ class TaskResult:
     subgoals: [N] int, how many of the task's ``n_subgoals`` ordered subgoals each episode met
     (graded progress; empty when not recorded); handover: [N] int, the control step from which
     the policy acted after the expert led the episode to the task's memory decision (``eval
-    --handover``; -1: the expert never got there), empty when the policy acted throughout.
+    --handover``; -1: the expert never got there), empty when the policy acted throughout;
+    decision: [N] int, what the episode committed to at the task's memory decision
+    (``Task.decision``: 1 right, -1 wrong, 0 never decided or never got there), empty when not
+    recorded.
     """
 
     task: str
@@ -26,6 +29,7 @@ class TaskResult:
     subgoals: tuple[int, ...] = ()
     n_subgoals: int = 0
     handover: tuple[int, ...] = ()
+    decision: tuple[int, ...] = ()
 
     def __post_init__(self):
         if len(self.success) != len(self.length) or not self.success:
@@ -41,6 +45,17 @@ class TaskResult:
                               or any(h > l for h, l in zip(self.handover, self.length))):
             raise ValueError(f"TaskResult({self.task}): handover must be N={len(self.success)} steps in "
                              f"[-1, the episode's length], got {self.handover}")
+        if self.decision and (len(self.decision) != len(self.success) or not set(self.decision) <= {-1, 0, 1}):
+            raise ValueError(f"TaskResult({self.task}): decision must be N={len(self.success)} values in "
+                             f"{{-1, 0, 1}}, got {self.decision}")
+
+    @property
+    def decisions(self) -> tuple[int, int, int] | None:
+        """(right, wrong, undecided) episode counts at the memory decision (None: not recorded)."""
+        if not self.decision:
+            return None
+        d = np.asarray(self.decision)
+        return int((d == 1).sum()), int((d == -1).sum()), int((d == 0).sum())
 
     @property
     def handed_over(self) -> int | None:
@@ -85,13 +100,17 @@ class TaskResult:
                        subgoal_frac=self.subgoal_frac)
         if self.handover:
             out.update(handover=[int(h) for h in self.handover], handed_over=self.handed_over)
+        if self.decision:
+            right, wrong, undecided = self.decisions
+            out.update(decision=[int(x) for x in self.decision], decided_right=right, decided_wrong=wrong,
+                       undecided=undecided)
         return out
 
     @staticmethod
     def from_json(d: dict) -> "TaskResult":
         return TaskResult(d["task"], tuple(bool(s) for s in d["success"]), tuple(int(l) for l in d["length"]),
                           tuple(int(g) for g in d.get("subgoals", ())), int(d.get("n_subgoals", 0)),
-                          tuple(int(h) for h in d.get("handover", ())))
+                          tuple(int(h) for h in d.get("handover", ())), tuple(int(x) for x in d.get("decision", ())))
 
 
 Results = dict[str, dict[str, TaskResult]]  # variant -> task -> outcomes
@@ -118,6 +137,15 @@ def paired_successes(base: TaskResult, other: TaskResult) -> tuple[int, int]:
     did not), episode by episode over the same seeded episodes."""
     return _paired_split("paired_successes", base, other, tuple(map(bool, base.success)),
                          tuple(map(bool, other.success)))
+
+
+def paired_decisions(base: TaskResult, other: TaskResult) -> tuple[int, int]:
+    """(episodes where ``other`` chose right at the memory decision and ``base`` did not,
+    episodes where ``base`` did and ``other`` did not), episode by episode."""
+    if not base.decision or not other.decision:
+        raise ValueError(f"paired_decisions({base.task}): both results need per-episode decisions")
+    return _paired_split("paired_decisions", base, other, tuple(d == 1 for d in base.decision),
+                         tuple(d == 1 for d in other.decision))
 
 
 def failure_split(r: TaskResult, limit: int) -> tuple[np.ndarray, np.ndarray]:

@@ -138,6 +138,14 @@ class Task:
     decision_waypoint: int | None = None
     decision_subgoal: int = 0
 
+    def decision(self, info: dict) -> tuple[jax.Array, jax.Array]:
+        """(right, wrong) bool []: whether the state shows the episode committed to the right /
+        a wrong way on at the memory decision (e.g. the cube carried over its start pad / over
+        another pad). The env latches the first of them seen once ``decision_subgoal``
+        subgoals are met (``info["decision"]``: 1 right, -1 wrong, 0 not yet), so an episode
+        that fails at the manipulation after choosing still tells what its memory chose."""
+        return info["success"], info["failure"]
+
     def subgoals(self, info: dict) -> jax.Array:
         """bool [n_subgoals]: which of the task's ordered subgoal conditions hold at this step.
         The env counts how many were met in order (``info["subgoals"]``); the last condition

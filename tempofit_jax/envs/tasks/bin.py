@@ -100,6 +100,15 @@ class PutTwoInBin(B.Task):
     decision_waypoint = 12
     decision_subgoal = 2
 
+    def decision(self, info):
+        """right: "done" pressed at two; wrong: "done" at another count, or a cube lifted off the
+        table again (a third one taken)."""
+        objs = info["objects"]
+        over_bin = jnp.all(jnp.abs(objs[:, :2] - jnp.asarray(BIN)) < BIN_HALF, axis=-1)
+        # parked cubes sit at y = -2.5; a cube over the bin is in it or falling in
+        lifted = (objs[:, 1] > -1.0) & ~over_bin & (objs[:, 2] > S.CUBE_HALF + 0.02)
+        return info["success"], info["failure"] | jnp.any(lifted)
+
     def subgoals(self, info):
         """one cube in the bin; two cubes in the bin; success ("done" pressed at two)."""
         return jnp.stack([info["in_bin"] >= 1, info["in_bin"] >= 2, info["success"]])

@@ -60,6 +60,10 @@ class ButtonSequence(B.Task):
     decision_waypoint = 4
     decision_subgoal = 1
 
+    def decision(self, info):
+        """right: the second button of the order pressed; wrong: any other press."""
+        return info["progress"] >= 2, info["failure"]
+
     def subgoals(self, info):
         """the first, second and third button of the order pressed (the third is success)."""
         return info["progress"] >= jnp.arange(1, 4)

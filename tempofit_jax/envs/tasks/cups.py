@@ -84,6 +84,13 @@ class CupShellGame(B.Task):
     decision_waypoint = 9
     decision_subgoal = 1
 
+    def decision(self, info):
+        """right: the cup over the cube lifted (or the cube itself); wrong: another cup lifted."""
+        cube, cups = info["objects"][0], info["objects"][1:]
+        lifted = cups[:, 2] > 0.02
+        over = jnp.linalg.norm(cups[:, :2] - cube[None, :2], axis=-1) < 0.015
+        return jnp.any(lifted & over) | (cube[2] > S.CUBE_HALF + 0.02), jnp.any(lifted & ~over)
+
     def subgoals(self, info):
         """the cube covered by a cup; the cube lifted after that (found again); success."""
         lifted = info["objects"][0, 2] > S.CUBE_HALF + 0.02

@@ -104,6 +104,12 @@ class TwoDrawers(B.Task):
     decision_waypoint = 17
     decision_subgoal = 3
 
+    def decision(self, info):
+        """right / wrong: the drawer holding the cube / the other one pulled open by 3 cm."""
+        opened = info["hinges"] > 0.03
+        mine = jnp.arange(2) == info["drawer"]
+        return jnp.any(opened & mine), jnp.any(opened & ~mine)
+
     def subgoals(self, info):
         """the cube released inside the open drawer; that drawer closed; the button pressed;
         success."""

@@ -64,6 +64,15 @@ class ReturnToPad(B.Task):
     decision_waypoint = 11
     decision_subgoal = 2
 
+    def decision(self, info):
+        """right / wrong: the cube carried over (within 3 cm of) its start pad / another pad, or
+        resting there."""
+        cube = info["objects"][0]
+        held = B.holding(info, cube, B.CUBE_GRASP_DEPTH)
+        over = jnp.linalg.norm(info["hand"][None, :2] - jnp.asarray(PADS), axis=-1) < 0.03
+        start = jnp.arange(3) == info["start_pad"]
+        return info["success"] | jnp.any(held & over & start), info["failure"] | jnp.any(held & over & ~start)
+
     def subgoals(self, info):
         """the cube put on the tray; the button pressed; success (the cube back on its pad)."""
         on_tray = B.resting_at(info["objects"][0], jnp.asarray(TRAY), 0.04) & B.released(info)

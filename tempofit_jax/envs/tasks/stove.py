@@ -67,6 +67,11 @@ class StoveToggle(B.Task):
     decision_waypoint = 4
     decision_subgoal = 1
 
+    def decision(self, info):
+        """right: the pot lifted with the stove on; wrong: the switch pressed again (off)."""
+        lifted = info["objects"][0, 2] > POT_HALF[2] + 0.02
+        return info["stove_on"] & lifted, ~info["stove_on"]
+
     def subgoals(self, info):
         """stove on; the pot lifted while it is on; success."""
         lifted = info["objects"][0, 2] > POT_HALF[2] + 0.02
