@@ -213,7 +213,7 @@ class Env:
         """int32 []: the memory decision (``Task.decision``) the episode committed to first,
         once it met ``Task.decision_subgoal`` subgoals: 1 right, -1 wrong, 0 not yet (always 0
         for a task without a decision)."""
-        if getattr(self.task, "decision_waypoint", None) is None:
+        if self.task.decision_waypoint is None:
             return jnp.zeros((), jnp.int32)
         right, wrong = self.task.decision(info)
         now = jnp.where(right, 1, jnp.where(wrong, -1, 0))

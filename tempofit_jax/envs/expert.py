@@ -220,7 +220,7 @@ def make_guide(env, holds: str = "count"):
     ``Task.decision_waypoint`` (the first stage done, ``Task.decision_subgoal`` subgoals met,
     the view no longer telling what comes next). It re-plans every control step; ``holds`` as
     in :func:`make_expert` (pass the hold mode of the demos the policy learned from)."""
-    w = getattr(env.task, "decision_waypoint", None)
+    w = env.task.decision_waypoint
     if w is None:
         raise ValueError(f"make_guide: task {env.config.task!r} has no memory decision "
                          f"(Task.decision_waypoint is None)")

@@ -169,13 +169,12 @@ def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: s
 
 def handover_summary(results) -> str:
     """One line on an ``--handover`` run: where the expert left the episodes to the policy."""
-    per = {}
-    for res in results.values():
-        for t, r in res.items():
-            if r.handover:
-                steps = [h for h in r.handover if h >= 0]
-                per[t] = (r.handed_over, r.n, float(np.mean(steps)) if steps else float("nan"))
-    parts = [f"`{t}` {k} of {n} at step {m:.0f} on average" for t, (k, n, m) in per.items()]
+    # the expert's lead is the same for every variant (same scenes, no policy action before it)
+    parts = []
+    for t, r in next(iter(results.values())).items():
+        steps = [h for h in r.handover if h >= 0]
+        parts.append(f"`{t}` {r.handed_over} of {r.n} at step {np.mean(steps) if steps else float('nan'):.0f} "
+                     f"on average")
     return ("Handover: the expert led each episode to its task's memory decision and the policy acted "
             "from there (the same state and past for every variant): " + "; ".join(parts) + ".")
 
@@ -237,7 +236,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                      noise_scale=args.noise_scale, temporal_ensemble=args.temporal_ensemble,
                      hold_commit=args.hold_commit, hold_tol=args.hold_tol, devices=args.devices, fsdp=args.fsdp,
                      per_episode_seeds=pack, handover=args.handover,
-                     guide_holds=demo_holds(bundle.path) if bundle.path is not None else "count")
+                     guide_holds=demo_holds(bundle.path) if args.handover and bundle.path is not None else "count")
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     limits = step_limits(args)

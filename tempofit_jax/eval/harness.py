@@ -188,6 +188,24 @@ def policy_fns(bundle, tempofit: TempoFitConfig, num_steps: int, noise_scale: fl
     return policy, policy_fn, reset_fn
 
 
+def episode_outcomes(r) -> dict[str, np.ndarray]:
+    """The per-episode outcome columns of a ``RolloutResult`` on the host: success, length,
+    subgoals, decision, and handover where a guide led (rows = the rollout's episodes)."""
+    m = r.final_state.metrics
+    cols = {"success": r.success, "length": r.length, "subgoals": m["subgoals"], "decision": m["decision"]}
+    if r.handover is not None:
+        cols["handover"] = r.handover
+    return {k: sharding.to_host(v) for k, v in cols.items()}
+
+
+def task_result(env, cols: dict) -> TaskResult:
+    """The ``TaskResult`` of ``env``'s task from outcome columns (:func:`episode_outcomes`, rows =
+    the episodes in seed order)."""
+    ints = lambda k: tuple(int(x) for x in cols.get(k, ()))
+    return TaskResult(env.config.task, tuple(bool(x) for x in cols["success"]), ints("length"), ints("subgoals"),
+                      env.n_subgoals, ints("handover"), ints("decision"))
+
+
 def episode_keys(seed: int, task: str, n_batches: int):
     """Per batch: (env key, policy key), identical for every variant."""
     base = jax.random.fold_in(jax.random.key(seed), TASK_NAMES.index(task))
@@ -270,35 +288,25 @@ class TaskRunner:
             raise ValueError("TaskRunner.run: pass record_episode or record_all, not both")
         if record_episode is not None and not 0 <= record_episode < cfg.episodes:
             raise ValueError(f"record_episode must be in [0, {cfg.episodes}), got {record_episode}")
-        succ, length, goals, hand, dec, frames = [], [], [], [], [], ([] if record_all else None)
+        outs, frames = [], ([] if record_all else None)
         wipe_mask = jax.numpy.full((b,), bool(wipe))
         for j, (k_env, k_pol, eps) in enumerate(self._batches(seed)):
             record = record_all or (record_episode is not None and j == record_episode // b)
             ps = (self.bundle.params, self.policy.init_state(b, k_pol, episode_id=eps), wipe_mask)
             r = self._run_fn(record)(ps, k_env)
-            succ.append(sharding.to_host(r.success))
-            length.append(sharding.to_host(r.length))
-            goals.append(sharding.to_host(r.final_state.metrics["subgoals"]))
-            dec.append(sharding.to_host(r.final_state.metrics["decision"]))
-            if r.handover is not None:
-                hand.append(sharding.to_host(r.handover))
+            outs.append(episode_outcomes(r))
             if record:
                 host = {c: sharding.to_host(v) for c, v in r.frames.items()}
                 rows = range(b) if record_all else (record_episode % b,)
-                got = [{c: v[:max(1, int(length[-1][i])), i] for c, v in host.items()} for i in rows]
+                got = [{c: v[:max(1, int(outs[-1]["length"][i])), i] for c, v in host.items()} for i in rows]
                 if record_all:
                     frames.extend(got)
                 else:
                     frames = got[0]
         if record_all:
             frames = frames[: cfg.episodes]
-        s = np.concatenate(succ)[: cfg.episodes]
-        l = np.concatenate(length)[: cfg.episodes]
-        g = np.concatenate(goals)[: cfg.episodes]
-        h = tuple(int(x) for x in np.concatenate(hand)[: cfg.episodes]) if hand else ()
-        d = tuple(int(x) for x in np.concatenate(dec)[: cfg.episodes])
-        return TaskResult(self.env.config.task, tuple(bool(x) for x in s), tuple(int(x) for x in l),
-                          tuple(int(x) for x in g), self.env.n_subgoals, h, d), frames
+        cols = {k: np.concatenate([o[k] for o in outs])[: cfg.episodes] for k in outs[0]}
+        return task_result(self.env, cols), frames
 
 
 def packed_episode_keys(seed: int, task: str, episodes: int):
@@ -371,29 +379,20 @@ class PackedTaskRunner:
         chunks = [rows[i:i + self.b] for i in range(0, len(rows), self.b)]
 
         def one(chunk):
-            r = self._run(*self._args([(variants[n], e) for n, e in chunk], env_keys, k_pol))
-            m = r.final_state.metrics
-            h = None if r.handover is None else np.asarray(r.handover)
-            return np.asarray(r.success), np.asarray(r.length), np.asarray(m["subgoals"]), h, np.asarray(m["decision"])
+            return episode_outcomes(self._run(*self._args([(variants[n], e) for n, e in chunk], env_keys, k_pol)))
 
-        succ, length, goals, hand, dec = {}, {}, {}, {}, {}
+        row_out = {}  # (variant, episode) -> {column: value}
         with ThreadPoolExecutor(max_workers=max(1, min(workers, len(chunks)))) as pool:
             done = 0
-            for chunk, (s_, l_, g_, h_, d_) in zip(chunks, pool.map(one, chunks)):  # in order
-                for j, (n, e) in enumerate(chunk):
-                    succ[(n, e)], length[(n, e)], goals[(n, e)] = bool(s_[j]), int(l_[j]), int(g_[j])
-                    dec[(n, e)] = int(d_[j])
-                    if h_ is not None:
-                        hand[(n, e)] = int(h_[j])
+            for chunk, cols in zip(chunks, pool.map(one, chunks)):  # in order
+                for j, row in enumerate(chunk):
+                    row_out[row] = {k: v[j] for k, v in cols.items()}
                 done += len(chunk)
                 if progress is not None:
                     progress(done, len(rows))
-        task = self.env.config.task
-        eps = range(episodes)
-        return {n: TaskResult(task, tuple(succ[(n, e)] for e in eps), tuple(length[(n, e)] for e in eps),
-                              tuple(goals[(n, e)] for e in eps), self.env.n_subgoals,
-                              tuple(hand[(n, e)] for e in eps) if hand else (),
-                              tuple(dec[(n, e)] for e in eps)) for n in names}
+        keys = row_out[rows[0]].keys()
+        return {n: task_result(self.env, {k: [row_out[(n, e)][k] for e in range(episodes)] for k in keys})
+                for n in names}
 
 
 def split_packable(variants: dict, depth: int, superset: TempoFitConfig | None = None):
