@@ -191,6 +191,32 @@ def test_expert_decides_right_after_the_decision_point(run, replayed):
         assert first is None or np.all(d[first:, b] == 1)
 
 
+def test_decision_options_name_where_the_expert_heads(run, replayed):
+    """``Task.decision_options`` (``eval.choice_probe``): from the memory decision of every
+    solved episode, the expert's next 10 steps travel towards the option marked right (the
+    expert knows the hidden fact), by the probe's own classifier; a task without options is one
+    whose first move after the decision is shared (``return_to_pad`` picks the cube off the tray
+    either way)."""
+    from tempofit_jax.eval.choice_probe import RIGHT, classify
+
+    env, res = run
+    _, idx = replayed
+    one = lambda t, b: {k: jnp.asarray(np.asarray(v)[t, b]) for k, v in res.info.items()}
+    opts = env.task.decision_options(one(0, 0))
+    if env.config.task == "return_to_pad":
+        assert opts is None
+        return
+    assert opts is not None
+    for b in np.flatnonzero(res.success):
+        t = int(np.flatnonzero(idx[:, b] >= env.task.decision_waypoint)[0])
+        xy, valid, right = (np.asarray(x) for x in env.task.decision_options(one(t, b)))
+        assert xy.ndim == 2 and xy.shape[1] == 2 and valid.shape == (xy.shape[0],) and valid[right]
+        assert valid.sum() >= 2, f"episode {b}: only one option at the decision"
+        got = classify(res.actions[t:t + 10, b][None, None], res.info["hand"][t, b, :2][None], xy[None],
+                       valid[None], right[None], max_delta=env.config.max_delta, still=0.02)
+        assert got[0, 0] == RIGHT, (b, t, res.actions[t:t + 10, b, :2].sum(0), xy, right)
+
+
 def test_resync_is_a_fixed_point_of_the_experts_own_plan(run, replayed):
     """Replaying the expert's planner one step at a time on the recorded states reproduces every
     recorded action (the episodes were planned 5 steps at a time: the planner's own target

@@ -142,7 +142,7 @@ def setup():
 
 
 def _frame_batch(b, data, frames):
-    return ap._batch_at(b, data, np.asarray(frames))
+    return ap.batch_at(b, data, np.asarray(frames))
 
 
 def test_replay_matches_the_policy_step(setup):

@@ -211,7 +211,7 @@ def decode(x, label, groups, *, n_folds: int = 5, lambdas=LAMBDAS, seed: int = 0
 
 
 # ---------------------------------------------------------------- replaying episodes
-def _batch_at(bundle, data, frames) -> dict:
+def batch_at(bundle, data, frames) -> dict:
     """{"obs", "actions" (the expert's chunk, model space)} of the frames ``frames`` [B]."""
     from tempofit_jax.train.data import gather_frames
 
@@ -282,7 +282,7 @@ def replay_features(bundle, data, calls: DecisionCalls, *, tempofit: TempoFitCon
     n_calls = int(calls.call.max()) + offsets
     out_f, out_a = {}, {}
     for c in range(n_calls):
-        obs = _batch_at(bundle, data, frame_of(np.full(e, c)))["obs"]
+        obs = batch_at(bundle, data, frame_of(np.full(e, c)))["obs"]
         cache, state = tf_call(params, state, obs)
         at = [np.flatnonzero(calls.call + o == c) for o in range(offsets)]
         if any(r.size for r in at):
@@ -302,9 +302,9 @@ def replay_features(bundle, data, calls: DecisionCalls, *, tempofit: TempoFitCon
     for o in range(offsets):
         at = calls.call + o
         valid[o] = at * replan_every < calls.length
-        expert.append(np.asarray(_batch_at(bundle, data, frame_of(at))["actions"]))
+        expert.append(np.asarray(batch_at(bundle, data, frame_of(at))["actions"]))
         r = reach_call(at, tempofit.capacity, tempofit.write_every)
-        reach.append(np.asarray(reach_feats(params, _batch_at(bundle, data, frame_of(r))["obs"])))
+        reach.append(np.asarray(reach_feats(params, batch_at(bundle, data, frame_of(r))["obs"])))
     out_f["reach"], out_a["expert"] = np.stack(reach), np.stack(expert)
     return {"features": out_f, "actions": out_a, "layers": layers, "valid": valid}
 

@@ -146,6 +146,14 @@ class Task:
         that fails at the manipulation after choosing still tells what its memory chose."""
         return info["success"], info["failure"]
 
+    def decision_options(self, info: dict):
+        """Where the hand can head from the memory decision, for ``eval.choice_probe``: ``(xy
+        float [M, 2], valid bool [M], right int32 [])``, the table positions of the M things the
+        next move can go for (padded rows invalid) and which one is right. ``None``: the first
+        move after the decision is the same whichever way the task then goes (the choice shows
+        only later), so a planned move cannot tell it."""
+        return None
+
     def subgoals(self, info: dict) -> jax.Array:
         """bool [n_subgoals]: which of the task's ordered subgoal conditions hold at this step.
         The env counts how many were met in order (``info["subgoals"]``); the last condition

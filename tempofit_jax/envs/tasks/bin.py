@@ -109,6 +109,15 @@ class PutTwoInBin(B.Task):
         lifted = (objs[:, 1] > -1.0) & ~over_bin & (objs[:, 2] > S.CUBE_HALF + 0.02)
         return info["success"], info["failure"] | jnp.any(lifted)
 
+    def decision_options(self, info):
+        """"done" (right) or one of the cubes still on the table (wrong; parked and binned
+        cubes are invalid rows)."""
+        objs = info["objects"]
+        over_bin = jnp.all(jnp.abs(objs[:, :2] - jnp.asarray(BIN)) < BIN_HALF, axis=-1)
+        on_table = (objs[:, 1] > -1.0) & ~over_bin
+        xy = jnp.concatenate([jnp.asarray(DONE)[None], objs[:, :2]])
+        return xy, jnp.concatenate([jnp.ones((1,), bool), on_table]), jnp.int32(0)
+
     def subgoals(self, info):
         """one cube in the bin; two cubes in the bin; success ("done" pressed at two)."""
         return jnp.stack([info["in_bin"] >= 1, info["in_bin"] >= 2, info["success"]])

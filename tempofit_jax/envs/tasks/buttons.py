@@ -64,6 +64,10 @@ class ButtonSequence(B.Task):
         """right: the second button of the order pressed; wrong: any other press."""
         return info["progress"] >= 2, info["failure"]
 
+    def decision_options(self, info):
+        """the three buttons; right: the second of the order."""
+        return jnp.asarray(POSITIONS), jnp.ones((3,), bool), info["order"][1].astype(jnp.int32)
+
     def subgoals(self, info):
         """the first, second and third button of the order pressed (the third is success)."""
         return info["progress"] >= jnp.arange(1, 4)

@@ -91,6 +91,12 @@ class CupShellGame(B.Task):
         over = jnp.linalg.norm(cups[:, :2] - cube[None, :2], axis=-1) < 0.015
         return jnp.any(lifted & over) | (cube[2] > S.CUBE_HALF + 0.02), jnp.any(lifted & ~over)
 
+    def decision_options(self, info):
+        """the three cups; right: the one standing over the cube."""
+        cube, cups = info["objects"][0], info["objects"][1:]
+        right = jnp.argmin(jnp.linalg.norm(cups[:, :2] - cube[None, :2], axis=-1))
+        return cups[:, :2], jnp.ones((3,), bool), right.astype(jnp.int32)
+
     def subgoals(self, info):
         """the cube covered by a cup; the cube lifted after that (found again); success."""
         lifted = info["objects"][0, 2] > S.CUBE_HALF + 0.02

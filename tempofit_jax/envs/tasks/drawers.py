@@ -110,6 +110,11 @@ class TwoDrawers(B.Task):
         mine = jnp.arange(2) == info["drawer"]
         return jnp.any(opened & mine), jnp.any(opened & ~mine)
 
+    def decision_options(self, info):
+        """the two drawers' handles (closed); right: the drawer holding the cube."""
+        xy = jnp.asarray(CABINETS) - jnp.array([0.0, HANDLE_DY])
+        return xy, jnp.ones((2,), bool), info["drawer"].astype(jnp.int32)
+
     def subgoals(self, info):
         """the cube released inside the open drawer; that drawer closed; the button pressed;
         success."""

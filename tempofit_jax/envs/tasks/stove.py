@@ -72,6 +72,11 @@ class StoveToggle(B.Task):
         lifted = info["objects"][0, 2] > POT_HALF[2] + 0.02
         return info["stove_on"] & lifted, ~info["stove_on"]
 
+    def decision_options(self, info):
+        """the pot (right) or the switch again (wrong)."""
+        xy = jnp.stack([info["objects"][0, :2], jnp.asarray(SWITCH)])
+        return xy, jnp.ones((2,), bool), jnp.int32(0)
+
     def subgoals(self, info):
         """stove on; the pot lifted while it is on; success."""
         lifted = info["objects"][0, 2] > POT_HALF[2] + 0.02
