@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
+from typing import Literal
 
 import tyro
 
@@ -29,6 +30,10 @@ from tempofit_jax.eval.demo import BUNDLED_POLICY
 # the memory tasks whose first move from the decision shows the choice (return_to_pad picks the
 # cube off the tray first either way: Task.decision_options is None there)
 CHOICE_TASKS = ("stove_toggle", "button_sequence", "cup_shell_game", "two_drawers", "two_in_bin")
+# tasks whose decision frame (the hand home after the first stage) aliases the episode's first
+# frame: the same plan from both is a wrong one at one of them. Memory is empty at the first
+# call, so there every variant plans as memoryless; the probe reports the memoryless plan there.
+START_ALIASED = ("stove_toggle", "button_sequence")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,6 +57,9 @@ class Args:
       record_steps: control steps recorded per episode (default: the task's own limit; every
         task's expert reaches its decision well within it).
       still: planned hand travel (metres) below which a chunk counts as "still".
+      driver: who drives from the handover on: the expert (the calls after the decision probe
+        the expert's path) or the policy itself, memoryless or with TempoFit full (its own
+        states, where a closed-loop episode turns wrong).
     """
 
     policy: Path = BUNDLED_POLICY
@@ -67,12 +75,14 @@ class Args:
     replan_every: int = EVAL_REPLAN_EVERY
     record_steps: int | None = None
     still: float = 0.02
+    driver: Literal["expert", "memoryless", "tempofit"] = "expert"
 
 
 def main(a: Args) -> None:
     import numpy as np
     from tqdm import tqdm
 
+    from tempofit_jax.config import MEMORYLESS, TempoFitConfig
     from tempofit_jax.convert.atomic import atomic_path
     from tempofit_jax.eval import choice_probe as cp
     from tempofit_jax.eval.bundle import demo_holds, load_bundle
@@ -93,8 +103,9 @@ def main(a: Args) -> None:
             raise ValueError(f"probe_choice: --custom name {name!r} is already a variant")
         variants[name] = cfg
     base = next(iter(variants))
+    driver = {"expert": None, "memoryless": MEMORYLESS, "tempofit": TempoFitConfig()}[a.driver]
     holds = demo_holds(a.policy)
-    out = {"policy": str(a.policy), "seed": a.seed, "episodes": a.episodes, "samples": a.samples,
+    out = {"policy": str(a.policy), "driver": a.driver, "seed": a.seed, "episodes": a.episodes, "samples": a.samples,
            "offsets": a.offsets,
            "replan_every": a.replan_every, "still": a.still, "holds": holds, "base": base,
            "variants": {n: {"describe": describe(c, b.model.depth), **dataclasses.asdict(c)}
@@ -107,7 +118,7 @@ def main(a: Args) -> None:
         print(f"{task}: recording {a.episodes} expert-led episodes ...", flush=True)
         data, dec, recorded = cp.record_decisions(b, task, episodes=a.episodes, batch=a.batch, seed=a.seed,
                                                   replan_every=a.replan_every, offsets=a.offsets,
-                                                  record_steps=a.record_steps,
+                                                  record_steps=a.record_steps, driver=driver,
                                                   holds=holds, env=env)
         calls = int(dec.calls.call.max()) + a.offsets
         total = sum(calls if c.enabled else a.offsets for c in variants.values())
@@ -120,21 +131,35 @@ def main(a: Args) -> None:
         expert = np.stack([per_call(dec.expert[:, o, None], o)[:, 0] for o in range(a.offsets)], 1)
         groups = np.asarray(dec.info["n_cubes"]) if "n_cubes" in dec.info else None
         report = cp.choice_report(codes, dec.present, base=base, groups=groups, seed=a.seed)
-        expert_right = float(np.mean(expert[dec.present] == cp.RIGHT))
+        expert_right = float(np.mean(expert[dec.present] == cp.RIGHT)) if a.driver == "expert" else None
+        start = None
+        if task in START_ALIASED:  # the memoryless plan at the first frame, against the decision's options
+            first = dataclasses.replace(dec.calls, call=np.zeros_like(dec.calls.call))
+            c0 = cp.replay_chunks(b, data, first, {"memoryless": MEMORYLESS}, replan_every=a.replan_every,
+                                  samples=a.samples, seed=a.seed)["memoryless"][:, 0]
+            s0 = cp.shares(cp.classify(c0, dec.hand[:, 0], dec.xy[:, 0], dec.valid[:, 0], dec.right[:, 0], **kw))
+            start = {k: float(v.mean()) for k, v in s0.items()}
         out["tasks"][task] = {
             "recorded": recorded, "probed": int(dec.calls.call.size),
             "handover_mean": float(dec.handover.mean()), "decision_call_mean": float(dec.calls.call.mean()),
-            "expert": {"right": expert_right, "still": float(np.mean(expert[dec.present] == cp.STILL)),
-                       "right_per_offset": [float(np.mean(expert[dec.present[:, o], o] == cp.RIGHT))
-                                            for o in range(a.offsets) if dec.present[:, o].any()]},
+            "driver_moves": {"right": float(np.mean(expert[dec.present] == cp.RIGHT)),
+                             "still": float(np.mean(expert[dec.present] == cp.STILL)),
+                             "right_per_offset": [float(np.mean(expert[dec.present[:, o], o] == cp.RIGHT))
+                                                  for o in range(a.offsets) if dec.present[:, o].any()]},
+            "start_plan_for_the_decisions_option": start,
             "seconds": time.perf_counter() - t0, **report,
             "per_episode_right": {n: np.where(dec.present, cp.shares(c)["right"], np.nan).tolist()
                                   for n, c in codes.items()}}
         tables.append(cp.markdown(task, report, expert_right))
+        if start is not None:
+            tables[-1] += (f"\nAt the episode's first frame (which the decision frame aliases; no memory yet) "
+                           f"the memoryless plan heads for the decision's right option with p = {start['right']:.3f} "
+                           f"(wrong there), for another with {start['wrong']:.3f}.\n")
         print(tables[-1], flush=True)
     a.out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out, a.out_dir / "choice_probe.json")
-    head = "variants: " + "; ".join(f"{n}: {v['describe']}" for n, v in out["variants"].items())
+    head = (f"driver from the handover on: {a.driver}; variants: "
+            + "; ".join(f"{n}: {v['describe']}" for n, v in out["variants"].items()))
     with atomic_path(a.out_dir / "choice_probe.md", force=True) as tmp:
         tmp.write_text(head + "\n\n" + "\n".join(tables) + "\n")
 

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
+from tempofit_jax.envs import scene as S
+from tempofit_jax.envs.tasks import stove
 from tempofit_jax.eval import alias_probe as ap
 from tempofit_jax.eval import choice_probe as cp
 from tempofit_jax.eval.bundle import make_bundle
@@ -177,3 +179,40 @@ def test_replay_refuses_bad_arguments(setup):
         cp.replay_chunks(b, data, calls, {"t": tf}, replan_every=2, samples=0)
     with pytest.raises(ValueError, match="not TempoFitConfigs"):
         cp.replay_chunks(b, data, calls, {"fs": FrameStacking(2)}, replan_every=2, samples=1)
+
+
+# ---------------------------------------------------------------- recording the lead
+@pytest.fixture(scope="module")
+def recorded(setup):
+    b = setup[0]
+    env = b.make_env("stove_toggle")
+    kw = dict(episodes=3, batch=3, seed=5, replan_every=2, offsets=3, record_steps=40, env=env)
+    return env, cp.record_decisions(b, "stove_toggle", **kw), cp.record_decisions(b, "stove_toggle", driver=MEMORYLESS, **kw)
+
+
+def test_record_decisions_hands_over_at_the_guides_step_and_the_driver_takes_over(recorded):
+    env, (d_ex, dec_ex, n_ex), (d_ml, dec_ml, n_ml) = recorded
+    assert n_ex == n_ml == 3
+    np.testing.assert_array_equal(dec_ex.handover, dec_ml.handover)
+    np.testing.assert_array_equal(dec_ex.calls.call, -(-dec_ex.handover // 2))
+    assert dec_ex.present[:, 0].all() and dec_ex.present.shape == (dec_ex.calls.call.size, 3)
+    # the stove's options at the decision: the pot (right) and the switch, the hand home
+    np.testing.assert_allclose(dec_ex.hand[:, 0], np.broadcast_to(S.HAND_HOME[:2], dec_ex.hand[:, 0].shape), atol=2e-3)
+    np.testing.assert_array_equal(dec_ex.right, 0)
+    np.testing.assert_allclose(dec_ex.xy[:, 0, 1], np.broadcast_to(stove.SWITCH, dec_ex.xy[:, 0, 1].shape))
+    st_ex, st_ml = np.asarray(d_ex.state), np.asarray(d_ml.state)
+    for e in range(dec_ex.calls.call.size):
+        s, h = int(dec_ex.calls.start[e]), int(dec_ex.handover[e])
+        # the same expert lead up to the handover (its frames and proprio), the driver's own after
+        np.testing.assert_array_equal(st_ex[s:s + h + 1], st_ml[s:s + h + 1])
+        assert np.abs(st_ex[s + h + 2:s + h + 6] - st_ml[s + h + 2:s + h + 6]).max() > 1e-4
+    # the expert heads for the pot from the decision; its recorded moves say so
+    kw = dict(max_delta=env.config.max_delta, still=0.02)
+    got = cp.classify(dec_ex.expert[:, 0, None], dec_ex.hand[:, 0], dec_ex.xy[:, 0], dec_ex.valid[:, 0],
+                      dec_ex.right[:, 0], **kw)
+    assert np.all(got == cp.RIGHT)
+
+
+def test_record_decisions_refuses_a_task_without_options(setup):
+    with pytest.raises(ValueError, match="no decision options"):
+        cp.record_decisions(setup[0], "return_to_pad", episodes=1, batch=1, seed=0, replan_every=2)

@@ -60,11 +60,15 @@ class Decisions:
 
 def record_decisions(bundle, task: str, *, episodes: int, batch: int, seed: int, replan_every: int,
                      offsets: int = 1, near: float = 0.05, record_steps: int | None = None,
-                     holds: str = "count", env=None):
+                     holds: str = "count", driver: TempoFitConfig | None = None, env=None):
     """Record ``episodes`` expert-led episodes of ``task`` (in batches of ``batch``, seeds
     ``fold_in(key(seed), j)``) up to ``record_steps`` control steps (default: the env's limit)
-    and find each one's decision call. The expert keeps driving after the handover (as the
-    policy of the recording rollout), so the frames and actions past it are the expert's too.
+    and find each one's decision call. With ``driver=None`` the expert keeps driving after the
+    handover (as the policy of the recording rollout), so the frames and actions past it are the
+    expert's too; with a ``TempoFitConfig`` the bundle's policy with that memory drives from the
+    handover (as ``eval --handover`` runs it, its memory holding the expert's lead), so the calls
+    after the decision probe the policy's own states, and ``Decisions.expert`` holds the
+    driver's executed actions instead.
 
     An episode is ``present`` at a call while it runs and its hand is still more than ``near``
     metres (xy) from the right option: closer, the move's direction no longer tells the options
@@ -88,7 +92,16 @@ def record_decisions(bundle, task: str, *, episodes: int, batch: int, seed: int,
     steps = env.max_steps if record_steps is None else int(record_steps)
     if steps < 1:
         raise ValueError(f"record_decisions: record_steps must be >= 1, got {record_steps}")
-    policy_fn, reset_fn = make_expert(env, horizon=replan_every, advance=replan_every, holds=holds)
+    if driver is None:
+        policy_fn, reset_fn = make_expert(env, horizon=replan_every, advance=replan_every, holds=holds)
+        start_state = lambda key: expert_state(batch)
+    else:
+        from tempofit_jax.eval.harness import policy_fns
+
+        pol, policy_fn, reset_fn = policy_fns(bundle, driver, bundle.model.num_flow_steps)
+        params = jax.tree.map(jnp.asarray, bundle.params)
+        start_state = lambda key: (params, pol.init_state(batch, jax.random.fold_in(key, 1)),
+                                   jnp.zeros((batch,), bool))
     run = jax.jit(make_rollout(env, policy_fn, batch, replan_every=replan_every, reset_fn=reset_fn,
                                max_steps=steps, privileged=True, record=True, jit=False,
                                guide=make_guide(env, holds)))
@@ -96,7 +109,7 @@ def record_decisions(bundle, task: str, *, episodes: int, batch: int, seed: int,
     n_batches = -(-episodes // batch)
     for j in range(n_batches):
         key = jax.random.fold_in(jax.random.key(seed), j)
-        r = run(expert_state(batch), key)
+        r = run(start_state(key), key)
         rec = rollout_record(r, env, info=True)
         part = demos_to_numpy(rec, 0, j * batch, only_successful=False)
         infos.append(part.pop("info"))
