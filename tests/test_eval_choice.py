@@ -194,7 +194,8 @@ def test_record_decisions_hands_over_at_the_guides_step_and_the_driver_takes_ove
     env, (d_ex, dec_ex, n_ex), (d_ml, dec_ml, n_ml) = recorded
     assert n_ex == n_ml == 3
     np.testing.assert_array_equal(dec_ex.handover, dec_ml.handover)
-    np.testing.assert_array_equal(dec_ex.calls.call, -(-dec_ex.handover // 2))
+    # the decision call is the last one at or before the handover: its frame shows no driven step
+    np.testing.assert_array_equal(dec_ex.calls.call, dec_ex.handover // 2)
     assert dec_ex.present[:, 0].all() and dec_ex.present.shape == (dec_ex.calls.call.size, 3)
     # the stove's options at the decision: the pot (right) and the switch, the hand home
     np.testing.assert_allclose(dec_ex.hand[:, 0], np.broadcast_to(S.HAND_HOME[:2], dec_ex.hand[:, 0].shape), atol=2e-3)

@@ -5,8 +5,10 @@ episode is one draw of a chaotic loop (the same policy compiled twice flips a qu
 This probe asks the policy's action distribution itself, at the decision state:
 
 1. The task's expert leads each episode to its memory decision exactly as ``--handover`` does
-   (``envs.expert.make_guide``) and records every frame; the decision call is the first policy
-   call (every ``replan_every`` steps) at or after the handover step.
+   (``envs.expert.make_guide``) and records every frame; the decision call is the last policy
+   call (every ``replan_every`` steps) at or before the handover step: its frame is the state
+   the lead left, before any driven step (a later call would already show one step of whoever
+   drives on, for the expert a step towards the right option).
 2. The policy's calls ``0 .. decision`` are replayed through each variant's memory (the FIFO,
    write stride and FGTB times of a rollout: ``Policy.prefix_fn``), so at the decision its
    memory holds the same past a ``--handover`` rollout's would.
@@ -85,6 +87,8 @@ def record_decisions(bundle, task: str, *, episodes: int, batch: int, seed: int,
     if min(episodes, batch, replan_every, offsets) < 1:
         raise ValueError(f"record_decisions: episodes, batch, replan_every and offsets must be >= 1, got "
                          f"{episodes}, {batch}, {replan_every}, {offsets}")
+    if not near >= 0:
+        raise ValueError(f"record_decisions: near must be >= 0 metres, got {near!r}")
     env = bundle.make_env(task) if env is None else env
     if env.task.decision_waypoint is None or type(env.task).decision_options is Task.decision_options:
         raise ValueError(f"record_decisions: task {task!r} has no decision options (its Task.decision_options "
@@ -123,10 +127,10 @@ def record_decisions(bundle, task: str, *, episodes: int, batch: int, seed: int,
     length = np.diff(np.r_[first, episode_id.size])
     ids = episode_id[first]
     keep = []
-    for row, (s, ln, e) in enumerate(zip(first, length, ids)):
+    for s, ln, e in zip(first, length, ids):
         if e >= episodes or handover[e] < 0:
             continue
-        call = -(-int(handover[e]) // replan_every)
+        call = int(handover[e]) // replan_every  # the last call before a driven step
         if call * replan_every < ln:
             keep.append((s, ln, call, e))
     if not keep:
