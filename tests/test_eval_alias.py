@@ -11,14 +11,11 @@ import pytest
 
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.eval import alias_probe as ap
-from tempofit_jax.eval.bundle import make_bundle
 from tempofit_jax.memory import state as mstate
-from tempofit_jax.models.pi0 import init_params
 from tempofit_jax.policy import make_policy
-from tempofit_jax.train.configs import PI05_SMALL_TEST
-from tempofit_jax.train.data import chunk_indices, make_frame_data
-from tempofit_jax.train.normalize import compute_norm_stats
-from tempofit_jax.train.text import SuiteTokenizer
+from tempofit_jax.train.data import chunk_indices
+
+from eval_common import tiny_bundle_and_episodes
 
 
 # ---------------------------------------------------------------- decision calls, reach
@@ -118,25 +115,11 @@ def test_decode_does_not_leak_across_a_group():
 # ---------------------------------------------------------------- replay
 @pytest.fixture(scope="module")
 def setup():
-    rng = np.random.default_rng(0)
-    norm = compute_norm_stats(rng.normal(size=(100, 4)) * 0.1, rng.uniform(-1, 1, (100, 4)))
-    b = make_bundle(init_params(PI05_SMALL_TEST, jax.random.key(0)), PI05_SMALL_TEST, norm, SuiteTokenizer.load())
     lengths = (13, 9, 15)
-    n = sum(lengths)
-    size = PI05_SMALL_TEST.siglip.image_size
-    tok = np.asarray(b.tokenizer.encode("put two cubes in the bin"))[:PI05_SMALL_TEST.max_token_len]
-    tokens = np.zeros((n, PI05_SMALL_TEST.max_token_len), np.int32)
-    tokens[:, :tok.size] = tok
-    mask = np.zeros_like(tokens, bool)
-    mask[:, :tok.size] = True
-    data = make_frame_data(
-        {c: rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8) for c in PI05_SMALL_TEST.camera_names},
-        state=rng.uniform(-1, 1, (n, 4)).astype(np.float32), actions=rng.uniform(-1, 1, (n, 4)).astype(np.float32),
-        tokens=tokens, token_mask=mask, episode_id=np.repeat(np.arange(3), lengths), task=np.zeros(n, np.int32))
+    b, dev = tiny_bundle_and_episodes(lengths, "put two cubes in the bin")
     calls = ap.DecisionCalls(start=np.array([0, 13, 22]), length=np.array(lengths), call=np.array([4, 3, 5]),
                              label=np.array([3, 4, 3]))
     tf = TempoFitConfig(capacity=3, write_every=2)
-    dev = jax.tree.map(jnp.asarray, data)
     rep = ap.replay_features(b, dev, calls, tempofit=tf, replan_every=2, offsets=2)
     return b, dev, calls, tf, rep
 

@@ -16,14 +16,10 @@ from tempofit_jax.envs import scene as S
 from tempofit_jax.envs.tasks import stove
 from tempofit_jax.eval import alias_probe as ap
 from tempofit_jax.eval import choice_probe as cp
-from tempofit_jax.eval.bundle import make_bundle
 from tempofit_jax.models import pi0
-from tempofit_jax.models.pi0 import init_params
 from tempofit_jax.policy import make_policy
-from tempofit_jax.train.configs import PI05_SMALL_TEST
-from tempofit_jax.train.data import make_frame_data
-from tempofit_jax.train.normalize import compute_norm_stats
-from tempofit_jax.train.text import SuiteTokenizer
+
+from eval_common import tiny_bundle_and_episodes
 
 
 # ---------------------------------------------------------------- classify
@@ -118,26 +114,12 @@ def test_report_pairs_episodes_over_present_calls():
 # ---------------------------------------------------------------- the replay
 @pytest.fixture(scope="module")
 def setup():
-    rng = np.random.default_rng(0)
-    norm = compute_norm_stats(rng.normal(size=(100, 4)) * 0.1, rng.uniform(-1, 1, (100, 4)))
-    b = make_bundle(init_params(PI05_SMALL_TEST, jax.random.key(0)), PI05_SMALL_TEST, norm, SuiteTokenizer.load())
     lengths = (13, 9, 15)
-    n = sum(lengths)
-    size = PI05_SMALL_TEST.siglip.image_size
-    tok = np.asarray(b.tokenizer.encode("turn on the stove"))[:PI05_SMALL_TEST.max_token_len]
-    tokens = np.zeros((n, PI05_SMALL_TEST.max_token_len), np.int32)
-    tokens[:, :tok.size] = tok
-    mask = np.zeros_like(tokens, bool)
-    mask[:, :tok.size] = True
-    data = make_frame_data(
-        {c: rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8) for c in PI05_SMALL_TEST.camera_names},
-        state=rng.uniform(-1, 1, (n, 4)).astype(np.float32), actions=rng.uniform(-1, 1, (n, 4)).astype(np.float32),
-        tokens=tokens, token_mask=mask, episode_id=np.repeat(np.arange(3), lengths), task=np.zeros(n, np.int32))
+    b, dev = tiny_bundle_and_episodes(lengths, "turn on the stove")
     calls = ap.DecisionCalls(start=np.array([0, 13, 22]), length=np.array(lengths), call=np.array([4, 3, 5]),
                              label=np.zeros(3, np.int64))
     tf = TempoFitConfig(capacity=3, write_every=2)
     variants = {"memoryless": MEMORYLESS, "tempofit": tf, "placebo": dataclasses.replace(tf, gain=0.0)}
-    dev = jax.tree.map(jnp.asarray, data)
     chunks = cp.replay_chunks(b, dev, calls, variants, replan_every=2, samples=3, offsets=2, seed=7)
     return b, dev, calls, tf, chunks
 
