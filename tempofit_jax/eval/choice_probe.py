@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tempofit_jax.config import TempoFitConfig
-from tempofit_jax.eval.alias_probe import DecisionCalls, batch_at, call_frames
+from tempofit_jax.eval.alias_probe import DecisionCalls, batch_at, call_frames, episode_bounds
 from tempofit_jax.eval.wilson import sign_test
 
 RIGHT, WRONG, STILL = 1, -1, 0
@@ -121,43 +121,37 @@ def record_decisions(bundle, task: str, *, episodes: int, batch: int, seed: int,
         handover.append(np.asarray(r.handover))
     episode_id = np.concatenate([p["episode_id"] for p in parts])
     info = jax.tree.map(lambda *x: np.concatenate(x), *infos)
-    handover = np.concatenate(handover)[:episodes]
+    handover = np.concatenate(handover)  # by episode id (batch j, row i: j * batch + i)
     data = concat_demos(parts)
-    first = np.flatnonzero(np.r_[True, episode_id[1:] != episode_id[:-1]])
-    length = np.diff(np.r_[first, episode_id.size])
-    ids = episode_id[first]
-    keep = []
-    for s, ln, e in zip(first, length, ids):
-        if e >= episodes or handover[e] < 0:
-            continue
-        call = int(handover[e]) // replan_every  # the last call before a driven step
-        if call * replan_every < ln:
-            keep.append((s, ln, call, e))
-    if not keep:
+    starts, lengths = episode_bounds(episode_id)
+    ids = episode_id[starts]
+    ok = (ids < episodes) & (handover[ids] >= 0)  # the last batch's rows past `episodes` left out
+    s, ln, e = starts[ok], lengths[ok], ids[ok]
+    call = handover[e].astype(np.int64) // replan_every  # the last call before a driven step
+    ok = call * replan_every < ln
+    if not ok.any():
         raise ValueError(f"record_decisions: no episode of {task!r} reached its decision within "
                          f"{steps} recorded steps")
-    s, ln, call, e = (np.asarray(x, np.int64) for x in zip(*keep))
-    calls = DecisionCalls(start=s, length=ln, call=call, label=np.zeros_like(call))
+    s, ln, e, call = s[ok], ln[ok], e[ok], call[ok]
     at_call = call[:, None] + np.arange(offsets)[None]  # [E, O]
-    frames = np.stack([call_frames(calls, at_call[:, o], replan_every) for o in range(offsets)], 1)
+    frames = s[:, None] + np.minimum(at_call * replan_every, ln[:, None] - 1)  # call_frames, per offset
     at = jax.tree.map(lambda x: x[frames], info)  # leaves [E, O, ...]
-    xy, valid, right = jax.vmap(jax.vmap(env.task.decision_options))(jax.tree.map(jnp.asarray, at))
-    right = np.asarray(right, np.int64)
+    xy, valid, right = (np.asarray(x) for x in
+                        jax.vmap(jax.vmap(env.task.decision_options))(jax.tree.map(jnp.asarray, at)))
+    right = right.astype(np.int64)
     expert = np.asarray(gather_frames(data, jnp.asarray(frames.reshape(-1)), bundle.model.action_horizon)["actions"])
-    calls = dataclasses.replace(calls, label=right[:, 0])
-    xy, hand = np.asarray(xy, np.float64), np.asarray(at["hand"][..., :2], np.float64)
+    xy, hand = xy.astype(np.float64), np.asarray(at["hand"][..., :2], np.float64)
     far = np.linalg.norm(np.take_along_axis(xy, right[..., None, None], 2)[:, :, 0] - hand, axis=-1) > near
     present = (at_call * replan_every < ln[:, None]) & far
-    keep_e = present[:, 0]  # an episode whose hand starts at its target has no choice to probe
-    if not keep_e.any():
+    keep = present[:, 0]  # an episode whose hand starts at its target has no choice to probe
+    if not keep.any():
         raise ValueError(f"record_decisions: no episode of {task!r} is more than near={near} m from its "
                          f"right option at its decision")
-    take = lambda x: x[keep_e]
-    calls = DecisionCalls(**{f.name: take(getattr(calls, f.name)) for f in dataclasses.fields(calls)})
-    return data, Decisions(calls=calls, present=take(present), xy=take(xy), valid=take(np.asarray(valid, bool)),
-                           right=take(right), hand=take(hand),
-                           expert=take(expert.reshape(frames.shape + expert.shape[1:])), handover=take(handover[e]),
-                           info=jax.tree.map(lambda x: take(x[:, 0]), at)), n_batches * batch
+    calls = DecisionCalls(start=s[keep], length=ln[keep], call=call[keep], label=right[keep, 0])
+    return data, Decisions(calls=calls, present=present[keep], xy=xy[keep], valid=valid[keep].astype(bool),
+                           right=right[keep], hand=hand[keep],
+                           expert=expert.reshape(frames.shape + expert.shape[1:])[keep], handover=handover[e][keep],
+                           info=jax.tree.map(lambda x: x[keep, 0], at)), n_batches * batch
 
 
 # ---------------------------------------------------------------- classifying a planned move

@@ -27,6 +27,13 @@ PARKED = np.array([0.0, -2.5], np.float32)
 BIN_RGBA = (0.3, 0.3, 0.33, 1)
 
 
+def on_table(objects) -> jax.Array:
+    """bool [MAX_CUBES]: the cubes in play and not over the bin (parked cubes sit at y = -2.5; a
+    cube over the bin is in it or falling in)."""
+    over_bin = jnp.all(jnp.abs(objects[:, :2] - jnp.asarray(BIN)) < BIN_HALF, axis=-1)
+    return (objects[:, 1] > -1.0) & ~over_bin
+
+
 class PutTwoInBin(B.Task):
     """``opaque=True``: counts in ``counts`` (random), closed bin with a lid hole.
     ``opaque=False``: the control variant (fixed count, open low bin)."""
@@ -104,19 +111,15 @@ class PutTwoInBin(B.Task):
         """right: "done" pressed at two; wrong: "done" at another count, or a cube lifted off the
         table again (a third one taken)."""
         objs = info["objects"]
-        over_bin = jnp.all(jnp.abs(objs[:, :2] - jnp.asarray(BIN)) < BIN_HALF, axis=-1)
-        # parked cubes sit at y = -2.5; a cube over the bin is in it or falling in
-        lifted = (objs[:, 1] > -1.0) & ~over_bin & (objs[:, 2] > S.CUBE_HALF + 0.02)
+        lifted = on_table(objs) & (objs[:, 2] > S.CUBE_HALF + 0.02)
         return info["success"], info["failure"] | jnp.any(lifted)
 
     def decision_options(self, info):
         """"done" (right) or one of the cubes still on the table (wrong; parked and binned
         cubes are invalid rows)."""
         objs = info["objects"]
-        over_bin = jnp.all(jnp.abs(objs[:, :2] - jnp.asarray(BIN)) < BIN_HALF, axis=-1)
-        on_table = (objs[:, 1] > -1.0) & ~over_bin
         xy = jnp.concatenate([jnp.asarray(DONE)[None], objs[:, :2]])
-        return xy, jnp.concatenate([jnp.ones((1,), bool), on_table]), jnp.int32(0)
+        return xy, jnp.concatenate([jnp.ones((1,), bool), on_table(objs)]), jnp.int32(0)
 
     def subgoals(self, info):
         """one cube in the bin; two cubes in the bin; success ("done" pressed at two)."""
