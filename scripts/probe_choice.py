@@ -131,6 +131,7 @@ def main(a: Args) -> None:
         expert = np.stack([per_call(dec.expert[:, o, None], o)[:, 0] for o in range(a.offsets)], 1)
         groups = np.asarray(dec.info["n_cubes"]) if "n_cubes" in dec.info else None
         report = cp.choice_report(codes, dec.present, base=base, groups=groups, seed=a.seed)
+        change = cp.plan_change(chunks, codes, dec.present, base=base, max_delta=env.config.max_delta)
         expert_right = float(np.mean(expert[dec.present] == cp.RIGHT)) if a.driver == "expert" else None
         start = None
         if task in START_ALIASED:  # the memoryless plan at the first frame, against the decision's options
@@ -147,10 +148,10 @@ def main(a: Args) -> None:
                              "right_per_offset": [float(np.mean(expert[dec.present[:, o], o] == cp.RIGHT))
                                                   for o in range(a.offsets) if dec.present[:, o].any()]},
             "start_plan_for_the_decisions_option": start,
-            "seconds": time.perf_counter() - t0, **report,
+            "seconds": time.perf_counter() - t0, **report, "plan_change": change,
             "per_episode_right": {n: np.where(dec.present, cp.shares(c)["right"], np.nan).tolist()
                                   for n, c in codes.items()}}
-        tables.append(cp.markdown(task, report, expert_right))
+        tables.append(cp.markdown(task, report, expert_right) + "\n" + cp.plan_change_markdown(change, base))
         if start is not None:
             tables[-1] += (f"\nAt the episode's first frame (which the decision frame aliases; no memory yet) "
                            f"the memoryless plan heads for the decision's right option with p = {start['right']:.3f} "

@@ -111,6 +111,51 @@ def test_report_pairs_episodes_over_present_calls():
         cp.choice_report({"memoryless": base}, np.array([[True, True], [False, True], [True, True]]))
 
 
+def test_plan_change_against_a_loop_over_draws():
+    rng = np.random.default_rng(3)
+    e, o, n, ah, da, md = 3, 2, 4, 5, 3, 0.05
+    base = rng.uniform(-1, 1, (e, o, n, ah, da))
+    other = base.copy()
+    other[0, 0, 1, :, 0] += 0.2  # one draw moved: its travel shifts by md * ah * 0.2 along x
+    other[1] = rng.uniform(-1, 1, (o, n, ah, da))
+    present = np.array([[True, True], [True, False], [True, True]])
+    cb = rng.choice([cp.RIGHT, cp.WRONG, cp.STILL], (e, o, n))
+    co = cb.copy()
+    co[2, 1, :3] = np.where(cb[2, 1, :3] == cp.RIGHT, cp.WRONG, cp.RIGHT)
+    ch = cp.plan_change({"memoryless": base, "tempofit": other}, {"memoryless": cb, "tempofit": co}, present,
+                        base="memoryless", max_delta=md)
+    shift, travel, flip, cnt = 0.0, 0.0, 0, 0
+    for i in range(e):
+        for j in range(o):
+            if not present[i, j]:
+                continue
+            for k in range(n):
+                tb, to = md * base[i, j, k, :, :2].sum(0), md * other[i, j, k, :, :2].sum(0)
+                shift += float(np.hypot(*(to - tb)))
+                travel += float(np.hypot(*to))
+                flip += int(co[i, j, k] != cb[i, j, k])
+                cnt += 1
+    row = ch["tempofit"]
+    assert row["shift_m"] == pytest.approx(shift / cnt) and row["travel_m"] == pytest.approx(travel / cnt)
+    assert row["flip"] == pytest.approx(3 / cnt) and flip == 3
+    assert ch["memoryless"]["shift_m"] == 0.0 and ch["memoryless"]["flip"] == 0.0
+    # only the moved draw of episode 0 counts there: restrict to it
+    only0 = np.zeros_like(present)
+    only0[0, 0] = True
+    ch0 = cp.plan_change({"memoryless": base, "tempofit": other}, {"memoryless": cb, "tempofit": co}, only0,
+                         base="memoryless", max_delta=md)
+    assert ch0["tempofit"]["shift_m"] == pytest.approx(md * ah * 0.2 / n)
+    assert "| tempofit |" in cp.plan_change_markdown(ch, "memoryless")
+    with pytest.raises(ValueError, match="base variant"):
+        cp.plan_change({"tempofit": other}, {"tempofit": co}, present, base="memoryless", max_delta=md)
+    with pytest.raises(ValueError, match="different variants"):
+        cp.plan_change({"memoryless": base, "tempofit": other}, {"memoryless": cb}, present, base="memoryless",
+                       max_delta=md)
+    with pytest.raises(ValueError, match="expected"):
+        cp.plan_change({"memoryless": base, "tempofit": other[:, :, :2]}, {"memoryless": cb, "tempofit": co[:, :, :2]},
+                       present, base="memoryless", max_delta=md)
+
+
 # ---------------------------------------------------------------- the replay
 @pytest.fixture(scope="module")
 def setup():

@@ -252,6 +252,51 @@ def _keep_rows(held, cache, rows):
         state=None if cache.state is None else pick(held.state, cache.state, 0))
 
 
+# ---------------------------------------------------------------- how far memory moves a plan
+def plan_change(chunks: dict[str, np.ndarray], codes: dict[str, np.ndarray], present, *, base: str,
+                max_delta: float) -> dict:
+    """How far each variant's plans lie from ``base``'s drawn from the same noise: an inert
+    memory (all ``d_right`` near 0) and a memory that moves the plan, only not towards the
+    right option, read the same in p(right); this tells them apart.
+
+    ``chunks`` {variant: env-unit actions [E, O, N, AH, Da]}, ``codes`` {variant: int [E, O, N]}
+    (``classify``), ``present`` bool [E, O]. Over the present (episode, call, sample) draws, per
+    variant: ``shift_m``, the mean distance between its planned hand travel (``max_delta · Σ_t
+    (dx_t, dy_t)``) and ``base``'s for the same draw; ``travel_m``, its own mean travel length;
+    ``flip``, the share of draws whose class (right / wrong / still) differs from ``base``'s."""
+    if base not in chunks or base not in codes:
+        raise ValueError(f"plan_change: base variant {base!r} must be in chunks and codes")
+    if set(chunks) != set(codes):
+        raise ValueError(f"plan_change: chunks and codes name different variants: {sorted(chunks)} vs {sorted(codes)}")
+    present = np.asarray(present, bool)
+    b = np.asarray(chunks[base], np.float64)
+    if b.ndim != 5 or b.shape[:2] != present.shape or b.shape[-1] < 2:
+        raise ValueError(f"plan_change: chunks must be [E, O, N, AH, Da >= 2] with [E, O] = present's "
+                         f"{present.shape}, got {b.shape} for {base!r}")
+    travel = lambda c: max_delta * np.asarray(c, np.float64)[..., :2].sum(-2)  # [E, O, N, 2]
+    tb, out = travel(b), {}
+    for name, c in chunks.items():
+        if np.shape(c) != b.shape or np.shape(codes[name]) != b.shape[:3]:
+            raise ValueError(f"plan_change: {name!r} has chunks {np.shape(c)} / codes {np.shape(codes[name])}, "
+                             f"expected {b.shape} / {b.shape[:3]} like {base!r}")
+        tv = travel(c)
+        shift = np.linalg.norm(tv - tb, axis=-1)[present]  # [present draws, N]
+        flip = (np.asarray(codes[name]) != np.asarray(codes[base]))[present]
+        out[name] = {"shift_m": float(shift.mean()), "travel_m": float(np.linalg.norm(tv, axis=-1)[present].mean()),
+                     "flip": float(flip.mean())}
+    return out
+
+
+def plan_change_markdown(change: dict, base: str) -> str:
+    """A table of :func:`plan_change`'s rows."""
+    lines = [f"How far each variant's plans lie from `{base}`'s, drawn from the same noise (over the path):", "",
+             "| variant | mean planned travel (cm) | mean distance to the base's plan (cm) | class changed |",
+             "|---|---|---|---|"]
+    for name, r in change.items():
+        lines.append(f"| {name} | {100 * r['travel_m']:.2f} | {100 * r['shift_m']:.2f} | {r['flip']:.3f} |")
+    return "\n".join(lines + [""])
+
+
 # ---------------------------------------------------------------- the report
 def shares(codes) -> dict:
     """Per-episode shares of the sampled plans: {"right", "wrong", "still"} float [E]."""
