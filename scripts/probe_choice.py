@@ -157,12 +157,14 @@ def main(a: Args) -> None:
                            f"the memoryless plan heads for the decision's right option with p = {start['right']:.3f} "
                            f"(wrong there), for another with {start['wrong']:.3f}.\n")
         print(tables[-1], flush=True)
-    a.out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out, a.out_dir / "choice_probe.json")
-    head = (f"driver from the handover on: {a.driver}; variants: "
-            + "; ".join(f"{n}: {v['describe']}" for n, v in out["variants"].items()))
-    with atomic_path(a.out_dir / "choice_probe.md", force=True) as tmp:
-        tmp.write_text(head + "\n\n" + "\n".join(tables) + "\n")
+        # after every task (atomically): a run cut off at a time limit keeps the tasks it finished
+        out["finished"] = len(out["tasks"]) == len(a.tasks)
+        a.out_dir.mkdir(parents=True, exist_ok=True)
+        write_json(out, a.out_dir / "choice_probe.json")
+        head = (f"driver from the handover on: {a.driver}; variants: "
+                + "; ".join(f"{n}: {v['describe']}" for n, v in out["variants"].items()))
+        with atomic_path(a.out_dir / "choice_probe.md", force=True) as tmp:
+            tmp.write_text(head + "\n\n" + "\n".join(tables) + "\n")
 
 
 if __name__ == "__main__":
