@@ -112,6 +112,9 @@ def main(a: Args) -> None:
                         for n, c in variants.items()},
            "tasks": {}}
     tables = []
+    head = (f"driver from the handover on: {a.driver}; variants: "
+            + "; ".join(f"{n}: {v['describe']}" for n, v in out["variants"].items()))
+    a.out_dir.mkdir(parents=True, exist_ok=True)
     for task in a.tasks:
         t0 = time.perf_counter()
         env = b.make_env(task)
@@ -159,10 +162,7 @@ def main(a: Args) -> None:
         print(tables[-1], flush=True)
         # after every task (atomically): a run cut off at a time limit keeps the tasks it finished
         out["finished"] = len(out["tasks"]) == len(a.tasks)
-        a.out_dir.mkdir(parents=True, exist_ok=True)
         write_json(out, a.out_dir / "choice_probe.json")
-        head = (f"driver from the handover on: {a.driver}; variants: "
-                + "; ".join(f"{n}: {v['describe']}" for n, v in out["variants"].items()))
         with atomic_path(a.out_dir / "choice_probe.md", force=True) as tmp:
             tmp.write_text(head + "\n\n" + "\n".join(tables) + "\n")
 

@@ -92,10 +92,20 @@ def decision_calls(episode_id, step, in_bin, n_cubes, replan_every: int) -> Deci
     return DecisionCalls(**{k: np.asarray(v, np.int64) for k, v in out.items()})
 
 
+def frame_index(start, length, call, replan_every: int) -> np.ndarray:
+    """Frame index of policy call ``call`` of episodes starting at frame ``start`` [E] with
+    ``length`` [E] frames: ``call`` a scalar, [E], or [E, ...] (per episode, trailing axes
+    e.g. several calls each); calls past an episode's end give its last frame."""
+    call, start, length = np.asarray(call), np.asarray(start), np.asarray(length)
+    if call.ndim > 1:
+        start, length = (x.reshape(x.shape + (1,) * (call.ndim - 1)) for x in (start, length))
+    return start + np.minimum(call * replan_every, length - 1)
+
+
 def call_frames(calls: DecisionCalls, call, replan_every: int) -> np.ndarray:
     """Frame index of call ``call`` (per episode, [E] or a scalar) of each probed episode; calls
     past an episode's end give its last frame."""
-    return calls.start + np.minimum(np.asarray(call) * replan_every, calls.length - 1)
+    return frame_index(calls.start, calls.length, call, replan_every)
 
 
 def reach_call(call, capacity: int, write_every: int) -> np.ndarray:

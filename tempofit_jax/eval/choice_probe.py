@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from tempofit_jax.config import TempoFitConfig
-from tempofit_jax.eval.alias_probe import DecisionCalls, batch_at, call_frames, episode_bounds
+from tempofit_jax.eval.alias_probe import DecisionCalls, batch_at, call_frames, episode_bounds, frame_index
 from tempofit_jax.eval.wilson import sign_test
 
 RIGHT, WRONG, STILL = 1, -1, 0
@@ -134,7 +134,7 @@ def record_decisions(bundle, task: str, *, episodes: int, batch: int, seed: int,
                          f"{steps} recorded steps")
     s, ln, e, call = s[ok], ln[ok], e[ok], call[ok]
     at_call = call[:, None] + np.arange(offsets)[None]  # [E, O]
-    frames = s[:, None] + np.minimum(at_call * replan_every, ln[:, None] - 1)  # call_frames, per offset
+    frames = frame_index(s, ln, at_call, replan_every)  # [E, O]
     at = jax.tree.map(lambda x: x[frames], info)  # leaves [E, O, ...]
     xy, valid, right = (np.asarray(x) for x in
                         jax.vmap(jax.vmap(env.task.decision_options))(jax.tree.map(jnp.asarray, at)))
@@ -155,6 +155,12 @@ def record_decisions(bundle, task: str, *, episodes: int, batch: int, seed: int,
 
 
 # ---------------------------------------------------------------- classifying a planned move
+def planned_travel(chunks, max_delta: float) -> np.ndarray:
+    """A chunk's planned hand travel ``max_delta · Σ_t (dx_t, dy_t)``: float64 [..., 2] from
+    env-unit actions [..., AH, Da]."""
+    return max_delta * np.asarray(chunks, np.float64)[..., :2].sum(-2)
+
+
 def classify(chunks, hand, xy, valid, right, *, max_delta: float, still: float) -> np.ndarray:
     """The option each chunk heads for: int8 [E, ...] of RIGHT / WRONG / STILL.
 
@@ -175,7 +181,7 @@ def classify(chunks, hand, xy, valid, right, *, max_delta: float, still: float) 
         raise ValueError(f"classify: chunks must be [E, ..., AH, Da >= 2], got {c.shape}")
     if np.any((right < 0) | (right >= m)) or not np.all(valid[np.arange(e), right]):
         raise ValueError("classify: every episode's right option must be a valid row of xy")
-    travel = max_delta * c[..., :2].sum(-2)  # [E, ..., 2]
+    travel = planned_travel(c, max_delta)  # [E, ..., 2]
     lead = travel.shape[1:-1]
     to = xy - hand[:, None]  # [E, M, 2]
     to = to / np.maximum(np.linalg.norm(to, axis=-1, keepdims=True), 1e-12)
@@ -273,15 +279,14 @@ def plan_change(chunks: dict[str, np.ndarray], codes: dict[str, np.ndarray], pre
     if b.ndim != 5 or b.shape[:2] != present.shape or b.shape[-1] < 2:
         raise ValueError(f"plan_change: chunks must be [E, O, N, AH, Da >= 2] with [E, O] = present's "
                          f"{present.shape}, got {b.shape} for {base!r}")
-    travel = lambda c: max_delta * np.asarray(c, np.float64)[..., :2].sum(-2)  # [E, O, N, 2]
-    tb, out = travel(b), {}
+    tb, cb, out = planned_travel(b, max_delta), np.asarray(codes[base]), {}  # travel [E, O, N, 2]
     for name, c in chunks.items():
         if np.shape(c) != b.shape or np.shape(codes[name]) != b.shape[:3]:
             raise ValueError(f"plan_change: {name!r} has chunks {np.shape(c)} / codes {np.shape(codes[name])}, "
                              f"expected {b.shape} / {b.shape[:3]} like {base!r}")
-        tv = travel(c)
+        tv = planned_travel(c, max_delta)
         shift = np.linalg.norm(tv - tb, axis=-1)[present]  # [present draws, N]
-        flip = (np.asarray(codes[name]) != np.asarray(codes[base]))[present]
+        flip = (np.asarray(codes[name]) != cb)[present]
         out[name] = {"shift_m": float(shift.mean()), "travel_m": float(np.linalg.norm(tv, axis=-1)[present].mean()),
                      "flip": float(flip.mean())}
     return out
