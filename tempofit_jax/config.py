@@ -90,8 +90,8 @@ class TempoFitConfig:
         Not in the paper.
       gain: γ, the strength of the residual loading: ``x~ = x + γ·ctx`` before the rescale.
         1 is the paper. 0 is a **placebo**: the row keeps, retrieves and writes its memory and
-        runs the whole TempoFit program, but ``x + 0·ctx`` is ``x`` and its rescale to ``‖x‖`` is
-        exactly 1 (for ``‖x‖ >= ε``), so it acts as the memoryless policy bit for bit: a check
+        runs the whole TempoFit program, but ``x + 0·ctx`` is ``x`` and its rescale factor is set
+        to 1 (``injection.residual_load``), so its K/V are the current ones bit for bit: a check
         that keeping and retrieving memory alone changes nothing, and that every paired
         difference of a TempoFit row comes from what it injects. Values between give a
         dose-response curve (a small γ is a perturbation that points where the history

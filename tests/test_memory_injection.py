@@ -16,7 +16,8 @@ EPS = 1e-6
 
 
 def ref_residual(x, ctx, apply, preserve_norm, eps, gain=1.0):
-    """float64, per (b, s, head): K~ = K + γ_b K_ctx; K~ <- K~ * ||K|| / max(||K~||, eps)."""
+    """float64, per (b, s, head): K~ = K + γ_b K_ctx; K~ <- K~ * ||K|| / max(||K~||, eps), a
+    factor that is 1 where γ_b = 0 (nothing injected: K~ is K, even where ||K|| < eps)."""
     x = np.asarray(x, np.float64)
     ctx = np.asarray(ctx, np.float64)
     gain = np.broadcast_to(np.asarray(gain, np.float64), (x.shape[0],))
@@ -27,7 +28,7 @@ def ref_residual(x, ctx, apply, preserve_norm, eps, gain=1.0):
                 continue
             for h in range(x.shape[2]):
                 f = x[b, s, h] + gain[b] * ctx[b, s, h]
-                if preserve_norm:
+                if preserve_norm and gain[b] != 0:
                     f = f * np.linalg.norm(x[b, s, h]) / max(np.linalg.norm(f), eps)
                 out[b, s, h] = f
     return out
@@ -108,8 +109,11 @@ def test_gain_scales_the_context_scalar_and_per_episode(load, seed, preserve, g)
 
 
 def test_placebo_gain_returns_the_current_kv(load):
-    """γ = 0: nothing injected; x + 0·ctx is x, and its rescale to ‖x‖ is exactly 1 (‖x‖ >= ε)."""
+    """γ = 0: nothing injected; x + 0·ctx is x, and its rescale factor is 1 by construction,
+    also for a token whose norm is below ε (where ‖x‖ / max(‖x‖, ε) itself is not 1)."""
     x, ctx, apply = inputs(6, 1.0)
+    x[0, 1] *= 1e-8  # ‖x‖ < ε
+    assert np.linalg.norm(x[0, 1], axis=-1).max() < EPS
     np.testing.assert_array_equal(load(x, ctx, apply, preserve_norm=False, epsilon=EPS, gain=0.0), x)
     got = np.asarray(load(x, ctx, apply, preserve_norm=True, epsilon=EPS, gain=np.zeros(B, np.float32)))
     np.testing.assert_array_equal(got, x)

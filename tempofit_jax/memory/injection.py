@@ -41,7 +41,8 @@ def residual_load(
         bool, or a bool [B] array choosing per episode (the ``MemoryKnobs`` sweep).
       epsilon: ε of ``max(‖x~‖, ε)``.
       gain: γ >= 0 (``TempoFitConfig.gain``; 1 = the paper, 0 = placebo): a float, or a
-        float32 [B] array, one γ per episode (the ``MemoryKnobs`` sweep).
+        float32 [B] array, one γ per episode (the ``MemoryKnobs`` sweep). Where γ = 0 the
+        rescale factor is 1 by construction, so the result is ``x`` bit for bit on any backend.
 
     Returns:
       [B, S, K, H] in the dtype of ``x``.
@@ -66,7 +67,12 @@ def residual_load(
     if per_episode or preserve_norm:
         n_x = jnp.linalg.norm(xf, axis=-1, keepdims=True)
         n_f = jnp.linalg.norm(fused, axis=-1, keepdims=True)
-        normed = fused * (n_x / jnp.maximum(n_f, jnp.float32(epsilon)))
+        scale = n_x / jnp.maximum(n_f, jnp.float32(epsilon))
+        # γ = 0: fused is x itself, and its scale is 1 by construction, not by two reductions
+        # of the same values rounding alike (which XLA does not promise across fusions: on the
+        # GPU they did not, session 36's placebo)
+        scale = jnp.where(jnp.asarray(gain) == 0, jnp.float32(1.0), scale)
+        normed = fused * scale
         fused = jnp.where(preserve_norm[:, None, None, None], normed, fused) if per_episode else normed
     return jnp.where(apply[:, :, None, None], fused.astype(x.dtype), x)
 
