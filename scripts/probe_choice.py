@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Literal
 
 import tyro
 
@@ -57,9 +56,10 @@ class Args:
       record_steps: control steps recorded per episode (default: the task's own limit; every
         task's expert reaches its decision well within it).
       still: planned hand travel (metres) below which a chunk counts as "still".
-      driver: who drives from the handover on: the expert (the calls after the decision probe
-        the expert's path) or the policy itself, memoryless or with TempoFit full (its own
-        states, where a closed-loop episode turns wrong).
+      driver: who drives from the handover on: ``expert`` (the calls after the decision probe
+        the expert's path), or the policy itself (its own states, where a closed-loop episode
+        turns wrong): ``memoryless``, ``tempofit`` (TempoFit full), or the name of any variant
+        of this run (e.g. a ``--custom`` one), which then drives with its own memory.
     """
 
     policy: Path = BUNDLED_POLICY
@@ -75,7 +75,7 @@ class Args:
     replan_every: int = EVAL_REPLAN_EVERY
     record_steps: int | None = None
     still: float = 0.02
-    driver: Literal["expert", "memoryless", "tempofit"] = "expert"
+    driver: str = "expert"
 
 
 def main(a: Args) -> None:
@@ -103,7 +103,11 @@ def main(a: Args) -> None:
             raise ValueError(f"probe_choice: --custom name {name!r} is already a variant")
         variants[name] = cfg
     base = next(iter(variants))
-    driver = {"expert": None, "memoryless": MEMORYLESS, "tempofit": TempoFitConfig()}[a.driver]
+    drivers = {"expert": None, "memoryless": MEMORYLESS, "tempofit": TempoFitConfig(), **variants}
+    if a.driver not in drivers:
+        raise ValueError(f"probe_choice: --driver must be 'expert', 'memoryless', 'tempofit' or one of this "
+                         f"run's variants {sorted(variants)}, got {a.driver!r}")
+    driver = drivers[a.driver]
     holds = demo_holds(a.policy)
     out = {"policy": str(a.policy), "driver": a.driver, "seed": a.seed, "episodes": a.episodes, "samples": a.samples,
            "offsets": a.offsets,
