@@ -1,13 +1,16 @@
 #!/usr/bin/env python
 """Does an evaluation repeat, and what does ``--deterministic`` cost? The same
-``scripts/evaluate.py`` command run ``--reps`` times as it is and ``--reps`` times with
-``--deterministic`` (interleaved, each in its own process: XLA reads its flags once per process),
+``scripts/evaluate.py`` command run ``--reps`` times with ``--no-deterministic`` (XLA autotunes
+its kernels and may sum with atomics: arm ``autotuned``) and ``--reps`` times with
+``--deterministic`` (evaluate.py's default), interleaved, each in its own process (XLA reads its
+flags once per process),
 then every run's rows compared episode by episode (``tempofit_jax/eval/repeat.py``): within each
 arm (does the same command repeat?) and across the arms (does the switch change the outcomes?).
 
-    # on a GPU: the cups' closed loop from the handover (session 38's non-repeat)
-    python scripts/bench_determinism.py --eval-args "--tasks cup_shell_game --handover \\
-        --max-steps-scale 2 --episodes 96 --batch 96 --seed 170000 --variants memoryless"
+    # on a GPU: the cups' closed loop from the handover (session 38's non-repeat); the evaluate
+    # arguments follow a bare ``--`` (or ``"--eval-args=..."``, with the ``=``)
+    python scripts/bench_determinism.py --reps 2 -- --tasks cup_shell_game --handover \\
+        --max-steps-scale 2 --episodes 96 --batch 96 --seed 170000 --variants memoryless
 
 Prints a table (wall seconds per run, the ratio of the arms' medians, identical episodes per
 comparison) and writes ``bench_determinism.json`` and ``.md`` to ``--out-dir``; each run's
@@ -30,6 +33,7 @@ from pathlib import Path
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
+ARMS = ("autotuned", "deterministic")  # evaluate.py --no-deterministic / --deterministic
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,10 +66,10 @@ def main(a: Args) -> dict:
         raise ValueError(f"bench_determinism: --reps must be >= 1, got {a.reps}")
     a.out_dir.mkdir(parents=True, exist_ok=True)
     runs = []
-    for rep, arm in itertools.product(range(a.reps), ("default", "deterministic")):  # interleaved
+    for rep, arm in itertools.product(range(a.reps), ARMS):  # interleaved
         out = a.out_dir / f"{arm}_{rep}"
         cmd = [sys.executable, str(ROOT / "scripts" / "evaluate.py"), *extra, "--no-progress", "--out-dir", str(out)]
-        cmd += ["--deterministic"] if arm == "deterministic" else []
+        cmd += ["--deterministic"] if arm == "deterministic" else ["--no-deterministic"]
         t0 = time.perf_counter()
         p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=a.timeout)
         wall = time.perf_counter() - t0
@@ -79,7 +83,7 @@ def main(a: Args) -> dict:
         print(f"{arm} {rep}: {wall:.1f} s", flush=True)
     loaded = {(r["arm"], r["rep"]): read_results(r["results"]) for r in runs}
     env = loaded[("deterministic", 0)][1].get("environment", {})
-    variants = [a.variant] if a.variant else list(loaded[("default", 0)][0])
+    variants = [a.variant] if a.variant else list(loaded[(ARMS[0], 0)][0])
     pairs = [(x, y) for x, y in itertools.combinations(sorted(loaded), 2)
              if x[0] == y[0] or x[1] == y[1]]  # within an arm, and across the arms at one rep
     comps = []
@@ -91,14 +95,14 @@ def main(a: Args) -> dict:
                               "n": t["n"], "identical": t["identical"],
                               "decision_changed": None if "decision_cross" not in t else
                               sum(c for k, c in t["decision_cross"].items() if k.split("->")[0] != k.split("->")[1])})
-    med = {arm: statistics.median(r["wall_s"] for r in runs if r["arm"] == arm) for arm in ("default", "deterministic")}
+    med = {arm: statistics.median(r["wall_s"] for r in runs if r["arm"] == arm) for arm in ARMS}
     dev = ", ".join(env.get("device_kind", [])) or "?"
-    lines = [f"# evaluate.py as it is and with --deterministic: {dev} ({env.get('backend', '?')}, "
+    lines = [f"# evaluate.py autotuned and with --deterministic: {dev} ({env.get('backend', '?')}, "
              f"jax {env.get('jax', '?')})", "", f"`evaluate.py {a.eval_args}`", "",
              "| run | wall (s) |", "|---|---|"]
     lines += [f"| {r['arm']} {r['rep']} | {r['wall_s']:.1f} |" for r in runs]
-    lines += ["", f"Median wall, deterministic / default: {med['deterministic'] / med['default']:.3f} "
-                  f"({med['deterministic']:.1f} s / {med['default']:.1f} s; process start and compile included)", "",
+    lines += ["", f"Median wall, deterministic / autotuned: {med['deterministic'] / med['autotuned']:.3f} "
+                  f"({med['deterministic']:.1f} s / {med['autotuned']:.1f} s; process start and compile included)", "",
               "| base | other | variant | task | episodes | identical | decision class changed |",
               "|---|---|---|---|---|---|---|"]
     lines += [f"| {c['base']} | {c['other']} | {c['variant']} | {c['task']} | {c['n']} | {c['identical']} | "
@@ -106,7 +110,7 @@ def main(a: Args) -> dict:
     text = "\n".join(lines) + "\n"
     print(text)
     out = {"eval_args": a.eval_args, "reps": a.reps, "environment": env, "runs": runs,
-           "median_wall_s": med, "ratio_deterministic_over_default": med["deterministic"] / med["default"],
+           "median_wall_s": med, "ratio_deterministic_over_autotuned": med["deterministic"] / med["autotuned"],
            "comparisons": comps}
     write_json(out, a.out_dir / "bench_determinism.json")
     with atomic_path(a.out_dir / "bench_determinism.md", force=True) as tmp:
@@ -114,5 +118,19 @@ def main(a: Args) -> dict:
     return out
 
 
+def parse(argv: list[str]) -> Args:
+    """``argv`` with the evaluate.py arguments after a bare ``--`` (they start with ``--``, which
+    the option parser would read as its own flags), else in ``--eval-args=...``; not both."""
+    if "--" in argv:
+        i = argv.index("--")
+        own, rest = argv[:i], argv[i + 1:]
+        if any(x.split("=")[0] in ("--eval-args", "--eval_args") for x in own):
+            raise ValueError("bench_determinism: give the evaluate.py arguments after '--' or in --eval-args, not both")
+        if not rest:
+            raise ValueError("bench_determinism: no evaluate.py arguments after '--'")
+        return dataclasses.replace(tyro.cli(Args, args=own), eval_args=shlex.join(rest))
+    return tyro.cli(Args, args=argv)
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse(sys.argv[1:]))

@@ -57,7 +57,8 @@ class Args:
         task's expert reaches its decision well within it).
       still: planned hand travel (metres) below which a chunk counts as "still".
       deterministic: GPU: XLA's deterministic ops and no kernel autotuning
-        (``tempofit_jax/determinism.py``); the JSON records it under ``environment``.
+        (``tempofit_jax/determinism.py``; on by default, ``--no-deterministic`` turns it off);
+        the JSON records it under ``environment``.
       driver: who drives from the handover on: ``expert`` (the calls after the decision probe
         the expert's path), or the policy itself (its own states, where a closed-loop episode
         turns wrong): ``memoryless``, ``tempofit`` (TempoFit full), or the name of any variant
@@ -78,7 +79,7 @@ class Args:
     record_steps: int | None = None
     still: float = 0.02
     driver: str = "expert"
-    deterministic: bool = False
+    deterministic: bool = True
 
 
 def main(a: Args) -> None:

@@ -1,4 +1,4 @@
-"""Opt-in run-to-run determinism of XLA on a GPU, for the command-line jobs.
+"""Run-to-run determinism of XLA on a GPU, for the command-line jobs (on by default there).
 
 On one CPU machine with one install our programs repeat bit for bit (another CPU model or another
 version of a package may round them otherwise: session 39). On a GPU two more things may change
@@ -7,7 +7,10 @@ times candidates and keeps the fastest, so a compile on another host or under an
 keep another), and reductions and scatter-adds done with atomics sum in the order the threads
 arrive. A closed
 loop amplifies a rounding difference into another episode (on the cups, session 38: one policy's
-memoryless row changed its class in 36 of 96 episodes between two H100 runs). ``--deterministic``
+memoryless row changed its class in 36 of 96 episodes between two H100 runs; session 40: the same
+36 between two processes of one host, each of the two matching one of those earlier runs episode
+for episode: the autotuner keeps one of a few kernel sets per compile).
+``--deterministic`` (the default of ``scripts/evaluate.py`` and ``scripts/probe_choice.py``)
 turns both off through two XLA flags:
 
 * ``--xla_gpu_deterministic_ops=true``: deterministic implementations of the ops that use
@@ -100,7 +103,8 @@ def enable_deterministic(on: bool, *, field: str = "deterministic") -> bool:
         return True  # already there (exported by the caller), read when the backend started
     if backends_started():
         raise RuntimeError(f"{field}: a JAX backend has already started, so XLA_FLAGS is no longer read; "
-                           f"enable determinism before anything computes (or export "
-                           f"XLA_FLAGS='{merged}')")
+                           f"enable determinism before anything computes, export "
+                           f"XLA_FLAGS='{merged}' before the process starts, or turn it off "
+                           f"({field}=False; --no-deterministic on the command line)")
     os.environ["XLA_FLAGS"] = merged
     return True

@@ -85,3 +85,24 @@ def test_a_fresh_process_runs_with_the_flags():
     bad = subprocess.run([sys.executable, "-c", "import jax; jax.numpy.ones(1).block_until_ready()"], env=env,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "Unknown flag" in bad.stderr
+
+
+def test_bench_parses_evaluate_args_after_separator():
+    """scripts/bench_determinism.py: evaluate's own ``--`` flags go after a bare ``--`` (the option
+    parser would take them for its own) or into ``--eval-args=``; both at once, or an empty tail,
+    is refused."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_determinism", Path(__file__).resolve().parents[1] / "scripts" / "bench_determinism.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    a = bench.parse(["--reps", "3", "--", "--tasks", "cup_shell_game", "--custom", "v:layers=9-11,load=v"])
+    assert (a.reps, a.eval_args) == (3, "--tasks cup_shell_game --custom v:layers=9-11,load=v")
+    assert bench.parse(["--eval-args=--tasks two_drawers"]).eval_args == "--tasks two_drawers"
+    with pytest.raises(ValueError, match="after '--' or in --eval-args, not both"):
+        bench.parse(["--eval-args=--tasks x", "--", "--tasks", "y"])
+    with pytest.raises(ValueError, match="no evaluate.py arguments after '--'"):
+        bench.parse(["--reps", "1", "--"])
+    assert bench.ARMS == ("autotuned", "deterministic")

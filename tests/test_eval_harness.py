@@ -109,7 +109,7 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path, monkeypatch):
     printed = []
     cli_args = EvaluateArgs(out_dir=tmp_path / "cli", variants=("memoryless", "tempofit"), tasks=(TASK,),
                             episodes=2, batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every,
-                            progress=False, pack=False)
+                            progress=False, pack=False, deterministic=False)  # this process has computed
     # the CLI's rows are the same configs: no new compile, the same outcomes
     cli_res, _ = cli_run(cli_args, bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
     assert "| stove_toggle |" in printed[0] and (tmp_path / "cli" / "success.png").exists()

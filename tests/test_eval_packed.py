@@ -91,7 +91,7 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
                         batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every, progress=False,
                         search=True, search_widths=(2,), search_betas=(0.0,), search_capacities=(4,),
                         search_write_every=(1, 2), custom=("c4b0:capacity=4,beta=0", "w2:capacity=4,write_every=2"),
-                        search_episodes=1, search_base="capacity=4,write_every=2")
+                        search_episodes=1, search_base="capacity=4,write_every=2", deterministic=False)
     for bad, match in (({"custom": ("tempofit:capacity=4",)}, "the name 'tempofit' .* is already a row"),
                        ({"custom": ("deep:layers=2-9",)}, r"indices \[4, 5, 6, 7, 8, 9\] outside \[0, 4\)"),
                        ({"search_base": "capacity=four"}, "search_base .*capacity expects an integer, got 'four'"),

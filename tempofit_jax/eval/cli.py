@@ -112,8 +112,12 @@ class EvaluateArgs:
         holds its own rollout buffers.
       deterministic: GPU: XLA's deterministic ops and no kernel autotuning
         (:mod:`tempofit_jax.determinism`), so the same command on the same card and software
-        repeats its outcomes; set before anything computes (``scripts/evaluate.py`` does). One
-        CPU machine repeats without it. ``results.json`` records it, with the versions and the device,
+        repeats its outcomes (on, by default: without it two processes of one H100 host gave
+        the cups' memoryless row other outcomes in 36 of 96 episodes, and with it every row
+        repeated in 96 of 96, for 1.05x the wall time; session 40). It must be set before
+        anything computes (``scripts/evaluate.py`` does); in a process that has already
+        computed, pass ``deterministic=False`` or export the flags first. One CPU machine
+        repeats without it. ``results.json`` records it, with the versions and the device,
         under ``meta["environment"]``.
     """
 
@@ -153,7 +157,7 @@ class EvaluateArgs:
     pack: bool = True
     compile_cache: Path | None = None
     run_workers: int = 2
-    deterministic: bool = False
+    deterministic: bool = True
 
 
 def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: str = CONTROL_TASK) -> str | None:
