@@ -102,6 +102,10 @@ class Args:
     copy_mib: int = 1024
     """Size of the device-to-device copy ceiling."""
     out_dir: Path = Path("runs/bench_latency")
+    deterministic: bool = False
+    """Run every child with XLA's deterministic ops and no autotuning (``tempofit_jax/determinism.py``,
+    the default of ``scripts/evaluate.py``); off by default, as the anchors of ``ANCHORS.md`` were
+    timed autotuned. Run the benchmark once each way to see what determinism costs a policy step."""
     child: str = ""
     """Internal: run one row (or "split") in this process and print its JSON."""
 
@@ -205,6 +209,7 @@ def run_row(args: Args, row: Row) -> dict:
         "peak_bytes": _peak_bytes(), "calls": args.calls, "warmup": warm,
         "trace_count": policy.trace_count,
         "finite": bool(jax.numpy.isfinite(actions).all()),
+        "xla_flags": os.environ.get("XLA_FLAGS"),  # what this process's backend read
     }
 
 
@@ -292,6 +297,10 @@ def run_split(args: Args) -> dict:
 
 def _child(args: Args, what: str) -> dict:
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
+    if args.deterministic:  # the child reads XLA_FLAGS when its backend starts
+        from tempofit_jax.determinism import merge_xla_flags
+
+        env["XLA_FLAGS"] = merge_xla_flags(os.environ.get("XLA_FLAGS"), field="bench_latency --deterministic")
     cmd = [sys.executable, __file__, "--child", what, "--config", args.config, "--calls", str(args.calls),
            "--warmup", str(args.warmup), "--valid-prompt-tokens", str(args.valid_prompt_tokens),
            "--compute-dtype", args.compute_dtype, "--params-dtype", args.params_dtype,
@@ -380,7 +389,7 @@ def main(args: Args) -> None:
 
     def report(split=None):
         return {"config": args.config, "compute_dtype": args.compute_dtype, "params_dtype": args.params_dtype,
-                "environment": env, "rows": results, "split": split,
+                "environment": env, "deterministic": args.deterministic, "rows": results, "split": split,
                 "args": {k: str(v) for k, v in vars(args).items()}}
 
     for n in names:
@@ -392,7 +401,8 @@ def main(args: Args) -> None:
     split = _child(args, "split") if args.split else None
     _write_json(args.out_dir / "bench_latency.json", report(split))
     table = _table(results, None)
-    md = [f"# policy_step latency: {args.config} ({env['device']}, jax {env['jax']})", "", table, ""]
+    det = ", deterministic" if args.deterministic else ""
+    md = [f"# policy_step latency: {args.config} ({env['device']}, jax {env['jax']}{det})", "", table, ""]
     if split:
         md += ["## split (B=1) and ceilings", "", "| quantity | value |", "|---|---|"]
         md += [f"| {k} | {v:.3f} |" if isinstance(v, float) else f"| {k} | {v} |" for k, v in split.items()]

@@ -56,6 +56,22 @@ def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
     seen = []
     assert pr.run(variants, workers=2, progress=lambda done, total: seen.append((done, total))) == direct
     assert seen == [(4, 8), (8, 8)]
+    # episode-major rows: three variants in batches of 4 finish episode 0 of all three after the
+    # first batch, episode 1 after the second; each prefix is the full run's first n episodes
+    three = {n: variants[n] for n in ("memoryless", "tempofit", "C4")}
+    prefixes = []
+    full3 = pr.run(three, on_prefix=lambda part, n: prefixes.append((n, part)))
+    assert full3 == {n: direct[n] for n in three} and [n for n, _ in prefixes] == [1, 2]
+    for n, part in prefixes:
+        assert part == {v: direct[v].head(n) for v in three}
+    with pytest.raises(ValueError, match=r"head: n must be an int in \[1, 2\], got 3"):
+        direct["memoryless"].head(3)
+    # evaluate's on_batch: the tasks done so far plus the running task's packed prefix
+    got = []
+    evaluate(bundle, three, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, runners=cache,
+             on_batch=lambda part, done: got.append((done, part)))
+    assert [d for d, _ in got] == [{TASK: 1}, {TASK: 2}]
+    assert all(part == {v: {TASK: direct[v].head(d[TASK])} for v in three} for d, part in got)
     threaded = evaluate(bundle, variants, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, runners=cache,
                         run_workers=3)
     assert {n: r[TASK] for n, r in threaded.items()} == direct and len(cache) == n_compiled

@@ -293,6 +293,9 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     results = evaluate(bundle, variants, cfg, envs=envs, runners=runners, compile_workers=workers,
                        progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup,
                        on_task=lambda part: write_json(part, out / "results_partial.json", meta=partial_meta),
+                       # within a packed task too: its first n episodes of every packed row
+                       on_batch=lambda part, done: write_json(part, out / "results_partial.json",
+                                                              meta={**partial_meta, "episodes_done": done}),
                        compile_scope="task" if args.compile_per_task else "all", run_workers=args.run_workers)
     bar.close()
 

@@ -361,27 +361,38 @@ class PackedTaskRunner:
         return self._run(*self._args(list(rows), env_keys, k_pol))
 
     def run(self, variants: dict, *, seed: int | None = None, episodes: int | None = None, progress=None,
-            workers: int = 1) -> dict:
+            workers: int = 1, on_prefix: Callable[[dict, int], None] | None = None) -> dict:
         """name -> TaskResult for ``variants`` (TempoFitConfigs the superset can represent;
         memoryless included), ``episodes`` (default ``cfg.episodes``) seeded episodes each. The
         compiled rollout does not depend on the episode count, so any count reuses it.
         ``workers > 1``: up to that many batches run at once in threads (the same executable on
         the same inputs, so the same outcomes; a small batch leaves a multi-core CPU's XLA
-        kernels short of work, ``scripts/bench_eval.py``)."""
+        kernels short of work, ``scripts/bench_eval.py``).
+
+        The rows run episode-major (episode 0 of every variant, then episode 1, ...), so after
+        each batch the first n episodes are done for every variant: ``on_prefix(prefix, n)``
+        gets name -> TaskResult of those n episodes whenever a batch raises n (in order; the
+        last call is the whole result). A run cut short thus keeps complete pairs."""
         cfg = self.cfg
         seed = cfg.seed if seed is None else seed
         episodes = cfg.episodes if episodes is None else episodes
         check_count(episodes, "PackedTaskRunner.run: episodes")
         check_count(workers, "PackedTaskRunner.run: workers")
         names = list(variants)
-        rows = [(n, e) for n in names for e in range(episodes)]
+        rows = [(n, e) for e in range(episodes) for n in names]
         env_keys, k_pol = packed_episode_keys(seed, self.env.config.task, episodes)
         chunks = [rows[i:i + self.b] for i in range(0, len(rows), self.b)]
 
         def one(chunk):
             return episode_outcomes(self._run(*self._args([(variants[n], e) for n, e in chunk], env_keys, k_pol)))
 
+        def collect(n):
+            keys = row_out[rows[0]].keys()
+            return {v: task_result(self.env, {k: [row_out[(v, e)][k] for e in range(n)] for k in keys})
+                    for v in names}
+
         row_out = {}  # (variant, episode) -> {column: value}
+        complete = 0  # episodes done for every variant
         with ThreadPoolExecutor(max_workers=max(1, min(workers, len(chunks)))) as pool:
             done = 0
             for chunk, cols in zip(chunks, pool.map(one, chunks)):  # in order
@@ -390,9 +401,10 @@ class PackedTaskRunner:
                 done += len(chunk)
                 if progress is not None:
                     progress(done, len(rows))
-        keys = row_out[rows[0]].keys()
-        return {n: task_result(self.env, {k: [row_out[(n, e)][k] for e in range(episodes)] for k in keys})
-                for n in names}
+                if on_prefix is not None and done // len(names) > complete:
+                    complete = done // len(names)
+                    on_prefix(collect(complete), complete)
+        return collect(episodes)
 
 
 def split_packable(variants: dict, depth: int, superset: TempoFitConfig | None = None):
@@ -470,6 +482,7 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
              runners: RunnerCache | None = None, compile_workers: int = 1, pack: bool = False,
              superset: TempoFitConfig | None = None,
              on_task: Callable[[Results], None] | None = None,
+             on_batch: Callable[[Results, dict[str, int]], None] | None = None,
              compile_scope: str = "all", run_workers: int = 1) -> Results:
     """Every variant on every task of ``cfg``. ``envs``: task -> Env (made from the bundle if
     None). ``progress(label)`` is called after each (variant, task). ``share_memoryless``: run
@@ -485,10 +498,15 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
     ``superset`` overrides the one derived from the variants, e.g. to share it with a search).
     Packed episodes are seeded per episode (:func:`packed_episode_keys`), so their outcomes
     differ from the unpacked harness's (per-batch seeds) but are the same for every variant,
-    batch size and packing. The other variants run unpacked.
+    batch size and packing (on a CPU: a GPU picks its kernels by the batch shape, so another
+    batch size there is another program with other roundings, session 40). The other variants
+    run unpacked.
 
     ``on_task(partial)``: called after each task with the results of the tasks done so far
-    (e.g. to write them, so that a run cut short keeps what it measured). ``run_workers``: the
+    (e.g. to write them, so that a run cut short keeps what it measured). ``on_batch(partial,
+    episodes_done)``: called after each packed batch that completes more episodes of every
+    packed variant, with the tasks done so far plus the running task's first n episodes of
+    its packed variants, and ``episodes_done`` = {running task: n}. ``run_workers``: the
     packed batches of a task run up to that many at once in threads (same outcomes;
     :meth:`PackedTaskRunner.run`)."""
     check_count(run_workers, "evaluate: run_workers")
@@ -522,9 +540,16 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
             return runners.get(bundle, envs[task], c, cfg)
 
         if sup is not None:
+            def prefix_done(prefix, n, task=task):
+                part = {name: {t: r for t, r in out[name].items()} for name in variants}
+                for name in packed_names:
+                    part[name][task] = prefix[name]
+                on_batch({name: per for name, per in part.items() if per}, {task: n})
+
             res = runners.get_packed(bundle, envs[task], sup, cfg).run({n: variants[n] for n in packed_names},
                                                                        seed=cfg.seed, episodes=cfg.episodes,
-                                                                       workers=run_workers)
+                                                                       workers=run_workers,
+                                                                       on_prefix=None if on_batch is None else prefix_done)
             for name in packed_names:
                 out[name][task] = res[name]
                 if progress is not None:

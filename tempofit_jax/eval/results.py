@@ -74,6 +74,16 @@ class TaskResult:
     def n(self) -> int:
         return len(self.success)
 
+    def head(self, n: int) -> "TaskResult":
+        """The first ``n`` episodes (1 <= n <= N; every recorded column cut alike): what a packed
+        run cut short after n episodes had measured of this row."""
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= self.n:
+            raise ValueError(f"TaskResult({self.task}).head: n must be an int in [1, {self.n}], got {n!r}")
+        cut = lambda col: col[:n]
+        return dataclasses.replace(self, success=cut(self.success), length=cut(self.length),
+                                   subgoals=cut(self.subgoals), handover=cut(self.handover),
+                                   decision=cut(self.decision))
+
     @property
     def successes(self) -> int:
         return int(sum(bool(s) for s in self.success))
