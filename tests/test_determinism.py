@@ -87,7 +87,7 @@ def test_a_fresh_process_runs_with_the_flags():
     assert bad.returncode != 0 and "Unknown flag" in bad.stderr
 
 
-def test_bench_parses_evaluate_args_after_separator():
+def test_bench_parses_evaluate_args_after_separator(monkeypatch):
     """scripts/bench_determinism.py: evaluate's own ``--`` flags go after a bare ``--`` (the option
     parser would take them for its own) or into ``--eval-args=``; both at once, or an empty tail,
     is refused."""
@@ -97,6 +97,7 @@ def test_bench_parses_evaluate_args_after_separator():
     spec = importlib.util.spec_from_file_location(
         "bench_determinism", Path(__file__).resolve().parents[1] / "scripts" / "bench_determinism.py")
     bench = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, bench)  # dataclasses and tyro look the module up there
     spec.loader.exec_module(bench)
     a = bench.parse(["--reps", "3", "--", "--tasks", "cup_shell_game", "--custom", "v:layers=9-11,load=v"])
     assert (a.reps, a.eval_args) == (3, "--tasks cup_shell_game --custom v:layers=9-11,load=v")

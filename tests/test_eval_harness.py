@@ -209,7 +209,7 @@ def test_step_limits_build_longer_episodes(bundle, env):
         step_limits(EvaluateArgs(tasks=tasks, max_steps_scale=0.0))
     assert bundle.make_env(TASK, **lim["stove_toggle"]).max_steps == 195
     with pytest.raises(ValueError, match=r"stove_toggle': \(130, 195\)"):
-        cli_run(EvaluateArgs(tasks=(TASK,), max_steps_scale=1.5, episodes=1, batch=1, progress=False),
+        cli_run(EvaluateArgs(tasks=(TASK,), max_steps_scale=1.5, episodes=1, batch=1, progress=False, deterministic=False),
                 bundle=bundle, envs={TASK: env})
 
 

@@ -68,8 +68,9 @@ def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
         direct["memoryless"].head(3)
     # evaluate's on_batch: the tasks done so far plus the running task's packed prefix
     got = []
-    evaluate(bundle, three, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, runners=cache,
+    evaluate(bundle, three, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, superset=sup, runners=cache,
              on_batch=lambda part, done: got.append((done, part)))
+    assert len(cache) == n_compiled
     assert [d for d, _ in got] == [{TASK: 1}, {TASK: 2}]
     assert all(part == {v: {TASK: direct[v].head(d[TASK])} for v in three} for d, part in got)
     threaded = evaluate(bundle, variants, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, runners=cache,
