@@ -14,8 +14,9 @@ Writes ``table.md`` (printed too), ``results.json`` and ``success.png`` to ``--o
     # the same, episodes split over 8 GPUs (multi-host: the JAX_COORDINATOR_ADDRESS /
     # JAX_NUM_PROCESSES / JAX_PROCESS_ID env vars, or SLURM / Open MPI, start jax.distributed)
     python scripts/evaluate.py --variants memoryless tempofit --episodes 400 --batch 400 --devices 8
-    # a GPU run that repeats bit for bit on the same card and software (tempofit_jax/determinism.py)
-    python scripts/evaluate.py --variants memoryless tempofit --episodes 96 --batch 96 --deterministic
+    # GPU runs are deterministic by default (tempofit_jax/determinism.py: they repeat bit for bit
+    # on the same card, software and batch size, for ~1.05x the time); autotuned instead:
+    python scripts/evaluate.py --variants memoryless tempofit --episodes 96 --batch 96 --no-deterministic
 """
 
 import tyro
