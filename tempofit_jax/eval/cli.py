@@ -290,12 +290,14 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     environment = run_environment()
     partial_meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
                     "partial": True, "packed": pack, "max_steps": limits_used, "environment": environment}
+
+    def write_partial(part, done=None):  # after each task; within a packed task, its first n episodes
+        meta = partial_meta if done is None else {**partial_meta, "episodes_done": done}
+        write_json(part, out / "results_partial.json", meta=meta)
+
     results = evaluate(bundle, variants, cfg, envs=envs, runners=runners, compile_workers=workers,
                        progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup,
-                       on_task=lambda part: write_json(part, out / "results_partial.json", meta=partial_meta),
-                       # within a packed task too: its first n episodes of every packed row
-                       on_batch=lambda part, done: write_json(part, out / "results_partial.json",
-                                                              meta={**partial_meta, "episodes_done": done}),
+                       on_task=write_partial, on_batch=write_partial,
                        compile_scope="task" if args.compile_per_task else "all", run_workers=args.run_workers)
     bar.close()
 

@@ -541,9 +541,7 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
 
         if sup is not None:
             def prefix_done(prefix, n, task=task):
-                part = {name: {t: r for t, r in out[name].items()} for name in variants}
-                for name in packed_names:
-                    part[name][task] = prefix[name]
+                part = {name: {**out[name], **({task: prefix[name]} if name in prefix else {})} for name in variants}
                 on_batch({name: per for name, per in part.items() if per}, {task: n})
 
             res = runners.get_packed(bundle, envs[task], sup, cfg).run({n: variants[n] for n in packed_names},
