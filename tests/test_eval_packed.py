@@ -107,7 +107,7 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
     args = EvaluateArgs(out_dir=tmp_path / "s", variants=("memoryless", "tempofit"), tasks=(TASK,), episodes=2,
                         batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every, progress=False,
                         search=True, search_widths=(2,), search_betas=(0.0,), search_capacities=(4,),
-                        search_write_every=(1, 2), custom=("c4b0:capacity=4,beta=0", "w2:capacity=4,write_every=2"),
+                        search_write_every=(1, 2), search_loads=("kv", "v"), custom=("c4b0:capacity=4,beta=0", "w2:capacity=4,write_every=2"),
                         search_episodes=1, search_base="capacity=4,write_every=2", deterministic=False)
     for bad, match in (({"custom": ("tempofit:capacity=4",)}, "the name 'tempofit' .* is already a row"),
                        ({"custom": ("deep:layers=2-9",)}, r"indices \[4, 5, 6, 7, 8, 9\] outside \[0, 4\)"),
@@ -116,6 +116,7 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
                        ({"search_base": "layers=3-5"}, r"outside \[0, 4\)"),
                        ({"search_episodes": 0}, "search_episodes must be an int >= 1"),
                        ({"search_write_every": (1, 0)}, "write_strides must be ints >= 1"),
+                       ({"search_loads": ("v", "v")}, r"search_loads: loads must be distinct values"),
                        ({"search_gate": 1.5}, r"search_gate: gate must be None or a number in \(0, 1\), got 1.5"),
                        ({"search_superset": "all"}, r"search_superset must be one of \('one', 'layers'\), got 'all'")):
         with pytest.raises(ValueError, match=match):  # refused before anything compiles or is written
@@ -131,8 +132,10 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
     assert (meta["capacity"], meta["beta"], meta["layers"]) == (4, 0.0, None)
     assert "- `c4b0`: L=1 C=4 β=0 kk residual_norm" in printed[0]
     js = json.loads((tmp_path / "s" / "search.json").read_text())
-    # started from C = 4, k = 2: 3 windows, 1 β, then the span (4, 1) ((4, 2) is the start, evaluated)
-    assert js["score"] == "subgoals" and len(js["trials"]) == len(sr.trials) == 5
+    # started from C = 4, k = 2: 3 windows, values only, 1 β, then the span (4, 1) ((4, 2) is the
+    # start, evaluated)
+    assert js["score"] == "subgoals" and len(js["trials"]) == len(sr.trials) == 6
+    assert [t["config"]["load"] for t in js["trials"] if t["stage"] == "load"] == ["v"]
     assert (js["base"]["capacity"], js["base"]["write_every"]) == (4, 2)
     assert all(t["config"]["write_every"] == 2 for t in js["trials"] if t["stage"] != "span")
     assert [(t["config"]["capacity"], t["config"]["write_every"]) for t in js["trials"] if t["stage"] == "span"] \
@@ -142,7 +145,7 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
     assert "on 1 episodes per task" in printed[0]
     key = lambda t: (t["subgoal_frac"], t["rate"], -t["mean_length"])
     chosen = None
-    for stage in ("layers", "beta", "span"):
+    for stage in ("layers", "load", "beta", "span"):
         cands = [t for t in js["trials"] if t["stage"] == stage]
         if chosen is not None:  # the previous choice competes too (it was evaluated in an earlier stage)
             cands = [t for t in js["trials"] if t["config"] == chosen] + cands

@@ -64,7 +64,10 @@ def test_search_finds_the_optimum_on_validation_seeds_only(score):
     # every config is evaluated once; stages in order
     assert len({t.config for t in res.trials}) == len(res.trials) == len(seen)
     assert [t.stage for t in res.trials] == sorted((t.stage for t in res.trials),
-                                                   key=["layers", "beta", "span"].index)
+                                                   key=["layers", "load", "beta", "span"].index)
+    # the landscape ignores the side: the load stage tries values only and keys only, and the
+    # paper's loading keeps the ties
+    assert [t.config.load for t in res.trials if t.stage == "load"] == ["v", "k"] and res.chosen.load == "kv"
     js = res.to_json()
     assert js["chosen"]["layers"] == [4, 5] or js["chosen"]["layers"] == (4, 5)
     assert js["score"] == score
@@ -94,7 +97,7 @@ def test_packed_search_evaluates_each_stage_once_on_one_superset():
     res = search(bundle, EvalConfig(tasks=("stove_toggle",), episodes=2), envs={}, evaluate_fn=evaluate_fn,
                  betas=(0.1, 0.25, 0.5, 1.0), capacities=(4, 8, 16, 32), pack=True)
     assert (res.chosen.layers, res.chosen.beta, res.chosen.capacity) == BEST
-    assert len(calls) == 3 and all(p for _, p, _ in calls)  # layers, beta, span
+    assert len(calls) == 4 and all(p for _, p, _ in calls)  # layers, load, beta, span
     sups = {s for _, _, s in calls}
     assert len(sups) == 1
     sup = sups.pop()
@@ -123,12 +126,12 @@ def test_packed_search_by_layer_set_runs_no_row_on_memory_it_does_not_use():
     one_calls, calls = [], []
     one = search(bundle, cfg, evaluate_fn=packed(one_calls), **kw)
     res = search(bundle, cfg, evaluate_fn=packed(calls), superset_mode="layers", **kw)
-    assert len(one_calls) == 3 and len({s for _, _, s in one_calls}) == 1
+    assert len(one_calls) == 4 and len({s for _, _, s in one_calls}) == 1
     assert res.chosen == one.chosen and (res.chosen.layers, res.chosen.beta, res.chosen.capacity) == BEST
     assert [(t.stage, t.config, t.rate, t.subgoal_frac) for t in res.trials] == \
         [(t.stage, t.config, t.rate, t.subgoal_frac) for t in one.trials]  # same order too
     n_windows = len(layer_windows(DEPTH))
-    assert len(calls) == n_windows + 2  # one per window, then one each for β and the span
+    assert len(calls) == n_windows + 3  # one per window, then one each for the load, β and the span
     for rows, pack, sup in calls:
         assert pack and len({r.resolved_layers(DEPTH) for r in rows}) == 1
         assert sup.resolved_layers(DEPTH) == rows[0].resolved_layers(DEPTH)
@@ -325,3 +328,45 @@ def test_paired_gain_needs_the_same_episodes():
     b = Trial("layers", TempoFitConfig(capacity=4), 0.5, 10, 3, 0.5, (1.0, 0.0, 0.5))
     with pytest.raises(ValueError, match="per-episode scores of the same episodes, got 2 and 3"):
         paired_gain(a, b)
+
+
+def test_the_load_stage_finds_a_side_and_passes_the_gate_only_on_paired_evidence():
+    """A landscape where the values-only loading at the top layers leads: the load stage (after
+    the layer stage) finds it, the gate takes it only on enough paired episodes, ``loads=("kv",)``
+    skips the stage, a concatenation base has no side to choose, bad sides are refused."""
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    cfg = EvalConfig(tasks=("stove_toggle",), episodes=20)
+
+    def outcomes(lead):
+        def f(c):  # the top layers lead a little under every side; values only there by `lead`
+            top = c.resolved_layers(DEPTH) == (9, 10, 11)
+            extra = (1 if top else 0) + (lead if top and c.load == "v" else 0)
+            return tuple([3] * extra + [1] * (20 - extra))
+        return f
+
+    kw = dict(envs={}, betas=(0.5,), capacities=(8,), write_strides=(1,), layer_candidates=[(0, 1, 2), (9, 10, 11)])
+    small = _per_episode_evaluate(outcomes(2))
+    res = search(bundle, cfg, evaluate_fn=small, **kw)
+    assert (res.chosen.layers, res.chosen.load) == ((9, 10, 11), "v")
+    stages = [t.stage for t in res.trials]
+    assert stages.index("load") > max(i for i, s in enumerate(stages) if s == "layers")
+    assert [t.config.load for t in res.trials if t.stage == "load"] == ["v", "k"]
+    assert all(t.config.load == "v" for t in res.trials if t.stage in ("beta", "span"))
+    assert res.to_json()["chosen"]["load"] == "v"
+    # gated, from the top layers: values only lead the paper's loading by +2 / -0 (p = 0.5), refused;
+    # by +11 / -0 they pass, also after the split over the stage's two challengers (v, k)
+    top = TempoFitConfig(layers=(9, 10, 11))
+    gated = search(bundle, cfg, evaluate_fn=small, gate=0.1, base=top, **kw)
+    assert (gated.chosen.layers, gated.chosen.load) == ((9, 10, 11), "kv")
+    lo = {t.config.load: t for t in gated.trials if t.config.layers == (9, 10, 11) and t.stage in ("layers", "load")}
+    assert paired_gain(lo["v"], lo["kv"])[:2] == (2, 0)
+    assert sign_test(11, 0) <= 0.1 / 2
+    big = search(bundle, cfg, evaluate_fn=_per_episode_evaluate(outcomes(11)), gate=0.1, base=top, **kw)
+    assert (big.chosen.layers, big.chosen.load) == ((9, 10, 11), "v")
+    paper = search(bundle, cfg, evaluate_fn=small, loads=("kv",), **kw)
+    assert "load" not in {t.stage for t in paper.trials} and paper.chosen.load == "kv"
+    concat = search(bundle, cfg, evaluate_fn=small, base=TempoFitConfig(injection="concat"), **kw)
+    assert "load" not in {t.stage for t in concat.trials} and concat.chosen.load == "kv"
+    for bad in (("q",), ("v", "v"), ("kv", 1)):
+        with pytest.raises(ValueError, match=r"search: loads must be distinct values among \('kv', 'v', 'k'\)"):
+            search(bundle, cfg, evaluate_fn=None, loads=bad, **kw)  # refused before evaluating

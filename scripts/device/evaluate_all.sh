@@ -16,7 +16,7 @@ pack() { ( cd /tmp && tar -cf $OUT/eval.tar.part eval && mv $OUT/eval.tar.part $
 [ "${BENCH_ENVS:-1}" = 1 ] && timeout 100 $PY scripts/bench_envs.py --out /tmp/eval/bench_envs_gpu.json \
   2>&1 | grep -v "^W0000\|warp" | tee /tmp/eval/bench_envs.log
 # Table IV + frame stacking + the long-span row (session 16/17's best) first (results written
-# after each task), then the search (layers, β, then every C x write stride), gated: a stage
+# after each task), then the search (layers, the load side, β, then every C x write stride), gated: a stage
 # moves only on paired evidence (session 18: ungated, 12 validation scenes chose noise); the
 # ungated choice can be recomputed from search.json (every trial's per-episode scores)
 LEFT=$(( TOTAL - 15 - SEARCH_S - ($(date +%s) - T0) ))

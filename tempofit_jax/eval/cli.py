@@ -17,8 +17,8 @@ from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_hold_commit, check_count, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
-from tempofit_jax.eval.search import (SUPERSET_MODES, WRITE_STRIDES, check_gate, check_write_strides,
-                                     layer_windows, search, search_superset)
+from tempofit_jax.eval.search import (LOADS, SUPERSET_MODES, WRITE_STRIDES, check_gate, check_loads,
+                                     check_write_strides, layer_windows, search, search_superset)
 from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, parse_variant_spec, select
 from tempofit_jax.eval.results import paired_subgoals
 from tempofit_jax.eval.wilson import intervals_overlap, sign_test
@@ -67,12 +67,15 @@ class EvaluateArgs:
       replan_every: control steps executed from each action chunk before the policy is called
         again (openpi's ``replan_steps``; 1 ≤ it ≤ the policy's action horizon). One policy call
         is one frame of TempoFit memory, so it also sets the frame gap in control steps.
-      search: run the training-free layer / β / C search on validation seeds, then report its
-        choice on the test seeds as the variant ``searched``.
+      search: run the training-free layer / load / β / C search on validation seeds, then report
+        its choice on the test seeds as the variant ``searched``.
       search_widths: layer-window widths the search tries.
       search_betas / search_capacities: β and C values the search tries.
       search_write_every: write strides k the search tries with every C (its span stage: C slots
         span C·k policy calls); ``1`` alone is the paper's C sweep.
+      search_loads: what the loading may write into, tried with the chosen layers (its load
+        stage): ``kv`` (keys and values, the paper), ``v`` (values only), ``k`` (keys only);
+        ``kv`` alone skips the stage.
       search_episodes: validation episodes per task and candidate (None: ``episodes``). Packed,
         a smaller search budget reuses the test rows' compiled rollout.
       search_base: the config the search starts from, as ``field=value,...`` over TempoFit
@@ -143,6 +146,7 @@ class EvaluateArgs:
     search_betas: tuple[float, ...] = BETAS
     search_capacities: tuple[int, ...] = CAPACITIES
     search_write_every: tuple[int, ...] = WRITE_STRIDES
+    search_loads: tuple[Literal["kv", "v", "k"], ...] = LOADS
     search_episodes: int | None = None
     search_base: str | None = None
     search_score: Literal["subgoals", "success"] = "subgoals"
@@ -238,6 +242,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                              f"needs an enabled config to start from")
         search_base.resolved_layers(depth)
     check_write_strides(args.search_write_every, "EvaluateArgs.search_write_every")
+    check_loads(args.search_loads, "EvaluateArgs.search_loads")
     check_gate(args.search_gate, "EvaluateArgs.search_gate")
     if args.search_superset not in SUPERSET_MODES:
         raise ValueError(f"EvaluateArgs.search_superset must be one of {SUPERSET_MODES}, got {args.search_superset!r}")
@@ -275,7 +280,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         scfg = cfg if args.search_episodes is None else dataclasses.replace(cfg, episodes=args.search_episodes)
         sr = search(bundle, scfg, base=search_base, layer_candidates=layer_windows(depth, args.search_widths),
                     betas=args.search_betas, capacities=args.search_capacities,
-                    write_strides=args.search_write_every, envs=envs, runners=runners,
+                    write_strides=args.search_write_every, loads=args.search_loads, envs=envs, runners=runners,
                     evaluate_fn=functools.partial(evaluate, run_workers=args.run_workers),
                     progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
                     score=args.search_score, superset_mode=args.search_superset, gate=args.search_gate)

@@ -1,12 +1,19 @@
-"""Training-free search over memory layers, β and the memory span (the paper's "automatic layer
-discovery").
+"""Training-free search over memory layers, what the loading writes into, β and the memory span
+(the paper's "automatic layer discovery").
 
 Coordinate search on *validation* episodes (``EvalConfig.seed = VAL_SEED``): first the layer
 subset (contiguous windows of the decoder, plus the halves and the default) with the base β
-and C, then β with the chosen layers, then the span: every capacity C times every write stride
-k (``TempoFitConfig.write_every``; C slots then span C·k policy calls). The choice is then
-reported on the disjoint *test* episodes next to memoryless and the hand-picked default -- the
-search never sees a test episode.
+and C, then the loading's side with the chosen layers (``TempoFitConfig.load``: keys and values
+as the paper, values only, keys only), then β, then the span: every capacity C times every
+write stride k (``TempoFitConfig.write_every``; C slots then span C·k policy calls). The choice
+is then reported on the disjoint *test* episodes next to memoryless and the hand-picked default
+-- the search never sees a test episode.
+
+The load stage is there since session 41: on the stove toggle's closed loop, loading the
+history into the top layers' values alone solved 551 against memoryless's 485 of 1,152 scenes
+(p = 0.0011), and the values carry the plan's steer where keys alone carry none (session 38). A
+base with concatenation writes nothing into the current K/V, so it has no side to choose and
+skips the stage.
 
 The stride is searched with C since session 17: on ``two_in_bin`` a memory that spans the task
 (C = 32, k = 4) was the first setting to move the memory task, and the paper's C sweep at k = 1
@@ -65,6 +72,7 @@ from tempofit_jax.eval.wilson import sign_test
 from tempofit_jax.memory.knobs import superset_config
 
 WRITE_STRIDES = (1, 2, 4)  # the strides the span stage tries with every capacity
+LOADS = ("kv", "v", "k")  # the sides the load stage tries (TempoFitConfig.load; "kv" = the paper)
 SUPERSET_MODES = ("one", "layers")  # see the module docstring
 
 
@@ -169,8 +177,16 @@ def check_write_strides(write_strides, where: str) -> None:
         raise ValueError(f"{where}: write_strides must be ints >= 1, got {tuple(write_strides)}")
 
 
+def check_loads(loads, where: str) -> None:
+    """Every side of the load stage must be one of ``LOADS``, each at most once."""
+    loads = tuple(loads)
+    if not all(isinstance(l, str) and l in LOADS for l in loads) or len(set(loads)) != len(loads):
+        raise ValueError(f"{where}: loads must be distinct values among {LOADS}, got {loads}")
+
+
 def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer_candidates=None,
-           betas=BETAS, capacities=CAPACITIES, write_strides=WRITE_STRIDES, envs: dict | None = None, progress=None,
+           betas=BETAS, capacities=CAPACITIES, write_strides=WRITE_STRIDES, loads=LOADS,
+           envs: dict | None = None, progress=None,
            evaluate_fn=evaluate, runners=None, pack: bool = False,
            superset: TempoFitConfig | None = None, score: str = "subgoals",
            superset_mode: str = "one", gate: float | None = None) -> SearchResult:
@@ -185,12 +201,15 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     ``score``: ``"subgoals"`` or ``"success"`` (module docstring).
     ``write_strides``: the strides k of the span stage, each tried with every capacity (``(1,)``:
     the paper's C sweep only). Strides are knobs, so a packed stage is still one rollout per task.
+    ``loads``: the sides of the load stage (``LOADS``; ``("kv",)`` or ``()``: the paper's loading
+    only, no load stage). Loads are knobs too.
     ``gate``: None (each stage takes its best candidate) or α: a stage changes the config only
     on paired evidence (module docstring).
     """
     if score not in SCORES:
         raise ValueError(f"search: score must be one of {SCORES}, got {score!r}")
     check_write_strides(write_strides, "search")
+    check_loads(loads, "search")
     check_gate(gate, "search")
     if superset_mode not in SUPERSET_MODES:
         raise ValueError(f"search: superset_mode must be one of {SUPERSET_MODES}, got {superset_mode!r}")
@@ -224,7 +243,9 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
         if progress is not None:
             graded = "" if frac is None else f", subgoals {frac:.3f}"
             stride = "" if c.write_every == 1 else f" k={c.write_every}"
-            progress(f"{stage}: {c.layers} β={c.beta:g} C={c.capacity}{stride} -> {100 * p.rate:.1f}%{graded}")
+            side = "" if c.load == "kv" else f" load={c.load}"
+            progress(f"{stage}: {c.layers}{side} β={c.beta:g} C={c.capacity}{stride} -> "
+                     f"{100 * p.rate:.1f}%{graded}")
 
     def run_stage(stage, configs, incumbent):
         new = list(dict.fromkeys(c for c in configs if c not in cache))
@@ -249,6 +270,9 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     cur = start = dataclasses.replace(base, layers=base.resolved_layers(depth))
     # the start's own layers first: the incumbent of the layer stage, and the winner of ties
     cur = run_stage("layers", [start] + [dataclasses.replace(cur, layers=l) for l in layer_candidates], start)
+    sides = list(dict.fromkeys((cur.load, *loads)))
+    if cur.injection != "concat" and len(sides) > 1:  # concatenation has no side to choose
+        cur = run_stage("load", [dataclasses.replace(cur, load=l) for l in sides], cur)
     cur = run_stage("beta", [dataclasses.replace(cur, beta=b) for b in (cur.beta, *betas)], cur)
     spans = [(cur.capacity, cur.write_every)] + [(c, k) for k in write_strides for c in capacities]
     cur = run_stage("span", [dataclasses.replace(cur, capacity=c, write_every=k) for c, k in spans], cur)
