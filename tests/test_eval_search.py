@@ -48,6 +48,11 @@ def test_layer_windows():
     w = layer_windows(DEPTH)
     assert w[0] == default_memory_layers(DEPTH)
     assert (4, 5) in w and (8, 9, 10, 11) in w and tuple(range(6)) in w and tuple(range(6, 12)) in w
+    # every width also gets the window that ends at the top layer, also off the stride's grid
+    assert (9, 10, 11) in w and (10, 11) in w and (8, 9, 10) in w
+    assert [c for c in layer_windows(DEPTH, widths=(3,)) if len(c) == 3 and c != default_memory_layers(DEPTH)] == \
+        [(0, 1, 2), (2, 3, 4), (4, 5, 6), (6, 7, 8), (8, 9, 10), (9, 10, 11)]
+    assert layer_windows(3, widths=(4,)) == [default_memory_layers(3), (0,), (1, 2)]  # no window wider than the model
     assert len(w) == len(set(w)) and all(0 <= l < DEPTH for c in w for l in c)
 
 

@@ -78,10 +78,16 @@ SUPERSET_MODES = ("one", "layers")  # see the module docstring
 
 def layer_windows(depth: int, widths=(2, 3, 4), stride: int = 2) -> list[tuple[int, ...]]:
     """Candidate layer subsets: the default first, then contiguous windows of the given widths
-    starting every ``stride`` layers, then the lower and upper halves (no duplicates)."""
+    starting every ``stride`` layers and always the window that ends at the top layer, then the
+    lower and upper halves (no duplicates). The top window is there since session 41: at depth
+    12, width 3 and stride 2 the windows stopped at 8-10, and the memory that lifted the stove
+    sits at 9-11."""
     cands = [default_memory_layers(depth)]
     for w in widths:
-        for s in range(0, depth - w + 1, stride):
+        starts = list(range(0, depth - w + 1, stride))
+        if depth - w >= 0 and depth - w not in starts:
+            starts.append(depth - w)
+        for s in starts:
             cands.append(tuple(range(s, s + w)))
     cands += [tuple(range(depth // 2)), tuple(range(depth // 2, depth))]
     out = []
