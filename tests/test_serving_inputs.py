@@ -276,6 +276,18 @@ def test_launch_argument_errors():
         make_server(ServeArgs(random_init=True))
     with pytest.raises(ValueError, match="pass --bundle, --checkpoint or --random-init"):
         make_server(ServeArgs(bundle=None))
+    import os
+
+    import jax.numpy as jnp
+
+    from tempofit_jax.determinism import deterministic_flags_in
+
+    jnp.zeros(()).block_until_ready()  # a backend has started: the flags could no longer apply
+    if not deterministic_flags_in(os.environ.get("XLA_FLAGS")):
+        before = os.environ.get("XLA_FLAGS")
+        with pytest.raises(RuntimeError, match=r"ServeArgs.deterministic: a JAX backend has already started"):
+            make_server(ServeArgs(deterministic=True))
+        assert os.environ.get("XLA_FLAGS") == before  # nothing half-set
 
 
 def test_load_params_openpi_fixture_both_layouts_and_mismatch():

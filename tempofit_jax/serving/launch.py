@@ -65,9 +65,17 @@ class ServeArgs:
     host: str = "0.0.0.0"
     port: int = 8000
     seed: int = 0
+    deterministic: bool = False
+    """XLA's deterministic GPU kernels without autotuning (tempofit_jax.determinism): the same
+    session's observations and seed then give the same actions on every run and host, for
+    replaying a robot's episode. Off by default: it costs the full-size π0.5 step 1.16x at batch 1
+    on an H200 (docs/benchmarks.md). Set it before anything computes (the CLI does)."""
 
 
 def make_server(args: ServeArgs) -> PolicyServer:
+    from tempofit_jax.determinism import enable_deterministic
+
+    enable_deterministic(args.deterministic, field="ServeArgs.deterministic")  # before anything computes
     explicit = args.checkpoint is not None or args.random_init
     if explicit and (args.config is None or args.tokenizer is None):
         raise ValueError("--checkpoint / --random-init need --config and --tokenizer")
@@ -78,7 +86,7 @@ def make_server(args: ServeArgs) -> PolicyServer:
 
     norm = None
     meta: dict = {"tempofit": dataclasses.asdict(args.tempofit), "num_steps": args.num_steps,
-                  "noise_scale": args.noise_scale}
+                  "noise_scale": args.noise_scale, "deterministic": args.deterministic}
     if explicit:
         cfg = resolve_config(args.config)
         if args.dtype == "bfloat16":
