@@ -66,10 +66,11 @@ class ServeArgs:
     port: int = 8000
     seed: int = 0
     deterministic: bool = False
-    """XLA's deterministic GPU kernels without autotuning (tempofit_jax.determinism): the same
-    session's observations and seed then give the same actions on every run and host, for
-    replaying a robot's episode. Off by default: it costs the full-size π0.5 step 1.16x at batch 1
-    on an H200 (docs/benchmarks.md). Set it before anything computes (the CLI does)."""
+    """XLA's deterministic GPU kernels without autotuning (tempofit_jax.determinism), for
+    replaying a robot's episode: one compiled program then repeats its outcomes across runs and
+    cards (the closed-loop evaluations of sessions 40 and 41). Off by default: it costs the
+    full-size π0.5 step 1.16x at batch 1 on an H200 (docs/benchmarks.md). It must be set before
+    anything computes, which the CLI does."""
 
 
 def make_server(args: ServeArgs) -> PolicyServer:
