@@ -89,6 +89,18 @@ def test_packed_rows_match_their_variant_run_alone(bundle, env, cache):
         assert (a.success, a.length, a.subgoals) == (b.success[:1], b.length[:1], b.subgoals[:1])
     with pytest.raises(ValueError, match="episodes must be an int >= 1, got 0"):
         pr.run(variants, episodes=0)
+    # per_task: on the task the row "x" runs C4's config instead of its own, as a row of the same
+    # rollout: C4's outcomes; the other rows are untouched
+    two = {"memoryless": MEMORYLESS, "x": TF}
+    over = evaluate(bundle, two, dc.replace(CFG, batch=4), envs={TASK: env}, pack=True, superset=sup,
+                    runners=cache, per_task={TASK: {"x": variants["C4"]}})
+    assert len(cache) == n_compiled
+    assert over["x"][TASK] == direct["C4"] and over["memoryless"][TASK] == direct["memoryless"]
+    for bad, match in (({"two_drawers": {"x": TF}}, r"per_task must map tasks of the run \['stove_toggle'\]"),
+                       ({TASK: {"y": TF}}, r"unknown variants \{'stove_toggle': \['y'\]\}"),
+                       ({TASK: {"x": "C4"}}, r"per_task\['stove_toggle'\]\['x'\] must be a TempoFitConfig, got str")):
+        with pytest.raises(ValueError, match=match):
+            evaluate(bundle, two, CFG, envs={TASK: env}, pack=True, runners=cache, per_task=bad)
 
 
 def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choice(bundle, env, cache, tmp_path):
@@ -167,6 +179,24 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
                      envs={TASK: env}, echo=printed.append, runners=cache)
     assert sr2.score == "success" and "score: success" in printed[0] and len(cache) == n_before + 1
     assert json.loads((tmp_path / "s2" / "search.json").read_text())["score"] == "success"
+    # per task: on a run of one task the task's own search is the joint one, trial for trial, and
+    # its choice runs as the searched row (on the same compile)
+    printed.clear()
+    res3, sr3 = cli_run(dc.replace(args, out_dir=tmp_path / "s3", search_per_task=True), bundle=bundle,
+                        envs={TASK: env}, echo=printed.append, runners=cache)
+    assert list(sr3) == [TASK] and len(cache) == n_before + 1
+    assert sr3[TASK].chosen == sr.chosen and [(t.config, t.per_episode) for t in sr3[TASK].trials] == \
+        [(t.config, t.per_episode) for t in sr.trials]
+    assert res3["searched"][TASK] == res["searched"][TASK]
+    js3 = json.loads((tmp_path / "s3" / "search.json").read_text())
+    assert list(js3) == ["per_task"] and js3["per_task"][TASK]["chosen"] == json.loads(json.dumps(dc.asdict(sr.chosen)))
+    meta3 = json.loads((tmp_path / "s3" / "results.json").read_text())["meta"]["variants"]["searched"]
+    assert meta3["per_task"][TASK] == js3["per_task"][TASK]["chosen"]
+    assert f"Search on `{TASK}`" in printed[0] and "each task with its own choice" in printed[0]
+    with pytest.raises(ValueError, match="search_per_task chooses a config per task in the search; pass --search"):
+        cli_run(dc.replace(args, out_dir=tmp_path / "bad2", search=False, search_per_task=True), bundle=bundle,
+                envs={TASK: env}, echo=print, runners=cache)
+    assert not (tmp_path / "bad2").exists()  # refused before anything is written
 
 
 def test_frame_stacking_variant(bundle, env, cache):

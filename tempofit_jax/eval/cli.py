@@ -87,6 +87,11 @@ class EvaluateArgs:
         for the whole search and the test rows (all layers, the largest C: one compile per
         task, the choice on a GPU) or ``layers``, one per stage and layer set (no row pays for
         memory it does not use: the choice on a CPU; the test rows get their own superset).
+      search_per_task: search each task on its own validation episodes, and run the ``searched``
+        row with each task's own choice on the test seeds (``search.json``: ``{"per_task": {task:
+        search}}``). A policy is deployed on one task at a time, and the memory that helps one
+        task can cost another (session 41: the stove against the buttons). Without it, one config
+        is chosen for all tasks together, as the paper does.
       search_gate: None (each stage takes its best candidate) or α in (0, 1): a stage changes the
         config only if its best candidate beats the incumbent paired on the validation episodes
         (more better than worse, sign test p ≤ α / challengers). The choice for small budgets.
@@ -152,6 +157,7 @@ class EvaluateArgs:
     search_score: Literal["subgoals", "success"] = "subgoals"
     search_superset: Literal["one", "layers"] = "one"
     search_gate: float | None = None
+    search_per_task: bool = False
     gif: bool = False
     devices: int | None = None
     fsdp: int = 1
@@ -211,7 +217,8 @@ def step_limits(args: EvaluateArgs) -> dict[str, dict]:
 
 
 def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: RunnerCache | None = None):
-    """Evaluate, search (optional), write the reports; returns (results, search result or None)."""
+    """Evaluate, search (optional), write the reports; returns (results, search result or None;
+    with ``search_per_task`` {task: search result})."""
     from tqdm.auto import tqdm
 
     from tempofit_jax.eval.bundle import demo_holds, load_bundle
@@ -248,6 +255,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         raise ValueError(f"EvaluateArgs.search_superset must be one of {SUPERSET_MODES}, got {args.search_superset!r}")
     if args.search_episodes is not None and (isinstance(args.search_episodes, bool) or args.search_episodes < 1):
         raise ValueError(f"EvaluateArgs.search_episodes must be an int >= 1 (or None), got {args.search_episodes!r}")
+    if args.search_per_task and not args.search:
+        raise ValueError("EvaluateArgs.search_per_task chooses a config per task in the search; pass --search too")
     pack = args.pack and args.devices is None  # packed evaluation is single-device
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, replan_every=args.replan_every,
@@ -275,18 +284,31 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         start = search_base or TempoFitConfig()
         sup = search_superset(start, depth, caps + (start.capacity,))
     sr = None
+    per_task = None
     if args.search:
         sbar = tqdm(desc="search (validation seeds)", disable=not args.progress)
         scfg = cfg if args.search_episodes is None else dataclasses.replace(cfg, episodes=args.search_episodes)
-        sr = search(bundle, scfg, base=search_base, layer_candidates=layer_windows(depth, args.search_widths),
-                    betas=args.search_betas, capacities=args.search_capacities,
-                    write_strides=args.search_write_every, loads=args.search_loads, envs=envs, runners=runners,
-                    evaluate_fn=functools.partial(evaluate, run_workers=args.run_workers),
-                    progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
-                    score=args.search_score, superset_mode=args.search_superset, gate=args.search_gate)
+
+        def search_on(tasks):
+            return search(bundle, dataclasses.replace(scfg, tasks=tasks), base=search_base,
+                          layer_candidates=layer_windows(depth, args.search_widths),
+                          betas=args.search_betas, capacities=args.search_capacities,
+                          write_strides=args.search_write_every, loads=args.search_loads,
+                          envs={t: envs[t] for t in tasks}, runners=runners,
+                          evaluate_fn=functools.partial(evaluate, run_workers=args.run_workers),
+                          progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
+                          score=args.search_score, superset_mode=args.search_superset, gate=args.search_gate)
+
+        if args.search_per_task:
+            sr = {t: search_on((t,)) for t in cfg.tasks}
+            write_plain_json({"per_task": {t: r.to_json() for t, r in sr.items()}}, out / "search.json")
+            per_task = {t: {"searched": r.chosen} for t, r in sr.items()}
+            variants = {**variants, "searched": sr[cfg.tasks[0]].chosen}  # each task runs its own (per_task)
+        else:
+            sr = search_on(cfg.tasks)
+            write_plain_json(sr.to_json(), out / "search.json")
+            variants = {**variants, "searched": sr.chosen}
         sbar.close()
-        write_plain_json(sr.to_json(), out / "search.json")
-        variants = {**variants, "searched": sr.chosen}
 
     bar = tqdm(total=len(variants) * len(cfg.tasks), desc="evaluate (test seeds)", disable=not args.progress)
     workers = args.compile_workers or (os.cpu_count() or 1)
@@ -303,26 +325,38 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     results = evaluate(bundle, variants, cfg, envs=envs, runners=runners, compile_workers=workers,
                        progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup,
                        on_task=write_partial, on_batch=write_partial,
-                       compile_scope="task" if args.compile_per_task else "all", run_workers=args.run_workers)
+                       compile_scope="task" if args.compile_per_task else "all", run_workers=args.run_workers,
+                       per_task=per_task)
     bar.close()
 
     lines = [markdown_table(results, limits=limits_used), "", "Variants:", ""]
-    lines += [f"- `{n}`: {describe(c, depth)}" for n, c in variants.items()]
+    lines += [f"- `{n}`: " + (describe(c, depth) if per_task is None or n != "searched" else
+                              "per task: " + "; ".join(f"`{t}` {describe(o[n], depth)}" for t, o in per_task.items()))
+              for n, c in variants.items()]
     if cfg.handover:
         lines += ["", handover_summary(results)]
     ctrl = control_summary(results)
     if ctrl:
         lines += ["", ctrl]
-    if sr is not None:
-        lines += ["", f"Search (validation seed base {VAL_SEED}, {len(sr.trials)} configs tried on "
-                  f"{sr.trials[0].n // len(cfg.tasks)} episodes per task, "
-                  f"score: {sr.score}{'' if sr.gate is None else f', gate α = {sr.gate:g}'}) chose "
-                  f"{describe(sr.chosen, depth)}; test-seed results are the `searched` column."]
+    def search_line(r, where, n_tasks):
+        return (f"Search{where} (validation seed base {VAL_SEED}, {len(r.trials)} configs tried on "
+                f"{r.trials[0].n // n_tasks} episodes per task, "
+                f"score: {r.score}{'' if r.gate is None else f', gate α = {r.gate:g}'}) chose "
+                f"{describe(r.chosen, depth)}")
+
+    if isinstance(sr, dict):
+        lines += [""] + [search_line(r, f" on `{t}`", 1) + ";" for t, r in sr.items()]
+        lines += ["test-seed results are the `searched` column, each task with its own choice."]
+    elif sr is not None:
+        lines += ["", search_line(sr, "", len(cfg.tasks)) + "; test-seed results are the `searched` column."]
     text = "\n".join(lines) + "\n"
     echo(text)
     (out / "table.md").write_text(text)
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
-            "variants": {n: {"type": type(c).__name__, **dataclasses.asdict(c)} for n, c in variants.items()},
+            "variants": {n: {"type": type(c).__name__, **dataclasses.asdict(c),
+                             **({} if per_task is None or n != "searched" else
+                                {"per_task": {t: dataclasses.asdict(o[n]) for t, o in per_task.items()}})}
+                         for n, c in variants.items()},
             "eval_config": dataclasses.asdict(cfg), "packed": pack, "max_steps": limits_used,
             "environment": environment}
     write_json(results, out / "results.json", meta=meta)

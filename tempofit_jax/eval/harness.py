@@ -483,7 +483,8 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
              superset: TempoFitConfig | None = None,
              on_task: Callable[[Results], None] | None = None,
              on_batch: Callable[[Results, dict[str, int]], None] | None = None,
-             compile_scope: str = "all", run_workers: int = 1) -> Results:
+             compile_scope: str = "all", run_workers: int = 1,
+             per_task: dict[str, dict[str, TempoFitConfig]] | None = None) -> Results:
     """Every variant on every task of ``cfg``. ``envs``: task -> Env (made from the bundle if
     None). ``progress(label)`` is called after each (variant, task). ``share_memoryless``: run
     memoryless variants on an enabled variant's compiled rollout with wiped memory.
@@ -508,20 +509,40 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
     packed variant, with the tasks done so far plus the running task's first n episodes of
     its packed variants, and ``episodes_done`` = {running task: n}. ``run_workers``: the
     packed batches of a task run up to that many at once in threads (same outcomes;
-    :meth:`PackedTaskRunner.run`)."""
+    :meth:`PackedTaskRunner.run`).
+
+    ``per_task``: {task: {variant: config}}: on that task the variant runs that config instead
+    of ``variants[variant]`` (e.g. a search's choice per task: ``evaluate.py
+    --search-per-task``); packed, it is a row of the task's superset rollout like any other."""
     check_count(run_workers, "evaluate: run_workers")
     envs = {t: bundle.make_env(t) for t in cfg.tasks} if envs is None else envs
     runners = RunnerCache() if runners is None else runners
     if pack:
         cfg = dataclasses.replace(cfg, per_episode_seeds=True)
-    sup, packed_names, rest = (split_packable(variants, bundle.model.depth, superset) if pack
-                               else (None, [], list(variants)))
-    static = {n: variants[n] for n in rest}
-    host = _host_for_memoryless(static) if share_memoryless else None
+    per_task = {} if per_task is None else per_task
+    bad = {t: sorted(set(o) - set(variants)) for t, o in per_task.items()
+           if t not in cfg.tasks or set(o) - set(variants)}
+    if bad:
+        raise ValueError(f"evaluate: per_task must map tasks of the run {list(cfg.tasks)} to variants of "
+                         f"the run {list(variants)}; got tasks / unknown variants {bad}")
+    for t, o in per_task.items():
+        for n, c in o.items():
+            if not isinstance(c, TempoFitConfig):
+                raise ValueError(f"evaluate: per_task[{t!r}][{n!r}] must be a TempoFitConfig, got {type(c).__name__}")
     if compile_scope not in ("all", "task"):
         raise ValueError(f"evaluate: compile_scope must be 'all' or 'task', got {compile_scope!r}")
 
+    def plan(task):
+        """The task's variants (with its overrides), superset, packed names, own rollouts and host."""
+        vt = {**variants, **per_task.get(task, {})}
+        sup, packed_names, rest = (split_packable(vt, bundle.model.depth, superset) if pack
+                                   else (None, [], list(vt)))
+        static = {n: vt[n] for n in rest}
+        host = _host_for_memoryless(static) if share_memoryless else None
+        return vt, sup, packed_names, static, host
+
     def task_runners(task) -> list:
+        _, sup, _, static, host = plan(task)
         need = [runners.get_packed(bundle, envs[task], sup, cfg)] if sup is not None else []
         for tf in static.values():
             r = runners.get(bundle, envs[task], host if (is_memoryless(tf) and host is not None) else tf, cfg)
@@ -535,6 +556,7 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
     for task in cfg.tasks:
         if compile_workers > 1 and compile_scope == "task":
             precompile(task_runners(task), compile_workers)
+        vt, sup, packed_names, static, host = plan(task)
 
         def runner(c):
             return runners.get(bundle, envs[task], c, cfg)
@@ -544,7 +566,7 @@ def evaluate(bundle, variants: dict[str, TempoFitConfig], cfg: EvalConfig, *, en
                 part = {name: {**out[name], **({task: prefix[name]} if name in prefix else {})} for name in variants}
                 on_batch({name: per for name, per in part.items() if per}, {task: n})
 
-            res = runners.get_packed(bundle, envs[task], sup, cfg).run({n: variants[n] for n in packed_names},
+            res = runners.get_packed(bundle, envs[task], sup, cfg).run({n: vt[n] for n in packed_names},
                                                                        seed=cfg.seed, episodes=cfg.episodes,
                                                                        workers=run_workers,
                                                                        on_prefix=None if on_batch is None else prefix_done)
