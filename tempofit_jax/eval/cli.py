@@ -338,6 +338,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     ctrl = control_summary(results)
     if ctrl:
         lines += ["", ctrl]
+
     def search_line(r, where, n_tasks):
         return (f"Search{where} (validation seed base {VAL_SEED}, {len(r.trials)} configs tried on "
                 f"{r.trials[0].n // n_tasks} episodes per task, "
