@@ -193,6 +193,12 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
     meta3 = json.loads((tmp_path / "s3" / "results.json").read_text())["meta"]["variants"]["searched"]
     assert meta3["per_task"][TASK] == js3["per_task"][TASK]["chosen"]
     assert f"Search on `{TASK}`" in printed[0] and "each task with its own choice" in printed[0]
+    # the joint layer x load stage: every window with both sides, no load stage, on the same compile
+    _, sr4 = cli_run(dc.replace(args, out_dir=tmp_path / "s4", search_joint_load=True), bundle=bundle,
+                     envs={TASK: env}, echo=print, runners=cache)
+    lay4 = [t.config for t in sr4.trials if t.stage == "layers"]
+    assert len(cache) == n_before + 1 and "load" not in {t.stage for t in sr4.trials}
+    assert {c.load for c in lay4} == {"kv", "v"} and len(lay4) == 3 * 2  # 3 windows x 2 sides (the start is one)
     with pytest.raises(ValueError, match="search_per_task chooses a config per task in the search; pass --search"):
         cli_run(dc.replace(args, out_dir=tmp_path / "bad2", search=False, search_per_task=True), bundle=bundle,
                 envs={TASK: env}, echo=print, runners=cache)

@@ -375,3 +375,38 @@ def test_the_load_stage_finds_a_side_and_passes_the_gate_only_on_paired_evidence
     for bad in (("q",), ("v", "v"), ("kv", 1)):
         with pytest.raises(ValueError, match=r"search: loads must be distinct values among \('kv', 'v', 'k'\)"):
             search(bundle, cfg, evaluate_fn=None, loads=bad, **kw)  # refused before evaluating
+
+
+def test_the_joint_layer_and_load_stage_finds_what_the_coordinate_search_misses():
+    """Values-only loading helps at the top layers only, where keys and values loading hurts:
+    the coordinate search keeps the default window (its layer stage runs under keys and values)
+    and then finds no better side there; ``joint_load`` tries every window with every side and
+    finds the top window with values only. One config per (window, side), the gate's split over
+    all of them, and no separate load stage."""
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    cfg = EvalConfig(tasks=("stove_toggle",), episodes=20)
+    top, low = (9, 10, 11), (0, 1, 2)
+
+    def f(c):
+        lay = c.resolved_layers(DEPTH)
+        lead = {(top, "v"): 14, (top, "kv"): -1, (top, "k"): -1}.get((lay, c.load), 0)
+        if lead < 0:  # one episode worse than every other config's
+            return tuple([0] + [1] * 19)
+        return tuple([3] * lead + [1] * (20 - lead))
+
+    kw = dict(envs={}, betas=(0.5,), capacities=(8,), write_strides=(1,), layer_candidates=[low, top],
+              evaluate_fn=_per_episode_evaluate(f))
+    coord = search(bundle, cfg, **kw)
+    assert (coord.chosen.layers, coord.chosen.load) == (default_memory_layers(DEPTH), "kv")
+    joint = search(bundle, cfg, joint_load=True, **kw)
+    assert (joint.chosen.layers, joint.chosen.load) == (top, "v")
+    lay = [t for t in joint.trials if t.stage == "layers"]
+    assert "load" not in {t.stage for t in joint.trials}
+    assert {(t.config.layers, t.config.load) for t in lay} == \
+        {(default_memory_layers(DEPTH), "kv")} | {(l, d) for l in (low, top) for d in ("kv", "v", "k")}
+    assert len(lay) == len({t.config for t in lay}) == 7
+    # gated: +14 / -0 passes even split over the 6 challengers; +3 / -0 would not
+    assert search(bundle, cfg, joint_load=True, gate=0.1, **kw).chosen.load == "v"
+    assert sign_test(14, 0) <= 0.1 / 6 < sign_test(3, 0)
+    concat = search(bundle, cfg, joint_load=True, base=TempoFitConfig(injection="concat"), **kw)
+    assert {t.config.load for t in concat.trials} == {"kv"}

@@ -76,6 +76,9 @@ class EvaluateArgs:
       search_loads: what the loading may write into, tried with the chosen layers (its load
         stage): ``kv`` (keys and values, the paper), ``v`` (values only), ``k`` (keys only);
         ``kv`` alone skips the stage.
+      search_joint_load: try every layer window with every load side in the layer stage (three
+        times its rows) instead of choosing the side after the layers: the side can decide which
+        window wins (the stove's 9-11 helps with values only).
       search_episodes: validation episodes per task and candidate (None: ``episodes``). Packed,
         a smaller search budget reuses the test rows' compiled rollout.
       search_base: the config the search starts from, as ``field=value,...`` over TempoFit
@@ -158,6 +161,7 @@ class EvaluateArgs:
     search_superset: Literal["one", "layers"] = "one"
     search_gate: float | None = None
     search_per_task: bool = False
+    search_joint_load: bool = False
     gif: bool = False
     devices: int | None = None
     fsdp: int = 1
@@ -297,7 +301,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                           envs={t: envs[t] for t in tasks}, runners=runners,
                           evaluate_fn=functools.partial(evaluate, run_workers=args.run_workers),
                           progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
-                          score=args.search_score, superset_mode=args.search_superset, gate=args.search_gate)
+                          score=args.search_score, superset_mode=args.search_superset, gate=args.search_gate,
+                          joint_load=args.search_joint_load)
 
         if args.search_per_task:
             sr = {t: search_on((t,)) for t in cfg.tasks}

@@ -13,7 +13,11 @@ The load stage is there since session 41: on the stove toggle's closed loop, loa
 history into the top layers' values alone solved 551 against memoryless's 485 of 1,152 scenes
 (p = 0.0011), and the values carry the plan's steer where keys alone carry none (session 38). A
 base with concatenation writes nothing into the current K/V, so it has no side to choose and
-skips the stage.
+skips the stage. Coordinate-wise, the layers are chosen under the start's side: a window that
+helps only with values loading (the stove's 9-11) may lose the layer stage under keys and
+values and never reach the load stage. ``joint_load=True`` (``--search-joint-load``) tries every
+window with every side in the layer stage instead (three times its rows, still one rollout per
+task packed) and skips the separate load stage.
 
 The stride is searched with C since session 17: on ``two_in_bin`` a memory that spans the task
 (C = 32, k = 4) was the first setting to move the memory task, and the paper's C sweep at k = 1
@@ -195,7 +199,7 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
            envs: dict | None = None, progress=None,
            evaluate_fn=evaluate, runners=None, pack: bool = False,
            superset: TempoFitConfig | None = None, score: str = "subgoals",
-           superset_mode: str = "one", gate: float | None = None) -> SearchResult:
+           superset_mode: str = "one", gate: float | None = None, joint_load: bool = False) -> SearchResult:
     """Coordinate search on validation episodes; see the module docstring.
 
     ``cfg.seed`` is replaced by ``VAL_SEED`` (validation episodes), so the test set is never
@@ -208,7 +212,8 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     ``write_strides``: the strides k of the span stage, each tried with every capacity (``(1,)``:
     the paper's C sweep only). Strides are knobs, so a packed stage is still one rollout per task.
     ``loads``: the sides of the load stage (``LOADS``; ``("kv",)`` or ``()``: the paper's loading
-    only, no load stage). Loads are knobs too.
+    only, no load stage). Loads are knobs too. ``joint_load``: try them with every window in the
+    layer stage instead (module docstring).
     ``gate``: None (each stage takes its best candidate) or α: a stage changes the config only
     on paired evidence (module docstring).
     """
@@ -275,9 +280,13 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
 
     cur = start = dataclasses.replace(base, layers=base.resolved_layers(depth))
     # the start's own layers first: the incumbent of the layer stage, and the winner of ties
-    cur = run_stage("layers", [start] + [dataclasses.replace(cur, layers=l) for l in layer_candidates], start)
-    sides = list(dict.fromkeys((cur.load, *loads)))
-    if cur.injection != "concat" and len(sides) > 1:  # concatenation has no side to choose
+    sides = list(dict.fromkeys((start.load, *loads))) if start.injection != "concat" else [start.load]
+    if joint_load:  # every window with every side (concatenation has no side to choose)
+        windows = [dataclasses.replace(start, layers=l, load=d) for l in layer_candidates for d in sides]
+    else:
+        windows = [dataclasses.replace(start, layers=l) for l in layer_candidates]
+    cur = run_stage("layers", [start] + windows, start)
+    if not joint_load and len(sides) > 1:
         cur = run_stage("load", [dataclasses.replace(cur, load=l) for l in sides], cur)
     cur = run_stage("beta", [dataclasses.replace(cur, beta=b) for b in (cur.beta, *betas)], cur)
     spans = [(cur.capacity, cur.write_every)] + [(c, k) for k in write_strides for c in capacities]
