@@ -288,7 +288,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         start = search_base or TempoFitConfig()
         sup = search_superset(start, depth, caps + (start.capacity,))
     sr = None
-    per_task = None
+    chosen_per_task = None  # {task: the search's choice there}, with search_per_task
     if args.search:
         sbar = tqdm(desc="search (validation seeds)", disable=not args.progress)
         scfg = cfg if args.search_episodes is None else dataclasses.replace(cfg, episodes=args.search_episodes)
@@ -307,7 +307,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         if args.search_per_task:
             sr = {t: search_on((t,)) for t in cfg.tasks}
             write_plain_json({"per_task": {t: r.to_json() for t, r in sr.items()}}, out / "search.json")
-            per_task = {t: {"searched": r.chosen} for t, r in sr.items()}
+            chosen_per_task = {t: r.chosen for t, r in sr.items()}
             variants = {**variants, "searched": sr[cfg.tasks[0]].chosen}  # each task runs its own (per_task)
         else:
             sr = search_on(cfg.tasks)
@@ -331,12 +331,16 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                        progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup,
                        on_task=write_partial, on_batch=write_partial,
                        compile_scope="task" if args.compile_per_task else "all", run_workers=args.run_workers,
-                       per_task=per_task)
+                       per_task=None if chosen_per_task is None else
+                       {t: {"searched": c} for t, c in chosen_per_task.items()})
     bar.close()
 
     lines = [markdown_table(results, limits=limits_used), "", "Variants:", ""]
-    lines += [f"- `{n}`: " + (describe(c, depth) if per_task is None or n != "searched" else
-                              "per task: " + "; ".join(f"`{t}` {describe(o[n], depth)}" for t, o in per_task.items()))
+    def per_task_row(n):  # the searched row of a per-task search runs each task's own choice
+        return chosen_per_task is not None and n == "searched"
+
+    lines += [f"- `{n}`: " + ("per task: " + "; ".join(f"`{t}` {describe(x, depth)}" for t, x in chosen_per_task.items())
+                              if per_task_row(n) else describe(c, depth))
               for n, c in variants.items()]
     if cfg.handover:
         lines += ["", handover_summary(results)]
@@ -360,8 +364,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     (out / "table.md").write_text(text)
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
             "variants": {n: {"type": type(c).__name__, **dataclasses.asdict(c),
-                             **({} if per_task is None or n != "searched" else
-                                {"per_task": {t: dataclasses.asdict(o[n]) for t, o in per_task.items()}})}
+                             **({"per_task": {t: dataclasses.asdict(x) for t, x in chosen_per_task.items()}}
+                                if per_task_row(n) else {})}
                          for n, c in variants.items()},
             "eval_config": dataclasses.asdict(cfg), "packed": pack, "max_steps": limits_used,
             "environment": environment}
