@@ -119,6 +119,20 @@ def test_sign_test_exact():
         sign_test(-1, 2)
 
 
+
+def test_sign_test_past_float_range():
+    """Pooled seed sets give more than 1,023 discordant pairs, where 2.0 ** n overflows: the test
+    must still be exact, checked against a log-space sum of the binomial terms."""
+    def ref(w, l):
+        n, k = w + l, min(w, l)
+        logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2)
+                for i in range(k + 1)]
+        top = max(logs)
+        return min(1.0, 2 * math.exp(top) * sum(math.exp(x - top) for x in logs))
+    for w, l in [(1100, 900), (560, 500), (700, 420), (2000, 2000)]:
+        assert sign_test(w, l) == pytest.approx(ref(w, l), rel=1e-9) == sign_test(l, w)
+    assert sign_test(3000, 0) == 0.0  # 2 ** -2999 lies below the smallest float
+
 def test_markdown_and_plot(tmp_path):
     res = _results()
     md = markdown_table(res)

@@ -43,5 +43,7 @@ def sign_test(wins: int, losses: int) -> float:
     if n == 0:
         return 1.0
     k = min(wins, losses)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    # integer true division: exact counts, correctly rounded, and no float overflow of 2 ** n
+    # (2.0 ** n overflows past n = 1023, which pooled seed sets reach)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / (1 << n)
     return min(1.0, 2.0 * tail)
