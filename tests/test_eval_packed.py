@@ -173,12 +173,18 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
     for i, t in enumerate(sr.trials):
         r = val[f"t{i}"][TASK]
         assert (r.rate, r.mean_length, pooled_subgoal_frac({TASK: r})) == (t.rate, t.mean_length, t.subgoal_frac)
+        assert len(r.decision) == 1 and t.right_frac == float(r.decision[0] == 1)  # the stove records its decision
     # the score is the CLI's to choose; the other one reruns the search on the same compile
     printed.clear()
     _, sr2 = cli_run(dc.replace(args, out_dir=tmp_path / "s2", search_score="success"), bundle=bundle,
                      envs={TASK: env}, echo=printed.append, runners=cache)
     assert sr2.score == "success" and "score: success" in printed[0] and len(cache) == n_before + 1
     assert json.loads((tmp_path / "s2" / "search.json").read_text())["score"] == "success"
+    # the decision score, on the same compile: the gate pairs the right choices themselves
+    _, sr5 = cli_run(dc.replace(args, out_dir=tmp_path / "s5", search_score="decision"), bundle=bundle,
+                     envs={TASK: env}, echo=print, runners=cache)
+    assert sr5.score == "decision" and len(cache) == n_before + 1
+    assert all(t.per_episode == (t.right_frac,) for t in sr5.trials)
     # per task: on a run of one task the task's own search is the joint one, trial for trial, and
     # its choice runs as the searched row (on the same compile)
     printed.clear()

@@ -410,3 +410,52 @@ def test_the_joint_layer_and_load_stage_finds_what_the_coordinate_search_misses(
     assert sign_test(14, 0) <= 0.1 / 6 < sign_test(3, 0)
     concat = search(bundle, cfg, joint_load=True, base=TempoFitConfig(injection="concat"), **kw)
     assert {t.config.load for t in concat.trials} == {"kv"}
+
+
+def test_the_decision_score_chooses_the_memory_s_readout_and_needs_recorded_decisions():
+    """Layers (9, 10, 11) choose right at the memory decision most often but execute no better; (2, 3)
+    meet the most subgoals without a better choice. The decision score must pick the first, the
+    graded score the second; each trial's right share and per-episode scores are recomputed here
+    from the landscape, independently of the search."""
+    rights = {(9, 10, 11): 70, (2, 3): 40}
+    extra = {(2, 3): 1}
+
+    def landscape(c):
+        lay = c.resolved_layers(DEPTH)
+        return rights.get(lay, 50), extra.get(lay, 0)
+
+    def evaluate_fn(bundle, variants, cfg, *, envs=None, runners=None):
+        out = {}
+        for name, c in variants.items():
+            r, g = landscape(c)
+            out[name] = {t: TaskResult(t, (False,) * 100, (50,) * 100, (1 + g,) * 100, 3, (),
+                                       (1,) * r + (-1,) * (90 - r) + (0,) * 10) for t in cfg.tasks}
+        return out
+
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    cfg = EvalConfig(tasks=("stove_toggle", "cup_shell_game"), episodes=4)
+    kw = dict(envs={}, evaluate_fn=evaluate_fn, layer_candidates=[(2, 3), (9, 10, 11), (6, 7)], betas=(),
+              capacities=(), loads=())
+    by_decision = search(bundle, cfg, score="decision", **kw)
+    by_subgoals = search(bundle, cfg, score="subgoals", **kw)
+    assert by_decision.chosen.layers == (9, 10, 11) and by_subgoals.chosen.layers == (2, 3)
+    for t in by_decision.trials:
+        r, _ = landscape(t.config)
+        assert t.right_frac == pytest.approx(r / 100)
+        assert t.per_episode == (1.0,) * r + (0.0,) * (100 - r) + (1.0,) * r + (0.0,) * (100 - r)
+    assert by_decision.to_json()["score"] == "decision"
+    assert by_decision.to_json()["trials"][0]["right_frac"] == pytest.approx(0.5)
+    # gated: 20 more right per task than the start's 50, on the same episodes: 40 wins and no
+    # loss over both tasks, which passes the gate
+    wins, losses, p = paired_gain(next(t for t in by_decision.trials if t.config.layers == (9, 10, 11)),
+                                  by_decision.trials[0])
+    assert (wins, losses) == (40, 0) and p == pytest.approx(sign_test(40, 0))
+    assert search(bundle, cfg, score="decision", gate=0.05, **kw).chosen.layers == (9, 10, 11)
+
+    def undecided(bundle, variants, cfg, *, envs=None, runners=None):
+        return {n: {t: TaskResult(t, (True, False), (10, 10), (3, 1), 3) for t in cfg.tasks} for n in variants}
+
+    with pytest.raises(ValueError, match=r"score='decision'.*\['stove_toggle', 'cup_shell_game'\]"):
+        search(bundle, cfg, envs={}, evaluate_fn=undecided, score="decision")
+    # the other scores do not need decisions; the right share is then not recorded
+    assert search(bundle, cfg, envs={}, evaluate_fn=undecided, betas=(), capacities=()).trials[0].right_frac is None

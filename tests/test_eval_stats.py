@@ -14,7 +14,7 @@ from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 from tempofit_jax.eval.cli import control_summary
 from tempofit_jax.eval.results import TaskResult, paired_subgoals, pooled, results_from_json
 from tempofit_jax.eval.variants import describe, paper_variants, select
-from tempofit_jax.eval.wilson import intervals_overlap, sign_test, wilson_interval
+from tempofit_jax.eval.wilson import format_p, intervals_overlap, sign_test, wilson_interval
 
 
 def _coverage(n, p, z=1.959963984540054):
@@ -120,6 +120,16 @@ def test_sign_test_exact():
 
 
 
+def test_format_p_keeps_small_p_values_visible():
+    assert format_p(0.625) == "0.625" and format_p(1.0) == "1.000" and format_p(0.001) == "0.001"
+    # two-sided, 40 / 0: 2 * 2 ** -40 = 1.8e-12, which must not print as 0.000
+    assert format_p(sign_test(40, 0)) == "1.8e-12" and float(format_p(sign_test(40, 0))) == pytest.approx(2 ** -39, rel=0.02)
+    assert format_p(0.0) == "0.0e+00"
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="format_p"):
+            format_p(bad)
+
+
 def test_sign_test_past_float_range():
     """Pooled seed sets give more than 1,023 discordant pairs, where 2.0 ** n overflows: the test
     must still be exact, checked against a log-space sum of the binomial terms."""
@@ -145,7 +155,7 @@ def test_markdown_and_plot(tmp_path):
     won, lost = paired_successes(res["memoryless"]["stove_toggle"], res["tempofit"]["stove_toggle"])
     m, t = res["memoryless"]["stove_toggle"].success, res["tempofit"]["stove_toggle"].success
     assert (won, lost) == (sum(b and not a for a, b in zip(m, t)), sum(a and not b for a, b in zip(m, t)))
-    assert f"| stove_toggle | +{won} / -{lost} (p = {sign_test(won, lost):.3f}) |" in md
+    assert f"| stove_toggle | +{won} / -{lost} (p = {format_p(sign_test(won, lost))}) |" in md
     bar_plot(res, tmp_path / "bars.png")
     assert (tmp_path / "bars.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -21,7 +21,7 @@ from tempofit_jax.eval.search import (LOADS, SUPERSET_MODES, WRITE_STRIDES, chec
                                      check_write_strides, layer_windows, search, search_superset)
 from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, parse_variant_spec, select
 from tempofit_jax.eval.results import paired_subgoals
-from tempofit_jax.eval.wilson import intervals_overlap, sign_test
+from tempofit_jax.eval.wilson import format_p, intervals_overlap, sign_test
 from tempofit_jax.determinism import enable_deterministic
 from tempofit_jax.train.runinfo import run_environment
 from tempofit_jax.train.runinfo import write_json as write_plain_json
@@ -85,7 +85,9 @@ class EvaluateArgs:
         full (the ``--custom`` syntax without the name), e.g. ``capacity=32,write_every=4`` to
         search layers and β at a long span. None: TempoFit full.
       search_score: what the search maximises on the validation episodes: ``subgoals`` (the
-        mean fraction of ordered subgoals met; ties to success) or ``success`` (pooled success).
+        mean fraction of ordered subgoals met; ties to success), ``success`` (pooled success) or
+        ``decision`` (the share right at the memory decision; with ``--handover``, see
+        ``eval.search``).
       search_superset: with ``pack``, which compiled supersets the search's rows run on: ``one``
         for the whole search and the test rows (all layers, the largest C: one compile per
         task, the choice on a GPU) or ``layers``, one per stage and layer set (no row pays for
@@ -157,7 +159,7 @@ class EvaluateArgs:
     search_loads: tuple[Literal["kv", "v", "k"], ...] = LOADS
     search_episodes: int | None = None
     search_base: str | None = None
-    search_score: Literal["subgoals", "success"] = "subgoals"
+    search_score: Literal["subgoals", "success", "decision"] = "subgoals"
     search_superset: Literal["one", "layers"] = "one"
     search_gate: float | None = None
     search_per_task: bool = False
@@ -189,7 +191,7 @@ def control_summary(results, a: str = "memoryless", b: str = "tempofit", task: s
         judged = ("memory costs progress there" if fewer > more and p < 0.05 else
                   "memory helps progress there" if more > fewer and p < 0.05 else "no significant difference")
         line += (f"; subgoals, paired: {b} ahead in {more}, behind in {fewer} episodes "
-                 f"(sign test p = {p:.3f}): {judged}")
+                 f"(sign test p = {format_p(p)}): {judged}")
     return line + "."
 
 

@@ -10,7 +10,7 @@ import numpy as np
 from tempofit_jax.convert.atomic import atomic_path
 from tempofit_jax.eval.results import (Results, failure_split, paired_decisions, paired_subgoals, paired_successes,
                                       pooled, results_to_json)
-from tempofit_jax.eval.wilson import sign_test
+from tempofit_jax.eval.wilson import format_p, sign_test
 
 
 def _cell(r) -> str:
@@ -29,7 +29,7 @@ def _paired_table(results: Results, tasks: list[str], pair, caption: str) -> str
         for v in others:
             pairs = [pair(results[base][x], results[v][x]) for x in (tasks if t == "all" else [t])]
             plus, minus = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
-            cells.append(f"+{plus} / -{minus} (p = {sign_test(plus, minus):.3f})")
+            cells.append(f"+{plus} / -{minus} (p = {format_p(sign_test(plus, minus))})")
         out.append(f"| {'**all**' if t == 'all' else t} | " + " | ".join(cells) + " |\n")
     return "".join(out)
 

@@ -33,6 +33,16 @@ The score of a config (``score``):
   episode and subgoal.
 * ``"success"``: pooled success over the validation episodes; ties go to the shorter mean
   episode.
+* ``"decision"``: the share of validation episodes that chose right at the task's memory
+  decision (``Task.decision``; wrong and never decided both count 0); ties go to the graded
+  score, then success, then the shorter episode. It is the memory's own readout: the choice the
+  frame alone cannot make. Session 42 measured why it is worth having. On the stove toggle from
+  the handover, over 2,688 scenes, the right choices split +507 / -269 (p = 1e-17) where the
+  successes split +545 / -369 (p = 6e-9). A 48-episode validation set thus resolves a memory
+  that the success or graded score buries in the reach-and-press noise after the decision. It
+  measures the choice, not what the policy makes of it: loading without norm preservation chose
+  right more often (+84 / -55) and solved no more (+84 / -81). Run it from ``--handover``, so that
+  every episode reaches the decision, and read the test rows' successes.
 
 Remaining ties go to the earlier candidate, so the start wins a tie (the layer stage runs the
 start's own layers first, whether or not they are among the windows).
@@ -43,9 +53,9 @@ candidate, however small its lead. On a small validation budget that choice is m
 chosen lost on the test scenes to the one it replaced). With a gate, the stage's best candidate
 replaces the incumbent (the start in the layer stage, the previous stage's choice after it)
 only if it beats the incumbent *paired on the same validation episodes*: more episodes better
-than worse (by subgoals met, or by success with ``score="success"``), with a two-sided exact
-sign test p ≤ α / m, m the stage's challengers (Bonferroni: the chance that noise alone moves a
-stage is at most α). Every trial keeps its per-episode scores (``Trial.per_episode``, in
+than worse (by subgoals met, by success with ``score="success"``, by the right choice with
+``score="decision"``), with a two-sided exact sign test p ≤ α / m, m the stage's challengers
+(Bonferroni: the chance that noise alone moves a stage is at most α). Every trial keeps its per-episode scores (``Trial.per_episode``, in
 ``search.json``), so any gate can be applied to a finished search afterwards.
 
 Packed (``pack=True``), the candidates run as rows of compiled superset rollouts
@@ -67,6 +77,8 @@ differs.
 from __future__ import annotations
 
 import dataclasses
+
+import numpy as np
 
 from tempofit_jax.config import TempoFitConfig, default_memory_layers
 from tempofit_jax.eval.harness import EvalConfig, VAL_SEED, evaluate
@@ -109,16 +121,17 @@ class Trial:
     mean_length: float
     n: int
     subgoal_frac: float | None = None
-    # the per-episode score the gate pairs (fraction of subgoals met, or 1 / 0 success), the
-    # episodes of every task in task order
+    # the per-episode score the gate pairs (fraction of subgoals met, 1 / 0 success, or 1 / 0 right
+    # at the memory decision), the episodes of every task in task order
     per_episode: tuple[float, ...] = ()
+    right_frac: float | None = None  # share of episodes right at the memory decision (None: not recorded)
 
 
 @dataclasses.dataclass(frozen=True)
 class SearchResult:
     chosen: TempoFitConfig
     trials: tuple[Trial, ...]
-    score: str  # "subgoals" or "success": what chose it (SCORES)
+    score: str  # "subgoals", "success" or "decision": what chose it (SCORES)
     base: TempoFitConfig  # where the search started (its layers resolved)
     gate: float | None = None  # the sign-test level a stage's change had to pass (None: argmax)
 
@@ -126,17 +139,20 @@ class SearchResult:
         return {"chosen": dataclasses.asdict(self.chosen), "score": self.score,
                 "base": dataclasses.asdict(self.base), "gate": self.gate,
                 "trials": [{"stage": t.stage, "config": dataclasses.asdict(t.config), "rate": t.rate,
-                            "subgoal_frac": t.subgoal_frac, "mean_length": t.mean_length, "episodes": t.n,
+                            "subgoal_frac": t.subgoal_frac, "right_frac": t.right_frac,
+                            "mean_length": t.mean_length, "episodes": t.n,
                             "per_episode": list(t.per_episode)}
                            for t in self.trials]}
 
 
-SCORES = ("subgoals", "success")
+SCORES = ("subgoals", "success", "decision")
 
 
 def _rank_key(score: str):
     if score == "success":
         return lambda t: (-t.rate, t.mean_length)
+    if score == "decision":
+        return lambda t: (-t.right_frac, -(t.subgoal_frac or 0.0), -t.rate, t.mean_length)
     return lambda t: (-t.subgoal_frac, -t.rate, t.mean_length)
 
 
@@ -208,7 +224,7 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     ``pack``: evaluate each stage's candidates together as rows of superset rollouts:
     ``superset_mode="one"`` one for the whole search (``superset``, default
     :func:`search_superset`), ``"layers"`` one per stage and layer set (module docstring).
-    ``score``: ``"subgoals"`` or ``"success"`` (module docstring).
+    ``score``: ``"subgoals"``, ``"success"`` or ``"decision"`` (module docstring).
     ``write_strides``: the strides k of the span stage, each tried with every capacity (``(1,)``:
     the paper's C sweep only). Strides are knobs, so a packed stage is still one rollout per task.
     ``loads``: the sides of the load stage (``LOADS``; ``("kv",)`` or ``()``: the paper's loading
@@ -245,14 +261,22 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
             missing = [t for t, r in res.items() if not r.subgoals]
             raise ValueError(f"search(score='subgoals'): the evaluation of {c} recorded no per-episode "
                              f"subgoals for task(s) {missing}; use score='success'")
+        undecided = [t for t, r in res.items() if not r.decision]
+        if score == "decision" and undecided:
+            raise ValueError(f"search(score='decision'): the evaluation of {c} recorded no per-episode "
+                             f"memory decisions for task(s) {undecided} (a task without Task.decision); "
+                             f"use score='subgoals' or 'success'")
+        right = None if undecided else float(np.mean([d == 1 for r in res.values() for d in r.decision]))
         if score == "subgoals":
             per_ep = tuple(g / r.n_subgoals for r in res.values() for g in r.subgoals)
+        elif score == "decision":
+            per_ep = tuple(float(d == 1) for r in res.values() for d in r.decision)
         else:
             per_ep = tuple(float(x) for r in res.values() for x in r.success)
-        cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n, frac, per_ep)
+        cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n, frac, per_ep, right)
         trials.append(cache[c])
         if progress is not None:
-            graded = "" if frac is None else f", subgoals {frac:.3f}"
+            graded = ("" if frac is None else f", subgoals {frac:.3f}") + ("" if right is None else f", right {right:.3f}")
             stride = "" if c.write_every == 1 else f" k={c.write_every}"
             side = "" if c.load == "kv" else f" load={c.load}"
             progress(f"{stage}: {c.layers}{side} β={c.beta:g} C={c.capacity}{stride} -> "

@@ -47,3 +47,11 @@ def sign_test(wins: int, losses: int) -> float:
     # (2.0 ** n overflows past n = 1023, which pooled seed sets reach)
     tail = sum(math.comb(n, i) for i in range(k + 1)) / (1 << n)
     return min(1.0, 2.0 * tail)
+
+
+def format_p(p: float) -> str:
+    """A p-value for tables: three decimals down to 0.001, below that two significant digits in
+    exponent form, so a pooled run's 6.4e-09 does not read as 0.000."""
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"format_p: p must lie in [0, 1], got {p!r}")
+    return f"{p:.3f}" if p >= 0.001 else f"{p:.1e}"
