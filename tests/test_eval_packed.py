@@ -130,7 +130,12 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
                        ({"search_write_every": (1, 0)}, "write_strides must be ints >= 1"),
                        ({"search_loads": ("v", "v")}, r"search_loads: loads must be distinct values"),
                        ({"search_gate": 1.5}, r"search_gate: gate must be None or a number in \(0, 1\), got 1.5"),
-                       ({"search_superset": "all"}, r"search_superset must be one of \('one', 'layers'\), got 'all'")):
+                       ({"search_superset": "all"}, r"search_superset must be one of \('one', 'layers'\), got 'all'"),
+                       ({"gif": True, "gif_variant": "hi32v"}, r"gif_variant='hi32v'; the row\(s\) \['hi32v'\] are not"),
+                       ({"gif": True, "variants": ("tempofit",)}, r"the row\(s\) \['memoryless'\] are not in this run"),
+                       ({"gif": True, "gif_variant": "memoryless"}, "gif_variant='memoryless' has no memory"),
+                       ({"gif": True, "variants": ("memoryless", "framestack_2"), "gif_variant": "framestack_2"},
+                        "is frame stacking")):
         with pytest.raises(ValueError, match=match):  # refused before anything compiles or is written
             cli_run(dc.replace(args, out_dir=tmp_path / "bad", **bad), bundle=bundle, envs={TASK: env},
                     echo=print, runners=cache)

@@ -19,7 +19,8 @@ from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCac
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 from tempofit_jax.eval.search import (LOADS, SUPERSET_MODES, WRITE_STRIDES, check_gate, check_loads,
                                      check_write_strides, layer_windows, search, search_superset)
-from tempofit_jax.eval.variants import BETAS, CAPACITIES, all_variants, describe, parse_variant_spec, select
+from tempofit_jax.eval.variants import (BETAS, CAPACITIES, FrameStacking, all_variants, describe, parse_variant_spec,
+                                        select)
 from tempofit_jax.eval.results import paired_subgoals
 from tempofit_jax.eval.wilson import format_p, intervals_overlap, sign_test
 from tempofit_jax.determinism import enable_deterministic
@@ -104,7 +105,12 @@ class EvaluateArgs:
         must be a multiple of it. Multi-host: ``jax.distributed`` is initialized from the standard
         env vars (``tempofit_jax.sharding.initialize_distributed``).
       fsdp: split the params over this many of those devices (1: replicated).
-      gif: write ``episode.gif`` (memoryless vs tempofit, the first episode where they differ).
+      gif: write ``episode.gif``: memoryless above ``gif_variant`` on the first test episode that
+        only ``gif_variant`` solved (per task in order; none written when no task has one).
+      gif_variant: the row the GIF shows against memoryless: ``tempofit`` (the default), a
+        ``--custom`` name or ``searched``; both rows must be in the run. It is replayed alone.
+        A packed row replayed alone runs another program, so the replay's outcome can differ from
+        the row's (each clip's label says how its replay ended).
       progress: progress bar.
       compile_workers: threads compiling the (variant, task) rollouts up front (0 = one per CPU
         core; 1 = compile each on first use).
@@ -165,6 +171,7 @@ class EvaluateArgs:
     search_per_task: bool = False
     search_joint_load: bool = False
     gif: bool = False
+    gif_variant: str = "tempofit"
     devices: int | None = None
     fsdp: int = 1
     progress: bool = True
@@ -263,6 +270,19 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         raise ValueError(f"EvaluateArgs.search_episodes must be an int >= 1 (or None), got {args.search_episodes!r}")
     if args.search_per_task and not args.search:
         raise ValueError("EvaluateArgs.search_per_task chooses a config per task in the search; pass --search too")
+    if args.gif:  # memoryless against a row with memory, both in this run
+        rows = list(variants) + (["searched"] if args.search else [])
+        missing = [n for n in dict.fromkeys(("memoryless", args.gif_variant)) if n not in rows]
+        if missing:
+            raise ValueError(f"EvaluateArgs.gif shows memoryless against gif_variant={args.gif_variant!r}; "
+                             f"the row(s) {missing} are not in this run (rows: {rows})")
+        row = variants.get(args.gif_variant)  # None: the searched row, which always has memory
+        if isinstance(row, FrameStacking):
+            raise ValueError(f"EvaluateArgs.gif_variant={args.gif_variant!r} is frame stacking; the GIF replays "
+                             f"a TempoFit row against the same row with its memory wiped, so give a TempoFit row")
+        if row is not None and not row.enabled:
+            raise ValueError(f"EvaluateArgs.gif_variant={args.gif_variant!r} has no memory; give a row with memory "
+                             f"(rows: {rows})")
     pack = args.pack and args.devices is None  # packed evaluation is single-device
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, replan_every=args.replan_every,
@@ -374,16 +394,18 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png")
 
-    if args.gif and "memoryless" in results and "tempofit" in results:
+    if args.gif:
+        g = args.gif_variant
         for task in cfg.tasks:
-            e = first_disagreement(results["memoryless"][task].success, results["tempofit"][task].success)
+            e = first_disagreement(results["memoryless"][task].success, results[g][task].success)
             if e is None:
                 continue
-            r = runners.get(bundle, envs[task], variants["tempofit"], cfg)
+            row = chosen_per_task[task] if per_task_row(g) else variants[g]
+            r = runners.get(bundle, envs[task], row, cfg)
             res_ml, ml = r.run(wipe=True, record_episode=e, seed=cfg.seed)
             res_tf, tf = r.run(record_episode=e, seed=cfg.seed)
             lab = lambda name, res: f"{name} {'OK' if res.success[e] else 'FAIL'}"  # as replayed
-            write_comparison_gif({lab("memoryless", res_ml): ml, lab("tempofit", res_tf): tf}, out / "episode.gif")
-            echo(f"GIF: {out / 'episode.gif'} ({task}, episode {e})")
+            write_comparison_gif({lab("memoryless", res_ml): ml, lab(g, res_tf): tf}, out / "episode.gif")
+            echo(f"GIF: {out / 'episode.gif'} ({task}, episode {e}, memoryless against `{g}`)")
             break
     return results, sr
