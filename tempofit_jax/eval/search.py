@@ -38,8 +38,8 @@ The score of a config (``score``):
   score, then success, then the shorter episode. It is the memory's own readout: the choice the
   frame alone cannot make. Session 42 measured why it is worth having. On the stove toggle from
   the handover, over 2,688 scenes, the right choices split +507 / -269 (p = 1e-17) where the
-  successes split +545 / -369 (p = 6e-9). A 48-episode validation set thus resolves a memory
-  that the success or graded score buries in the reach-and-press noise after the decision. It
+  successes split +545 / -369 (p = 6e-9): the paired choice sees the same memory on fewer
+  validation episodes, since the reach and press after the decision add noise to the success. It
   measures the choice, not what the policy makes of it: loading without norm preservation chose
   right more often (+84 / -55) and solved no more (+84 / -81). Run it from ``--handover``, so that
   every episode reaches the decision, and read the test rows' successes.
