@@ -13,7 +13,9 @@ episodes are pooled (``eval.merge.compare_seed_sets``) so the tests count all of
 
 Prints a markdown table, and where both runs record their step limits a second one of how the
 failures ended (timed out, or ended early by the task's failure condition, paired) and a third of
-how far the early endings got (at most k subgoals met, paired); ``--out`` also writes them as JSON.
+how far the early endings got (at most k subgoals met, paired); where both record the memory
+decision (tasks with ``Task.decision``), one of the right choices there, paired; ``--out`` also
+writes them as JSON.
 """
 
 import dataclasses
@@ -21,8 +23,8 @@ from pathlib import Path
 
 import tyro
 
-from tempofit_jax.eval.merge import (compare_seed_sets, comparison_table, early_stage_table, failure_table,
-                                     read_results)
+from tempofit_jax.eval.merge import (compare_seed_sets, comparison_table, decision_table, early_stage_table,
+                                     failure_table, read_results)
 from tempofit_jax.train.runinfo import write_json
 
 
@@ -54,6 +56,10 @@ def main(args: CompareArgs) -> None:
     if len(pairs) > 1:
         print(f"{len(pairs)} seed sets pooled (seed bases {seeds})\n")
     print(comparison_table(rows, *args.names))
+    decided = decision_table(rows, *args.names)
+    if decided:  # both runs recorded the memory decision (Task.decision)
+        print("\nAt the memory decision: episodes that chose right, paired\n")
+        print(decided)
     modes = failure_table(rows, *args.names)
     if modes:  # both runs recorded their step limits: how the failures ended
         print("\nFailures: timed out (ran to the step limit) or ended early (the task's failure condition)\n")
@@ -68,7 +74,8 @@ def main(args: CompareArgs) -> None:
                     "more": r["more"], "fewer": r["fewer"], "p": r["p"],
                     "won": r["won"], "lost": r["lost"], "p_success": r["p_success"],
                     **{k: r[k] for k in ("base_subgoal_frac", "other_subgoal_frac", "timeouts", "early",
-                                         "early_more", "early_fewer", "p_early", "early_upto") if k in r}}
+                                         "early_more", "early_fewer", "p_early", "early_upto", "right",
+                                         "right_more", "right_fewer", "p_right", "decision_tasks") if k in r}}
         one = len(pairs) == 1
         write_json({"base": str(pairs[0][0]) if one else [str(b) for b, _ in pairs],
                     "other": str(pairs[0][1]) if one else [str(o) for _, o in pairs],

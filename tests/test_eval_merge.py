@@ -324,3 +324,40 @@ def test_failure_modes_split_timeouts_from_early_endings():
         failure_split(r0, 40)
     with pytest.raises(ValueError, match="limit must be an int >= 1, got 0"):
         failure_split(r0, 0)
+
+
+def test_compare_runs_pairs_the_memory_decision_across_seed_sets():
+    """Where both runs record per-episode decisions (1 right, -1 wrong, 0 none), the rows carry
+    each run's right choices and the paired split of right choices (numpy on the concatenated
+    sets); a task without decisions gets none and stays out of the pooled line; the table
+    prints them and is empty when no task recorded a decision."""
+    import numpy as np
+
+    from tempofit_jax.eval.merge import compare_seed_sets, decision_table
+
+    rng = np.random.default_rng(5)
+    seeds = (40000, 41000)
+    d = {s: rng.integers(-1, 2, (2, 7 + i)) for i, s in enumerate(seeds)}  # seed -> [run, episode]
+
+    def cell(dec):
+        return TaskResult("stove_toggle", tuple(x == 1 for x in dec), tuple(5 for _ in dec),
+                          tuple(int(x == 1) for x in dec), 1, decision=tuple(int(x) for x in dec))
+
+    pairs = [(_run({"memoryless": {"stove_toggle": cell(d[s][0]), "two_drawers": _g("two_drawers", [3, 1])}}, s),
+              _run({"memoryless": {"stove_toggle": cell(d[s][1]), "two_drawers": _g("two_drawers", [0, 2])}}, s))
+             for s in seeds]
+    rows, _ = compare_seed_sets(pairs)
+    a = np.concatenate([d[s][0] for s in seeds]) == 1
+    b = np.concatenate([d[s][1] for s in seeds]) == 1
+    stove, drawers, every = rows
+    assert stove["right"] == (int(a.sum()), int(b.sum()))
+    assert (stove["right_more"], stove["right_fewer"]) == (int((b & ~a).sum()), int((a & ~b).sum()))
+    assert stove["p_right"] == pytest.approx(_brute_sign_p(stove["right_more"], stove["right_fewer"]))
+    assert "right" not in drawers
+    assert every["decision_tasks"] == ["stove_toggle"] and every["right"] == stove["right"]
+    assert (every["right_more"], every["right_fewer"]) == (stove["right_more"], stove["right_fewer"])
+    table = decision_table(rows, "ml", "tf")
+    assert f"| stove_toggle | {int(a.sum())} / {len(a)} | {int(b.sum())} / {len(b)} |" in table
+    assert "two_drawers" not in table and "all (stove_toggle)" in table
+    plain = [{k: v for k, v in r.items() if k not in ("right", "right_more", "right_fewer", "p_right")} for r in rows]
+    assert decision_table(plain) == ""

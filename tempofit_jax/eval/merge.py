@@ -109,9 +109,12 @@ def compare_runs(base: tuple[Results, dict], other: tuple[Results, dict], *, var
     "fewer": episodes where the other run met more / fewer subgoals; "won" / "lost": episodes only
     the other / only the base run solved), the last with task "all" (episodes of every task
     pooled; its "base_subgoal_frac" / "other_subgoal_frac" are the mean of the tasks'
-    fractions).
+    fractions). Where both runs record the memory decision (``TaskResult.decision``) a row also
+    has "right" (each run's episodes that chose right there), "right_more" / "right_fewer"
+    (only the other / only the base chose right) and "p_right"; the "all" row sums the tasks
+    that have them.
     """
-    from tempofit_jax.eval.results import paired_subgoals, paired_successes, pooled
+    from tempofit_jax.eval.results import paired_decisions, paired_subgoals, paired_successes, pooled
     from tempofit_jax.eval.wilson import sign_test
 
     (rb, mb), (ro, mo) = base, other
@@ -130,6 +133,10 @@ def compare_runs(base: tuple[Results, dict], other: tuple[Results, dict], *, var
         more_all, fewer_all, won_all, lost_all = more_all + more, fewer_all + fewer, won_all + won, lost_all + lost
         rows.append({"task": t, "base": tb[t], "other": to[t], "more": more, "fewer": fewer,
                      "p": sign_test(more, fewer), "won": won, "lost": lost, "p_success": sign_test(won, lost)})
+        if tb[t].decision and to[t].decision:
+            up, down = paired_decisions(tb[t], to[t])
+            rows[-1].update({"right": (tb[t].decisions[0], to[t].decisions[0]), "right_more": up,
+                             "right_fewer": down, "p_right": sign_test(up, down)})
         if modes:
             splits[t] = (failure_split(tb[t], int(lim_b[t])), failure_split(to[t], int(lim_o[t])))
             rows[-1].update(_failure_modes(*splits[t]))
@@ -141,6 +148,12 @@ def compare_runs(base: tuple[Results, dict], other: tuple[Results, dict], *, var
                  "p_success": sign_test(won_all, lost_all),
                  "base_subgoal_frac": sum(tb[t].subgoal_frac for t in tasks) / len(tasks),
                  "other_subgoal_frac": sum(to[t].subgoal_frac for t in tasks) / len(tasks)})
+    decided = [r for r in rows[:-1] if "right" in r]
+    if decided:
+        up, down = sum(r["right_more"] for r in decided), sum(r["right_fewer"] for r in decided)
+        rows[-1].update({"right": (sum(r["right"][0] for r in decided), sum(r["right"][1] for r in decided)),
+                         "right_more": up, "right_fewer": down, "p_right": sign_test(up, down),
+                         "decision_tasks": [r["task"] for r in decided]})
     if modes:
         cat = lambda i, j: np.concatenate([splits[t][i][j] for t in tasks])  # noqa: E731
         rows[-1].update(_failure_modes((cat(0, 0), cat(0, 1)), (cat(1, 0), cat(1, 1))))
@@ -206,6 +219,25 @@ def failure_table(rows: list[dict], base_name: str = "base", other_name: str = "
         out.append(f"| {r['task']} | {b.successes} / {r['timeouts'][0]} / {r['early'][0]} | {o.successes} / "
                    f"{r['timeouts'][1]} / {r['early'][1]} | +{r['early_more']} / −{r['early_fewer']} "
                    f"({r['p_early']:.3g}) |")
+    return "\n".join(out)
+
+
+def decision_table(rows: list[dict], base_name: str = "base", other_name: str = "other") -> str:
+    """Markdown table of the memory decision in :func:`compare_runs` rows (tasks whose runs both
+    recorded it; empty when none did): each run's right choices out of its episodes and the
+    paired split. The "all" line pools the tasks listed in it."""
+    from tempofit_jax.eval.wilson import format_p
+
+    lines = [r for r in rows if "right" in r]
+    if not lines:
+        return ""
+    out = [f"| task | right, {base_name} | right, {other_name} | paired (only {other_name} / only {base_name}, p) |",
+           "|---|---|---|---|"]
+    for r in lines:
+        name = r["task"] if r["task"] != "all" else f"all ({', '.join(r['decision_tasks'])})"
+        n = r["base"].n if r["task"] != "all" else sum(x["base"].n for x in lines if x["task"] != "all")
+        out.append(f"| {name} | {r['right'][0]} / {n} | {r['right'][1]} / {n} | "
+                   f"+{r['right_more']} / −{r['right_fewer']} ({format_p(r['p_right'])}) |")
     return "\n".join(out)
 
 
