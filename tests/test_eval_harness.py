@@ -111,8 +111,15 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path, monkeypatch):
                             episodes=2, batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every,
                             progress=False, pack=False, deterministic=False)  # this process has computed
     # the CLI's rows are the same configs: no new compile, the same outcomes
-    cli_res, _ = cli_run(cli_args, bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
+    cli_res, _ = cli_run(dataclasses.replace(cli_args, gif=True), bundle=bundle, envs={TASK: env},
+                         echo=printed.append, runners=cache)
     assert "| stove_toggle |" in printed[0] and (tmp_path / "cli" / "success.png").exists()
+    # --gif: the file when an episode only TempoFit solved, else a line that says none was written
+    if first_disagreement(cli_res["memoryless"][TASK].success, cli_res["tempofit"][TASK].success) is None:
+        assert not (tmp_path / "cli" / "episode.gif").exists()
+        assert any(p.startswith("GIF: none written: no test episode that only `tempofit` solved") for p in printed)
+    else:
+        assert (tmp_path / "cli" / "episode.gif").stat().st_size > 0
     assert cli_res["memoryless"][TASK] == res["memoryless"][TASK] and cli_res["tempofit"][TASK] == res["tf"][TASK]
     assert "Markovian control" not in printed[0]  # the control task was not run
     meta = json.loads((tmp_path / "cli" / "results.json").read_text())["meta"]

@@ -408,4 +408,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
             write_comparison_gif({lab("memoryless", res_ml): ml, lab(g, res_tf): tf}, out / "episode.gif")
             echo(f"GIF: {out / 'episode.gif'} ({task}, episode {e}, memoryless against `{g}`)")
             break
+        else:  # asked for and not written: say so rather than leave the user looking for the file
+            echo(f"GIF: none written: no test episode that only `{g}` solved against memoryless "
+                 f"({args.episodes} per task of {', '.join(cfg.tasks)}; more episodes may give one)")
     return results, sr
