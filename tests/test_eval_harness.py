@@ -94,7 +94,8 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path, monkeypatch):
     # episode 0) as recorded alone
     from tempofit_jax.eval.gif import first_disagreement
     assert len(calls) == 2 and all(kw["record_all"] for kw in calls)
-    e = first_disagreement(out["memoryless"][TASK].success, out["tempofit"][TASK].success) or 0
+    ml_r, tf_r = out["memoryless"][TASK], out["tempofit"][TASK]
+    e = first_disagreement(ml_r.success, tf_r.success, ml_r.decision, tf_r.decision) or 0
     r = cache.get(bundle, env, TF, CFG)
     (gif,) = clips
     for (label, got), wipe in zip(gif.items(), (True, False)):
@@ -115,7 +116,8 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path, monkeypatch):
                          echo=printed.append, runners=cache)
     assert "| stove_toggle |" in printed[0] and (tmp_path / "cli" / "success.png").exists()
     # --gif: the file when an episode only TempoFit solved, else a line that says none was written
-    if first_disagreement(cli_res["memoryless"][TASK].success, cli_res["tempofit"][TASK].success) is None:
+    ml_r, tf_r = cli_res["memoryless"][TASK], cli_res["tempofit"][TASK]
+    if first_disagreement(ml_r.success, tf_r.success, ml_r.decision, tf_r.decision) is None:
         assert not (tmp_path / "cli" / "episode.gif").exists()
         assert any(p.startswith("GIF: none written: no test episode that only `tempofit` solved") for p in printed)
     else:

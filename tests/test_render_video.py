@@ -176,3 +176,23 @@ def test_draw_text_scale_size_and_errors():
         video.draw_text(img, "a@b")
     with pytest.raises(ValueError, match="does not fit"):
         video.draw_text(img, "TOO LONG A LABEL")
+
+
+def test_the_gif_episode_prefers_the_one_the_memory_chose_right():
+    """first_disagreement: the first episode a fails and b solves; with decisions recorded, the
+    first of those where b chose right and a wrong comes first; length mismatches are refused."""
+    import pytest
+
+    from tempofit_jax.eval.gif import first_disagreement
+
+    a, b = (True, False, False, False, False), (True, True, False, True, True)
+    assert first_disagreement(a, b) == 1
+    assert first_disagreement(a, a) is None
+    # episode 1: both chose wrong first (b recovered); episode 3: b right, a wrong -> shown
+    assert first_disagreement(a, b, (1, -1, 0, -1, -1), (1, -1, 0, 1, 1)) == 3
+    assert first_disagreement(a, b, (1, -1, 0, 0, 0), (1, -1, 0, 1, 1)) == 1  # no such pair: the first win
+    assert first_disagreement(a, b, (), (1, -1, 0, 1, 1)) == 1  # one side unrecorded: success only
+    with pytest.raises(ValueError, match="b_success has 4 episodes, a_success 5"):
+        first_disagreement(a, b[:4])
+    with pytest.raises(ValueError, match="a_decision has 2 episodes"):
+        first_disagreement(a, b, (1, 1), (1, -1, 0, 1, 1))

@@ -106,7 +106,9 @@ class EvaluateArgs:
         env vars (``tempofit_jax.sharding.initialize_distributed``).
       fsdp: split the params over this many of those devices (1: replicated).
       gif: write ``episode.gif``: memoryless above ``gif_variant`` on the first test episode that
-        only ``gif_variant`` solved (per task in order; none written when no task has one).
+        only ``gif_variant`` solved, preferring one where it chose right at the task's memory
+        decision and memoryless wrong (per task in order; none written, and said so, when no task
+        has one).
       gif_variant: the row the GIF shows against memoryless: ``tempofit`` (the default), a
         ``--custom`` name or ``searched``; both rows must be in the run. It is replayed alone.
         A packed row replayed alone runs another program, so the replay's outcome can differ from
@@ -397,7 +399,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     if args.gif:
         g = args.gif_variant
         for task in cfg.tasks:
-            e = first_disagreement(results["memoryless"][task].success, results[g][task].success)
+            ml_r, g_r = results["memoryless"][task], results[g][task]
+            e = first_disagreement(ml_r.success, g_r.success, ml_r.decision, g_r.decision)
             if e is None:
                 continue
             row = chosen_per_task[task] if per_task_row(g) else variants[g]

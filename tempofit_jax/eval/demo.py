@@ -116,7 +116,7 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
             del runs
             if args.gif and pick is None:
                 res_ml, res_tf = results["memoryless"][task], results["tempofit"][task]
-                e = first_disagreement(res_ml.success, res_tf.success)
+                e = first_disagreement(res_ml.success, res_tf.success, res_ml.decision, res_tf.decision)
                 if e is not None:
                     pick = (task, e, {lab("memoryless", res_ml, e): ml[e], lab("tempofit", res_tf, e): tf[e]})
                 elif task == amb[0]:

@@ -38,9 +38,21 @@ def write_comparison_gif(clips: dict[str, dict[str, np.ndarray]], path: str | os
     return save_gif(frames, path, fps=fps)
 
 
-def first_disagreement(a_success, b_success) -> int | None:
-    """Index of the first episode that variant a fails and variant b solves (None if none)."""
-    for i, (sa, sb) in enumerate(zip(a_success, b_success)):
-        if not sa and sb:
-            return i
-    return None
+def first_disagreement(a_success, b_success, a_decision=(), b_decision=()) -> int | None:
+    """Index of the first episode that variant a fails and variant b solves (None if none).
+
+    With both runs' per-episode memory decisions (``TaskResult.decision``: 1 right, -1 wrong,
+    0 none) the first such episode where b chose right at the decision and a wrong comes first:
+    the episode that shows what the memory is for, rather than one b won after choosing wrong
+    too. Without one, the first episode a fails and b solves. Refused: arrays of other lengths.
+    """
+    n = len(a_success)
+    for name, x in (("b_success", b_success), ("a_decision", a_decision), ("b_decision", b_decision)):
+        if len(x) not in ((n, 0) if "decision" in name else (n,)):
+            raise ValueError(f"first_disagreement: {name} has {len(x)} episodes, a_success {n}")
+    won = [i for i, (sa, sb) in enumerate(zip(a_success, b_success)) if not sa and sb]
+    if a_decision and b_decision:
+        for i in won:
+            if b_decision[i] == 1 and a_decision[i] == -1:
+                return i
+    return won[0] if won else None
