@@ -101,9 +101,17 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path, monkeypatch):
     for (label, got), wipe in zip(gif.items(), (True, False)):
         name = "memoryless" if wipe else "tempofit"
         assert label == f"{name} {'OK' if out[name][TASK].success[e] else 'FAIL'}"
-        ref = r.run(wipe=wipe, seed=CFG.seed, record_episode=e)[1]
+        ref_res, ref = r.run(wipe=wipe, seed=CFG.seed, record_episode=e)
         for cam in ref:
             np.testing.assert_array_equal(got[cam], ref[cam])
+        # replay: the same episode from its batch alone (the CLI's GIF), same outcome and frames
+        ok, length, frames = r.replay(e, wipe=wipe, seed=CFG.seed)
+        assert (ok, length) == (bool(ref_res.success[e]), int(ref_res.length[e])) and set(frames) == set(ref)
+        for cam in ref:
+            np.testing.assert_array_equal(frames[cam], ref[cam])
+    for bad in (-1, CFG.episodes, 1.0, True):
+        with pytest.raises(ValueError, match=r"TaskRunner.replay: episode must be an int in \[0, 2\)"):
+            r.replay(bad)
     for f in ("table.md", "results.json", "success.png", "episode.gif"):
         assert (tmp_path / "demo" / f).stat().st_size > 0
     assert json.loads((tmp_path / "demo" / "results.json").read_text())["meta"]["episodes_per_task"] == 2

@@ -405,10 +405,10 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                 continue
             row = chosen_per_task[task] if per_task_row(g) else variants[g]
             r = runners.get(bundle, envs[task], row, cfg)
-            res_ml, ml = r.run(wipe=True, record_episode=e, seed=cfg.seed)
-            res_tf, tf = r.run(record_episode=e, seed=cfg.seed)
-            lab = lambda name, res: f"{name} {'OK' if res.success[e] else 'FAIL'}"  # as replayed
-            write_comparison_gif({lab("memoryless", res_ml): ml, lab(g, res_tf): tf}, out / "episode.gif")
+            ok_ml, _, ml = r.replay(e, wipe=True, seed=cfg.seed)  # only the batch that holds e
+            ok_tf, _, tf = r.replay(e, seed=cfg.seed)
+            lab = lambda name, ok: f"{name} {'OK' if ok else 'FAIL'}"  # as replayed
+            write_comparison_gif({lab("memoryless", ok_ml): ml, lab(g, ok_tf): tf}, out / "episode.gif")
             echo(f"GIF: {out / 'episode.gif'} ({task}, episode {e}, memoryless against `{g}`)")
             break
         else:  # asked for and not written: say so rather than leave the user looking for the file

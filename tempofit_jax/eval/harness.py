@@ -275,6 +275,22 @@ class TaskRunner:
             out.append((all_env[eps], k_pol, eps))
         return out
 
+    def replay(self, episode: int, *, wipe: bool = False, seed: int | None = None):
+        """(solved, length, frames) of one episode, running only the batch that holds it: what
+        :meth:`run` with ``record_episode=episode`` gives for it (the same batch keys, the same
+        compiled rollout), without the other batches (a GIF of one scene out of many)."""
+        cfg, b = self.cfg, self.b
+        if isinstance(episode, bool) or not isinstance(episode, (int, np.integer)) or not 0 <= episode < cfg.episodes:
+            raise ValueError(f"TaskRunner.replay: episode must be an int in [0, {cfg.episodes}), got {episode!r}")
+        seed = cfg.seed if seed is None else seed
+        k_env, k_pol, eps = self._batches(seed)[episode // b]
+        ps = (self.bundle.params, self.policy.init_state(b, k_pol, episode_id=eps), jax.numpy.full((b,), bool(wipe)))
+        r = self._run_fn(True)(ps, k_env)
+        out, i = episode_outcomes(r), episode % b
+        length = int(out["length"][i])
+        frames = {c: sharding.to_host(v)[:max(1, length), i] for c, v in r.frames.items()}
+        return bool(out["success"][i]), length, frames
+
     def run(self, *, wipe: bool = False, record_episode: int | None = None, seed: int | None = None,
             record_all: bool = False):
         """Returns (TaskResult, frames): frames (with ``record_episode`` = e) is
