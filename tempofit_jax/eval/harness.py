@@ -275,6 +275,20 @@ class TaskRunner:
             out.append((all_env[eps], k_pol, eps))
         return out
 
+    def _run_batch(self, batch, wipe: bool, record: bool):
+        """(RolloutResult, outcome columns) of one batch of :meth:`_batches` (``wipe``: every
+        row's memory wiped, i.e. memoryless)."""
+        k_env, k_pol, eps = batch
+        ps = (self.bundle.params, self.policy.init_state(self.b, k_pol, episode_id=eps),
+              jax.numpy.full((self.b,), bool(wipe)))
+        r = self._run_fn(record)(ps, k_env)
+        return r, episode_outcomes(r)
+
+    @staticmethod
+    def _frames_of(host_frames: dict, outcomes: dict, i: int) -> dict:
+        """{cam: uint8 [T, H, W, 3]} of batch row ``i`` up to its episode's end."""
+        return {c: v[:max(1, int(outcomes["length"][i])), i] for c, v in host_frames.items()}
+
     def replay(self, episode: int, *, wipe: bool = False, seed: int | None = None):
         """(solved, length, frames) of one episode, running only the batch that holds it: what
         :meth:`run` with ``record_episode=episode`` gives for it (the same batch keys, the same
@@ -283,13 +297,10 @@ class TaskRunner:
         if isinstance(episode, bool) or not isinstance(episode, (int, np.integer)) or not 0 <= episode < cfg.episodes:
             raise ValueError(f"TaskRunner.replay: episode must be an int in [0, {cfg.episodes}), got {episode!r}")
         seed = cfg.seed if seed is None else seed
-        k_env, k_pol, eps = self._batches(seed)[episode // b]
-        ps = (self.bundle.params, self.policy.init_state(b, k_pol, episode_id=eps), jax.numpy.full((b,), bool(wipe)))
-        r = self._run_fn(True)(ps, k_env)
-        out, i = episode_outcomes(r), episode % b
-        length = int(out["length"][i])
-        frames = {c: sharding.to_host(v)[:max(1, length), i] for c, v in r.frames.items()}
-        return bool(out["success"][i]), length, frames
+        r, out = self._run_batch(self._batches(seed)[episode // b], wipe, True)
+        i = episode % b
+        frames = self._frames_of({c: sharding.to_host(v) for c, v in r.frames.items()}, out, i)
+        return bool(out["success"][i]), int(out["length"][i]), frames
 
     def run(self, *, wipe: bool = False, record_episode: int | None = None, seed: int | None = None,
             record_all: bool = False):
@@ -305,16 +316,14 @@ class TaskRunner:
         if record_episode is not None and not 0 <= record_episode < cfg.episodes:
             raise ValueError(f"record_episode must be in [0, {cfg.episodes}), got {record_episode}")
         outs, frames = [], ([] if record_all else None)
-        wipe_mask = jax.numpy.full((b,), bool(wipe))
-        for j, (k_env, k_pol, eps) in enumerate(self._batches(seed)):
+        for j, batch in enumerate(self._batches(seed)):
             record = record_all or (record_episode is not None and j == record_episode // b)
-            ps = (self.bundle.params, self.policy.init_state(b, k_pol, episode_id=eps), wipe_mask)
-            r = self._run_fn(record)(ps, k_env)
-            outs.append(episode_outcomes(r))
+            r, out = self._run_batch(batch, wipe, record)
+            outs.append(out)
             if record:
                 host = {c: sharding.to_host(v) for c, v in r.frames.items()}
                 rows = range(b) if record_all else (record_episode % b,)
-                got = [{c: v[:max(1, int(outs[-1]["length"][i])), i] for c, v in host.items()} for i in rows]
+                got = [self._frames_of(host, out, i) for i in rows]
                 if record_all:
                     frames.extend(got)
                 else:

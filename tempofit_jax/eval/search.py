@@ -266,11 +266,12 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
             raise ValueError(f"search(score='decision'): the evaluation of {c} recorded no per-episode "
                              f"memory decisions for task(s) {undecided} (a task without Task.decision); "
                              f"use score='subgoals' or 'success'")
-        right = None if undecided else float(np.mean([d == 1 for r in res.values() for d in r.decision]))
+        right_ep = None if undecided else tuple(float(d == 1) for r in res.values() for d in r.decision)
+        right = None if right_ep is None else float(np.mean(right_ep))
         if score == "subgoals":
             per_ep = tuple(g / r.n_subgoals for r in res.values() for g in r.subgoals)
         elif score == "decision":
-            per_ep = tuple(float(d == 1) for r in res.values() for d in r.decision)
+            per_ep = right_ep
         else:
             per_ep = tuple(float(x) for r in res.values() for x in r.success)
         cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n, frac, per_ep, right)
