@@ -2,7 +2,9 @@
 
 ``load_bundle(dir)`` reads ``params/`` (cast to float32 or kept bf16), ``model_config.json``,
 ``norm_stats.json`` and ``tokenizer.model`` and returns a :class:`Bundle` with the adapter and
-an env factory that tokenizes instructions the way the policy was trained.
+an env factory that tokenizes instructions the way the policy was trained, and, where the
+directory has a ``memory.json``, the TempoFit setting measured for the policy
+(:mod:`tempofit_jax.eval.bundle_memory`).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import json
 import os
 from pathlib import Path
 
-from tempofit_jax.config import Pi0Config
+from tempofit_jax.config import Pi0Config, TempoFitConfig
 from tempofit_jax.envs import EnvConfig, make_env
 from tempofit_jax.envs.expert import parse_holds
 from tempofit_jax.eval.adapter import Adapter, StatePromptTable, task_tokenizer
@@ -26,7 +28,8 @@ BUNDLE_FILES = ("params", "model_config.json", "norm_stats.json", "tokenizer.mod
 
 @dataclasses.dataclass(frozen=True)
 class Bundle:
-    """params: plain dict; model: Pi0Config; norm: NormStats; tokenizer; adapter; path."""
+    """params: plain dict; model: Pi0Config; norm: NormStats; tokenizer; adapter; path;
+    memory: the TempoFit setting recorded for the policy (``memory.json``) or None."""
 
     params: dict
     model: Pi0Config
@@ -35,6 +38,17 @@ class Bundle:
     adapter: Adapter
     path: Path | None = None
     env_defaults: dict = dataclasses.field(default_factory=dict)
+    memory: TempoFitConfig | None = None
+
+    def require_memory(self, where: str) -> TempoFitConfig:
+        """:attr:`memory`, or a ValueError naming ``where`` and the file that is missing."""
+        if self.memory is None:
+            from tempofit_jax.eval.bundle_memory import MEMORY_FILE
+
+            at = f"{self.path}/{MEMORY_FILE}" if self.path is not None else f"the bundle's {MEMORY_FILE}"
+            raise ValueError(f"{where}: the bundle's measured memory was asked for, but {at} does not exist "
+                             f"(write one with tempofit_jax.eval.bundle_memory.save_memory_config)")
+        return self.memory
 
     @property
     def supersample(self) -> int:
@@ -82,14 +96,22 @@ def demo_holds(path: str | os.PathLike) -> str:
 
 
 def make_bundle(params: dict, model: Pi0Config, norm: NormStats, tokenizer: SuiteTokenizer,
-                path: Path | None = None, env_defaults: dict | None = None) -> Bundle:
+                path: Path | None = None, env_defaults: dict | None = None,
+                memory: TempoFitConfig | None = None) -> Bundle:
     prompt = StatePromptTable.from_encoder(tokenizer.encode) if model.discrete_state_input else None
+    if memory is not None:
+        if not isinstance(memory, TempoFitConfig) or not memory.enabled:
+            raise ValueError(f"make_bundle: memory must be an enabled TempoFitConfig or None, got {memory!r}")
+        memory.resolved_layers(model.depth)
     return Bundle(params, model, norm, tokenizer, Adapter(model, norm, prompt=prompt), path,
-                  dict(env_defaults or {}))
+                  dict(env_defaults or {}), memory)
 
 
 def load_bundle(path: str | os.PathLike, *, dtype: str = "float32") -> Bundle:
-    """Load a run directory; a missing file is an error naming it."""
+    """Load a run directory; a missing file is an error naming it. ``memory.json`` is optional
+    (:attr:`Bundle.memory` None without it) and read strictly."""
+    from tempofit_jax.eval.bundle_memory import load_memory_config
+
     path = Path(path)
     missing = [f for f in BUNDLE_FILES if not (path / f).exists()]
     if missing:
@@ -98,5 +120,6 @@ def load_bundle(path: str | os.PathLike, *, dtype: str = "float32") -> Bundle:
     params = load_params(path / "params", dtype=dtype)
     tc = path / "train_config.json"
     env_defaults = env_defaults_from_train_config(json.loads(tc.read_text())) if tc.exists() else {}
+    memory = load_memory_config(path, depth=model.depth)
     return make_bundle(params, model, load_norm_stats(path / "norm_stats.json"),
-                       SuiteTokenizer.load(path / "tokenizer.model"), path, env_defaults)
+                       SuiteTokenizer.load(path / "tokenizer.model"), path, env_defaults, memory)

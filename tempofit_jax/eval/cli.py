@@ -36,7 +36,9 @@ class EvaluateArgs:
       policy: policy bundle directory.
       out_dir: output directory.
       variants: names from the paper's Table IV rows (see ``eval.variants.paper_variants``) and
-        the frame-stacking baselines ``framestack_2`` / ``framestack_4``, or ``all``.
+        the frame-stacking baselines ``framestack_2`` / ``framestack_4``, or ``all``; ``bundle``
+        is the TempoFit setting measured for the policy, from its ``memory.json``
+        (``eval.bundle_memory``; an error where the bundle has none; not part of ``all``).
       custom: extra TempoFit rows beyond the named ones, each ``NAME:field=value,...`` over the
         fields of ``TempoFitConfig`` on top of TempoFit full (``eval.variants.parse_variant_spec``),
         e.g. ``span64:capacity=32,write_every=2`` or ``mid:layers=4-7,beta=0.5``. They pack with
@@ -231,6 +233,25 @@ def step_limits(args: EvaluateArgs) -> dict[str, dict]:
     return {t: {} for t in args.tasks}
 
 
+def run_variants(args: EvaluateArgs, bundle) -> dict:
+    """name -> config of the run's rows, in order: ``args.variants`` (Table IV names, ``all``,
+    ``bundle`` = the bundle's ``memory.json``), then ``args.custom``. Every name is checked and
+    layers outside the decoder are refused, before anything compiles."""
+    depth = bundle.model.depth
+    table4 = all_variants(depth)
+    names = list(table4) if tuple(args.variants) == ("all",) else list(args.variants)
+    if "bundle" in names:
+        table4 = {**table4, "bundle": bundle.require_memory("EvaluateArgs.variants 'bundle'")}
+    variants = select(table4, names)
+    for spec in args.custom:
+        name, c = parse_variant_spec(spec)
+        if name in variants:
+            raise ValueError(f"EvaluateArgs.custom: the name {name!r} of {spec!r} is already a row of this run")
+        c.resolved_layers(depth)  # layers outside the decoder are refused before anything compiles
+        variants[name] = c
+    return variants
+
+
 def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: RunnerCache | None = None):
     """Evaluate, search (optional), write the reports; returns (results, search result or None;
     with ``search_per_task`` {task: search result})."""
@@ -241,15 +262,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     enable_deterministic(args.deterministic, field="EvaluateArgs.deterministic")
     bundle = bundle or load_bundle(args.policy)
     depth = bundle.model.depth
-    table4 = all_variants(depth)
-    names = list(table4) if tuple(args.variants) == ("all",) else list(args.variants)
-    variants = select(table4, names)
-    for spec in args.custom:
-        name, c = parse_variant_spec(spec)
-        if name in variants:
-            raise ValueError(f"EvaluateArgs.custom: the name {name!r} of {spec!r} is already a row of this run")
-        c.resolved_layers(depth)  # layers outside the decoder are refused before anything compiles
-        variants[name] = c
+    variants = run_variants(args, bundle)
     check_replan_every(args.replan_every, bundle, "EvaluateArgs")
     check_hold_commit(args.hold_commit, bundle, "EvaluateArgs")
     check_count(args.run_workers, "EvaluateArgs.run_workers")

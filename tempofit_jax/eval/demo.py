@@ -15,12 +15,14 @@ import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Literal
 
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.eval.harness import EvalConfig, TEST_SEED, RunnerCache, check_hold_commit, check_replan_every, precompile
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
+from tempofit_jax.eval.variants import describe
 from tempofit_jax.train.runinfo import run_environment
 
 BUNDLED_POLICY = Path(__file__).resolve().parents[1] / "assets" / "pi05_small"
@@ -33,6 +35,10 @@ class DemoArgs:
 
     Attributes:
       policy: a policy bundle directory (``scripts/train.py`` output).
+      memory: which TempoFit setting the TempoFit column runs: ``bundle`` the one measured for
+        the policy (its ``memory.json``, ``eval.bundle_memory``; an error where there is none),
+        ``paper`` the paper's default (``TempoFitConfig()``), ``auto`` (default) the bundle's
+        where it has one, else the paper's. The run prints and records which.
       out_dir: where the table, JSON, plot and GIF go.
       tasks: suite tasks.
       episodes: seeded episodes per task (the same for both variants).
@@ -53,6 +59,7 @@ class DemoArgs:
     """
 
     policy: Path = BUNDLED_POLICY
+    memory: Literal["auto", "bundle", "paper"] = "auto"
     out_dir: Path = Path("demo_out")
     tasks: tuple[str, ...] = TASK_NAMES
     episodes: int = 4
@@ -67,17 +74,31 @@ class DemoArgs:
     concurrent_variants: bool = True
 
 
+def demo_memory(bundle, choice: str) -> tuple[TempoFitConfig, str]:
+    """(the TempoFit setting of the demo's TempoFit column, where it came from) for
+    ``DemoArgs.memory`` = ``choice``."""
+    if choice == "paper" or (choice == "auto" and bundle.memory is None):
+        return TempoFitConfig(), "paper"
+    if choice in ("auto", "bundle"):
+        return bundle.require_memory("DemoArgs.memory='bundle'"), "bundle"
+    raise ValueError(f"DemoArgs.memory must be 'auto', 'bundle' or 'paper', got {choice!r}")
+
+
 def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, envs=None, echo=print,
              eval_config: EvalConfig | None = None, runners: RunnerCache | None = None):
     """Evaluate memoryless vs TempoFit; write the outputs; return the Results.
 
+    ``tempofit`` overrides ``args.memory`` (:func:`demo_memory`).
     ``eval_config`` overrides the one built from ``args`` (tests use short episodes);
     ``runners`` reuses compiled rollouts. The per-task rollouts are compiled up front in
     ``args.compile_workers`` threads (0 = one per CPU core)."""
     compile_workers = args.compile_workers or (os.cpu_count() or 1)
     from tqdm.auto import tqdm
 
-    tempofit = TempoFitConfig() if tempofit is None else tempofit
+    if tempofit is None:
+        tempofit, source = demo_memory(bundle, args.memory)
+    else:
+        source = "given"
     if not tempofit.enabled or tempofit.injection == "concat":
         raise ValueError("run_demo: tempofit must be an enabled residual-injection config")
     if eval_config is None:
@@ -88,6 +109,9 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     envs = {} if envs is None else envs
+    echo(f"TempoFit column: {describe(tempofit, bundle.model.depth)} "
+         + {"bundle": f"(the bundle's measured memory, {bundle.path}/memory.json)",
+            "paper": "(the paper's default setting)", "given": "(given by the caller)"}[source])
     results = {"memoryless": {}, "tempofit": {}}
     runners = RunnerCache() if runners is None else runners
     by_task = {}
@@ -128,7 +152,7 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     echo(table)
     (out / "table.md").write_text(table)
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
-            "tempofit": dataclasses.asdict(tempofit), "memoryless": dataclasses.asdict(MEMORYLESS),
+            "tempofit": dataclasses.asdict(tempofit), "tempofit_source": source, "memoryless": dataclasses.asdict(MEMORYLESS),
             "control_task": CONTROL_TASK, "eval_config": dataclasses.asdict(cfg), "max_steps": limits,
             "environment": run_environment()}
     write_json(results, out / "results.json", meta=meta)

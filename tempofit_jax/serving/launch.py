@@ -49,6 +49,9 @@ class ServeArgs:
     """Cast params while loading."""
     tempofit: TempoFitConfig = TempoFitConfig()
     """TempoFit memory (--tempofit.no-enabled for the memoryless policy)."""
+    bundle_memory: bool = False
+    """Serve the TempoFit setting measured for the bundle (its memory.json, tempofit_jax.eval.bundle_memory)
+    instead of --tempofit.*; an error with --checkpoint / --random-init or where the bundle has none."""
     skip_absent_cameras: bool = True
     """Leave the cameras the robot does not have (LIBERO's right wrist) out of the prefix: the same
     actions, one SigLIP pass and its tokens less per step (serving.loading.skip_absent_cameras)."""
@@ -82,11 +85,15 @@ def make_server(args: ServeArgs) -> PolicyServer:
         raise ValueError("--checkpoint / --random-init need --config and --tokenizer")
     if not explicit and args.bundle is None:
         raise ValueError("pass --bundle, --checkpoint or --random-init")
+    if explicit and args.bundle_memory:
+        raise ValueError("ServeArgs.bundle_memory reads a bundle's memory.json; it cannot go with "
+                         "--checkpoint / --random-init (give the setting as --tempofit.* there)")
     from tempofit_jax.convert.pipeline import model_config as resolve_config
     from tempofit_jax.policy import make_policy
 
     norm = None
-    meta: dict = {"tempofit": dataclasses.asdict(args.tempofit), "num_steps": args.num_steps,
+    tempofit = args.tempofit
+    meta: dict = {"num_steps": args.num_steps,
                   "noise_scale": args.noise_scale, "deterministic": args.deterministic}
     if explicit:
         cfg = resolve_config(args.config)
@@ -113,7 +120,9 @@ def make_server(args: ServeArgs) -> PolicyServer:
         encode = load_encoder(Path(args.bundle) / "tokenizer.model", cfg)
         robot = libero_like("bundle", cfg.camera_names, norm.state.dim, norm.actions.dim)
         meta.update(model="bundle", source=str(args.bundle))
-    tempofit = args.tempofit
+        if args.bundle_memory:
+            tempofit = b.require_memory("ServeArgs.bundle_memory")
+    meta.update(tempofit=dataclasses.asdict(tempofit), tempofit_source="bundle" if args.bundle_memory else "args")
     if args.skip_absent_cameras:
         full = cfg.camera_names
         cfg, robot, tempofit = skip_absent_cameras(cfg, robot, tempofit)

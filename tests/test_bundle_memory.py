@@ -1,0 +1,145 @@
+"""A bundle's measured memory (``memory.json``, ``eval.bundle_memory``): written atomically,
+read strictly, and the setting every tool takes by name (the evaluate row ``bundle``, the main
+job's TempoFit column, ``serve_policy --bundle-memory``). No rollout compiles here."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from tempofit_jax.config import TempoFitConfig
+from tempofit_jax.convert.atomic import DestinationExistsError
+from tempofit_jax.eval.bundle import BUNDLE_FILES, load_bundle
+from tempofit_jax.eval.bundle_memory import (MEMORY_FILE, load_memory_config, memory_config_from_json,
+                                             memory_config_to_json, save_memory_config)
+from tempofit_jax.eval.cli import EvaluateArgs, run_variants
+from tempofit_jax.eval.demo import BUNDLED_POLICY, demo_memory
+from tempofit_jax.eval.variants import all_variants
+
+CFG = TempoFitConfig(layers=(9, 10, 11), capacity=32, write_every=2, load="v", fgtb=False)
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    return load_bundle(BUNDLED_POLICY)
+
+
+def _bare_copy(tmp_path):
+    """The bundled policy's files (linked) in a fresh directory, without its memory.json."""
+    d = tmp_path / "bundle"
+    d.mkdir()
+    for f in (*BUNDLE_FILES, "train_config.json"):
+        (d / f).symlink_to(BUNDLED_POLICY / f)
+    return d
+
+
+def test_round_trip_every_field_and_atomic(tmp_path):
+    d = tmp_path / "b"
+    d.mkdir()
+    path = save_memory_config(d, CFG, "measured somewhere", depth=12)
+    doc = json.loads(path.read_text())
+    assert set(doc["tempofit"]) == {f.name for f in dataclasses.fields(TempoFitConfig)}  # every field
+    assert doc["tempofit"]["layers"] == [9, 10, 11] and doc["evidence"] == "measured somewhere"
+    got = load_memory_config(d, depth=12)
+    assert got == CFG and isinstance(got.layers, tuple)
+    # the paper default (layers None: resolved per decoder) round-trips too
+    assert memory_config_from_json(memory_config_to_json(TempoFitConfig())) == TempoFitConfig()
+    assert load_memory_config(tmp_path) is None  # no file: no recorded memory
+    # an existing file is kept unless forced; nothing half-written is left beside it
+    with pytest.raises(DestinationExistsError, match="memory.json exists"):
+        save_memory_config(d, TempoFitConfig(), depth=12)
+    assert load_memory_config(d) == CFG
+    save_memory_config(d, TempoFitConfig(capacity=4), depth=12, force=True)
+    assert load_memory_config(d) == TempoFitConfig(capacity=4)
+    assert sorted(p.name for p in d.iterdir()) == [MEMORY_FILE]
+    # what cannot be read back is never written
+    with pytest.raises(ValueError, match=r"layers \(9, 10, 11\) has indices \[9, 10, 11\] outside \[0, 4\)"):
+        save_memory_config(d, CFG, depth=4, force=True)
+    with pytest.raises(ValueError, match="cfg must be an enabled TempoFitConfig"):
+        save_memory_config(d, TempoFitConfig(enabled=False), force=True)
+    assert load_memory_config(d) == TempoFitConfig(capacity=4)
+    with pytest.raises(FileNotFoundError, match="bundle directory .* does not exist"):
+        save_memory_config(tmp_path / "nowhere", CFG)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda d: d["tempofit"].update(capacty=8), r"unknown TempoFitConfig fields \['capacty'\]"),
+    (lambda d: d["tempofit"].pop("write_every"), r"missing TempoFitConfig fields \['write_every'\]"),
+    (lambda d: d["tempofit"].update(capacity="32"), r"tempofit.capacity must be an int, got '32'"),
+    (lambda d: d["tempofit"].update(capacity=True), r"tempofit.capacity must be an int, got True"),
+    (lambda d: d["tempofit"].update(fgtb=0), r"tempofit.fgtb must be true or false, got 0"),
+    (lambda d: d["tempofit"].update(layers=[9, "10"]), r"tempofit.layers must be a list of ints"),
+    (lambda d: d["tempofit"].update(beta="x"), r"tempofit.beta must be a number, got 'x'"),
+    (lambda d: d["tempofit"].update(load=1), r"tempofit.load must be a string, got 1"),
+    (lambda d: d["tempofit"].update(load="q"), r"TempoFitConfig.load must be 'kv', 'k' or 'v', got 'q'"),
+    (lambda d: d["tempofit"].update(capacity=0), r"TempoFitConfig.capacity must be >= 1, got 0"),
+    (lambda d: d["tempofit"].update(enabled=False), r"tempofit.enabled is false"),
+    (lambda d: d["tempofit"].update(layers=[9, 12]), r"indices \[12\] outside \[0, 12\)"),
+    (lambda d: d.update(format=2), r"format must be 1, got 2"),
+    (lambda d: d.update(note="x"), r"unknown keys \['note'\]"),
+    (lambda d: d.update(evidence=3), r"evidence must be a string, got 3"),
+    (lambda d: d.update(tempofit=[1]), r"tempofit must be an object of TempoFitConfig fields"),
+])
+def test_a_bad_file_is_an_error_naming_the_file_and_field(tmp_path, edit, match):
+    doc = memory_config_to_json(CFG, "e")
+    edit(doc)
+    (tmp_path / MEMORY_FILE).write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=match) as e:
+        load_memory_config(tmp_path, depth=12)
+    assert str(tmp_path / MEMORY_FILE) in str(e.value)
+
+
+def test_not_json_is_an_error_naming_the_file(tmp_path):
+    (tmp_path / MEMORY_FILE).write_text("{layers: 9-11")
+    with pytest.raises(ValueError, match=rf"{MEMORY_FILE}: not valid JSON"):
+        load_memory_config(tmp_path)
+
+
+def test_the_bundled_policy_records_the_setting_measured_for_it(bundled, tmp_path):
+    assert bundled.memory == CFG  # docs/RESULTS.md, session 44: no FGTB on the stove
+    assert "stove_toggle" in json.loads((BUNDLED_POLICY / MEMORY_FILE).read_text())["evidence"]
+    bare = load_bundle(_bare_copy(tmp_path))
+    assert bare.memory is None and bare.model == bundled.model
+    # a broken file is refused when the bundle loads, not when a tool first asks for it
+    (tmp_path / "bundle" / MEMORY_FILE).write_text(json.dumps(memory_config_to_json(TempoFitConfig(layers=(20,)))))
+    with pytest.raises(ValueError, match=r"bundle/memory.json: TempoFitConfig.layers \(20,\) has indices \[20\]"):
+        load_bundle(tmp_path / "bundle")
+
+
+def test_tools_take_the_bundles_memory_by_name(bundled, tmp_path):
+    bare = load_bundle(_bare_copy(tmp_path))
+    # evaluate: the row `bundle`, in the order given, beside Table IV rows and --custom rows
+    rows = run_variants(EvaluateArgs(variants=("memoryless", "bundle", "tempofit"),
+                                     custom=("mine:capacity=4",)), bundled)
+    assert list(rows) == ["memoryless", "bundle", "tempofit", "mine"]
+    assert rows["bundle"] == CFG and rows["tempofit"] == TempoFitConfig() == all_variants(12)["tempofit"]
+    assert "bundle" not in run_variants(EvaluateArgs(variants=("all",)), bundled)  # not a Table IV row
+    with pytest.raises(ValueError, match="EvaluateArgs.custom: the name 'bundle' .* is already a row"):
+        run_variants(EvaluateArgs(variants=("bundle",), custom=("bundle:capacity=4",)), bundled)
+    for ask in (lambda: run_variants(EvaluateArgs(variants=("memoryless", "bundle")), bare),
+                lambda: demo_memory(bare, "bundle")):
+        with pytest.raises(ValueError, match=rf"memory was asked for, but .*bundle/{MEMORY_FILE} does not exist"):
+            ask()
+    # the main job: auto takes the bundle's where it has one, else the paper's; paper is the paper's
+    assert demo_memory(bundled, "auto") == (CFG, "bundle") == demo_memory(bundled, "bundle")
+    assert demo_memory(bundled, "paper") == (TempoFitConfig(), "paper") == demo_memory(bare, "auto")
+    with pytest.raises(ValueError, match="DemoArgs.memory must be 'auto', 'bundle' or 'paper', got 'best'"):
+        demo_memory(bundled, "best")
+
+
+def test_serving_the_bundles_memory(tmp_path):
+    from tempofit_jax.serving.launch import ServeArgs, make_server
+
+    with pytest.raises(ValueError, match="bundle_memory reads a bundle's memory.json; it cannot go with"):
+        make_server(ServeArgs(random_init=True, config="pi0_tiny", tokenizer="x", bundle_memory=True))
+    with pytest.raises(ValueError, match=rf"ServeArgs.bundle_memory: .*bundle/{MEMORY_FILE} does not exist"):
+        make_server(ServeArgs(bundle=str(_bare_copy(tmp_path)), bundle_memory=True))
+    srv = make_server(ServeArgs(bundle=str(BUNDLED_POLICY), bundle_memory=True, max_sessions=1))
+    meta = srv._metadata  # what every client receives first
+    assert meta["tempofit_source"] == "bundle"
+    assert TempoFitConfig(**{**meta["tempofit"], "layers": tuple(meta["tempofit"]["layers"])}) == CFG
+    srv2 = make_server(ServeArgs(bundle=str(BUNDLED_POLICY), max_sessions=1))  # --tempofit.* as given
+    meta2 = srv2._metadata
+    assert meta2["tempofit_source"] == "args" and meta2["tempofit"]["capacity"] == TempoFitConfig().capacity
