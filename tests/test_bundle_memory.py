@@ -14,7 +14,7 @@ from tempofit_jax.convert.atomic import DestinationExistsError
 from tempofit_jax.eval.bundle import BUNDLE_FILES, load_bundle
 from tempofit_jax.eval.bundle_memory import (MEMORY_FILE, load_memory_config, memory_config_from_json,
                                              memory_config_to_json, save_memory_config)
-from tempofit_jax.eval.cli import EvaluateArgs, run_variants
+from tempofit_jax.eval.cli import EvaluateArgs, resolve_search_base, run_variants
 from tempofit_jax.eval.demo import BUNDLED_POLICY, demo_memory
 from tempofit_jax.eval.variants import all_variants
 
@@ -122,6 +122,14 @@ def test_tools_take_the_bundles_memory_by_name(bundled, tmp_path):
                 lambda: demo_memory(bare, "bundle")):
         with pytest.raises(ValueError, match=rf"memory was asked for, but .*bundle/{MEMORY_FILE} does not exist"):
             ask()
+    # the search may start from it (the paper's default is a weak start for this policy)
+    assert resolve_search_base(EvaluateArgs(search_base="bundle"), bundled) == CFG
+    assert resolve_search_base(EvaluateArgs(search_base="capacity=4"), bundled) == TempoFitConfig(capacity=4)
+    assert resolve_search_base(EvaluateArgs(), bundled) is None
+    with pytest.raises(ValueError, match=r"EvaluateArgs.search_base 'bundle': .* does not exist"):
+        resolve_search_base(EvaluateArgs(search_base="bundle"), bare)
+    with pytest.raises(ValueError, match=r"search_base \(field=value,... or 'bundle'\).*unknown field 'bundel'"):
+        resolve_search_base(EvaluateArgs(search_base="bundel=1"), bundled)
     # the main job: auto takes the bundle's where it has one, else the paper's; paper is the paper's
     assert demo_memory(bundled, "auto") == (CFG, "bundle") == demo_memory(bundled, "bundle")
     assert demo_memory(bundled, "paper") == (TempoFitConfig(), "paper") == demo_memory(bare, "auto")

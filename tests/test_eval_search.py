@@ -12,7 +12,7 @@ from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig
 import pytest
 
 from tempofit_jax.eval.results import TaskResult, pooled_subgoal_frac
-from tempofit_jax.eval.search import check_gate, layer_windows, paired_gain, search
+from tempofit_jax.eval.search import beta_candidates, check_gate, layer_windows, paired_gain, search
 from tempofit_jax.eval.wilson import sign_test
 
 DEPTH = 12
@@ -78,6 +78,24 @@ def test_search_finds_the_optimum_on_validation_seeds_only(score):
     assert js["score"] == score
     # a success meets all 3 subgoals, a failure none here: the graded score is the success rate
     assert all(t["subgoal_frac"] == pytest.approx(t["rate"]) for t in js["trials"])
+
+
+def test_the_beta_stage_from_a_base_without_fgtb_tries_every_beta():
+    """A base with FGTB off (the bundle's measured memory) still gets a β stage: each β turns the
+    bias on, β 0 is the base itself; with FGTB on the rows are the paper's β sweep as before."""
+    off = TempoFitConfig(layers=(9, 10, 11), fgtb=False)
+    rows = beta_candidates(off, (0.0, 0.05, 0.25))
+    assert rows == [off, dataclasses.replace(off, fgtb=True, beta=0.05), dataclasses.replace(off, fgtb=True, beta=0.25)]
+    on = TempoFitConfig(layers=(3, 4, 5))
+    assert beta_candidates(on, (0.0, 0.05, 0.25)) == [on, dataclasses.replace(on, beta=0.0), dataclasses.replace(on, beta=0.05)]
+    # end to end: the landscape peaks at β 0.5, the search starts with FGTB off and finds it
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    res = search(bundle, EvalConfig(tasks=("stove_toggle",), episodes=2), envs={}, evaluate_fn=_fake_evaluate([]),
+                 base=TempoFitConfig(layers=(4, 5), capacity=16, fgtb=False), betas=(0.0, 0.25, 0.5, 1.0),
+                 capacities=(16,), write_strides=(1,), loads=("kv",))
+    betas = [(t.config.fgtb, t.config.beta) for t in res.trials if t.stage == "beta"]  # new rows only
+    assert betas == [(True, 0.25), (True, 0.5), (True, 1.0)]  # β 0 is the incumbent (no FGTB) itself
+    assert (res.chosen.fgtb, res.chosen.beta) == (True, 0.5)
 
 
 def test_ties_keep_the_default():

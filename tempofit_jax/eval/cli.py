@@ -86,7 +86,8 @@ class EvaluateArgs:
         a smaller search budget reuses the test rows' compiled rollout.
       search_base: the config the search starts from, as ``field=value,...`` over TempoFit
         full (the ``--custom`` syntax without the name), e.g. ``capacity=32,write_every=4`` to
-        search layers and β at a long span. None: TempoFit full.
+        search layers and β at a long span, or ``bundle``: the bundle's measured memory
+        (``memory.json``). None: TempoFit full.
       search_score: what the search maximises on the validation episodes: ``subgoals`` (the
         mean fraction of ordered subgoals met; ties to success), ``success`` (pooled success) or
         ``decision`` (the share right at the memory decision; with ``--handover``, see
@@ -252,6 +253,24 @@ def run_variants(args: EvaluateArgs, bundle) -> dict:
     return variants
 
 
+def resolve_search_base(args: EvaluateArgs, bundle) -> TempoFitConfig | None:
+    """The config the search starts from: None (TempoFit full), the bundle's ``memory.json``
+    for ``bundle``, else ``field=value,...`` over TempoFit full; checked before anything compiles."""
+    if args.search_base is None:
+        return None
+    if args.search_base == "bundle":
+        return bundle.require_memory("EvaluateArgs.search_base 'bundle'")
+    try:
+        _, base = parse_variant_spec(f"search_base:{args.search_base}")
+    except ValueError as e:
+        raise ValueError(f"EvaluateArgs.search_base (field=value,... or 'bundle'): {e}") from None
+    if not base.enabled:
+        raise ValueError(f"EvaluateArgs.search_base: {args.search_base!r} turns TempoFit off; the search "
+                         f"needs an enabled config to start from")
+    base.resolved_layers(bundle.model.depth)
+    return base
+
+
 def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: RunnerCache | None = None):
     """Evaluate, search (optional), write the reports; returns (results, search result or None;
     with ``search_per_task`` {task: search result})."""
@@ -266,16 +285,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     check_replan_every(args.replan_every, bundle, "EvaluateArgs")
     check_hold_commit(args.hold_commit, bundle, "EvaluateArgs")
     check_count(args.run_workers, "EvaluateArgs.run_workers")
-    search_base = None
-    if args.search_base is not None:
-        try:
-            _, search_base = parse_variant_spec(f"search_base:{args.search_base}")
-        except ValueError as e:
-            raise ValueError(f"EvaluateArgs.search_base (field=value,...): {e}") from None
-        if not search_base.enabled:
-            raise ValueError(f"EvaluateArgs.search_base: {args.search_base!r} turns TempoFit off; the search "
-                             f"needs an enabled config to start from")
-        search_base.resolved_layers(depth)
+    search_base = resolve_search_base(args, bundle)
     check_write_strides(args.search_write_every, "EvaluateArgs.search_write_every")
     check_loads(args.search_loads, "EvaluateArgs.search_loads")
     check_gate(args.search_gate, "EvaluateArgs.search_gate")

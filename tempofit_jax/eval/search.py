@@ -210,6 +210,24 @@ def check_loads(loads, where: str) -> None:
         raise ValueError(f"{where}: loads must be distinct values among {LOADS}, got {loads}")
 
 
+def effective_beta(c: TempoFitConfig) -> float:
+    """The recency prior a config applies: ``beta`` with FGTB on, 0 without (``fgtb=False`` is β 0)."""
+    return float(c.beta) if c.fgtb else 0.0
+
+
+def beta_candidates(cur: TempoFitConfig, betas) -> list[TempoFitConfig]:
+    """The β stage's rows: the incumbent, then each β with the bias on (β 0 = no bias). From an
+    incumbent without FGTB (e.g. a base with ``fgtb=False``) a β candidate turns the bias on, so
+    the stage still tries every β instead of one config under several names; a candidate that
+    applies the incumbent's own recency prior is left out."""
+    rows = [cur]
+    for b in betas:
+        c = dataclasses.replace(cur, beta=float(b), fgtb=True)
+        if effective_beta(c) != effective_beta(cur) or c == cur:
+            rows.append(c)
+    return list(dict.fromkeys(rows))
+
+
 def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer_candidates=None,
            betas=BETAS, capacities=CAPACITIES, write_strides=WRITE_STRIDES, loads=LOADS,
            envs: dict | None = None, progress=None,
@@ -313,7 +331,7 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     cur = run_stage("layers", [start] + windows, start)
     if not joint_load and len(sides) > 1:
         cur = run_stage("load", [dataclasses.replace(cur, load=l) for l in sides], cur)
-    cur = run_stage("beta", [dataclasses.replace(cur, beta=b) for b in (cur.beta, *betas)], cur)
+    cur = run_stage("beta", beta_candidates(cur, betas), cur)
     spans = [(cur.capacity, cur.write_every)] + [(c, k) for k in write_strides for c in capacities]
     cur = run_stage("span", [dataclasses.replace(cur, capacity=c, write_every=k) for c, k in spans], cur)
     return SearchResult(cur, tuple(trials), score, start, gate)
