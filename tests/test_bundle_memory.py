@@ -7,14 +7,17 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from tempofit_jax.config import TempoFitConfig
 from tempofit_jax.convert.atomic import DestinationExistsError
 from tempofit_jax.eval.bundle import BUNDLE_FILES, load_bundle
-from tempofit_jax.eval.bundle_memory import (MEMORY_FILE, load_memory_config, memory_config_from_json,
-                                             memory_config_to_json, save_memory_config)
-from tempofit_jax.eval.cli import EvaluateArgs, resolve_search_base, run_variants
+from tempofit_jax.eval.bundle_memory import (MEMORY_FILE, load_memory_config, measured_evidence,
+                                             memory_config_from_json, memory_config_to_json, save_memory_config)
+from tempofit_jax.eval.results import TaskResult
+from tempofit_jax.eval.wilson import format_p, sign_test
+from tempofit_jax.eval.cli import EvaluateArgs, check_save_memory, resolve_search_base, run_variants
 from tempofit_jax.eval.demo import BUNDLED_POLICY, demo_memory
 from tempofit_jax.eval.variants import all_variants
 
@@ -151,3 +154,50 @@ def test_serving_the_bundles_memory(tmp_path):
     srv2 = make_server(ServeArgs(bundle=str(BUNDLED_POLICY), max_sessions=1))  # --tempofit.* as given
     meta2 = srv2._metadata
     assert meta2["tempofit_source"] == "args" and meta2["tempofit"]["capacity"] == TempoFitConfig().capacity
+
+
+def test_the_evidence_line_pairs_the_row_with_memoryless():
+    rng = np.random.default_rng(3)
+    n = 40
+    a, b = rng.random(n) < 0.5, rng.random(n) < 0.3
+    da, db = rng.choice([-1, 0, 1], n), rng.choice([-1, 0, 1], n)
+    res = {"memoryless": {"stove_toggle": TaskResult("stove_toggle", tuple(b), (10,) * n, decision=tuple(db)),
+                          "two_in_bin_open": TaskResult("two_in_bin_open", (True, False), (5, 5))},
+           "mine": {"stove_toggle": TaskResult("stove_toggle", tuple(a), (10,) * n, decision=tuple(da)),
+                    "two_in_bin_open": TaskResult("two_in_bin_open", (True, True), (5, 5))}}
+    line = measured_evidence(res, "mine", seed=7, handover=True, max_steps={"stove_toggle": 260, "two_in_bin_open": 260},
+                             environment={"commit": "0123456789abcdef", "dirty": False, "backend": "gpu",
+                                          "device_kind": ["NVIDIA H100 80GB HBM3"], "deterministic": True})
+    w, l = int((a & ~b).sum()), int((b & ~a).sum())
+    rw, rl = int(((da == 1) & (db != 1)).sum()), int(((db == 1) & (da != 1)).sum())
+    assert (f"stove_toggle {a.sum()}/{n} vs memoryless {b.sum()} (+{w} / -{l}, p = {format_p(sign_test(w, l))}), "
+            f"right at the decision {(da == 1).sum()} vs {(db == 1).sum()} (+{rw} / -{rl}, "
+            f"p = {format_p(sign_test(rw, rl))})") in line
+    assert "two_in_bin_open 2/2 vs memoryless 1 (+1 / -0, p = 1" in line and "right at" not in line.split(";")[1]
+    assert line.endswith("Seed base 7, from the expert handover, step limits 260; commit 0123456789ab, gpu, "
+                         "NVIDIA H100 80GB HBM3, deterministic.")
+    with pytest.raises(ValueError, match=r"row 'theirs' is not in the results"):
+        measured_evidence(res, "theirs", seed=7, handover=False, max_steps={})
+
+
+def test_save_memory_is_checked_before_anything_runs(bundled, tmp_path):
+    rows = run_variants(EvaluateArgs(variants=("memoryless", "bundle")), bundled)
+    ok = EvaluateArgs(save_memory="bundle", save_memory_dir=tmp_path)
+    assert check_save_memory(ok, bundled, rows) == tmp_path
+    assert check_save_memory(EvaluateArgs(), bundled, rows) is None
+    assert check_save_memory(EvaluateArgs(save_memory="searched", search=True, save_memory_dir=tmp_path),
+                             bundled, rows) == tmp_path
+    for args, match in [
+        (EvaluateArgs(save_memory="tempofit", save_memory_dir=tmp_path), r"'tempofit' is not a row of this run"),
+        (EvaluateArgs(save_memory="memoryless", save_memory_dir=tmp_path), r"row 'memoryless' has no TempoFit memory"),
+        (EvaluateArgs(save_memory="searched", save_memory_dir=tmp_path), r"'searched' needs --search"),
+        (EvaluateArgs(save_memory="searched", search=True, search_per_task=True, save_memory_dir=tmp_path),
+         r"not --search-per-task"),
+        (EvaluateArgs(save_memory="bundle", save_memory_dir=tmp_path / "nowhere"), r"save_memory_dir: .* is not a directory"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            check_save_memory(args, bundled, rows)
+    # the bundled policy already records one: kept unless forced
+    with pytest.raises(DestinationExistsError, match="memory.json exists"):
+        check_save_memory(EvaluateArgs(save_memory="bundle"), bundled, rows)
+    assert check_save_memory(EvaluateArgs(save_memory="bundle", save_memory_force=True), bundled, rows) == BUNDLED_POLICY

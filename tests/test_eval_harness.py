@@ -120,8 +120,15 @@ def test_evaluate_demo_and_cli(bundle, env, cache, tmp_path, monkeypatch):
                             episodes=2, batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every,
                             progress=False, pack=False, deterministic=False)  # this process has computed
     # the CLI's rows are the same configs: no new compile, the same outcomes
-    cli_res, _ = cli_run(dataclasses.replace(cli_args, gif=True), bundle=bundle, envs={TASK: env},
-                         echo=printed.append, runners=cache)
+    (tmp_path / "mem").mkdir()  # --save-memory: the row's config and its measured evidence, after the run
+    cli_res, _ = cli_run(dataclasses.replace(cli_args, gif=True, save_memory="tempofit", save_memory_dir=tmp_path / "mem"),
+                         bundle=bundle, envs={TASK: env}, echo=printed.append, runners=cache)
+    from tempofit_jax.eval.bundle_memory import load_memory_config
+    assert load_memory_config(tmp_path / "mem") == TF
+    evidence = json.loads((tmp_path / "mem" / "memory.json").read_text())["evidence"]
+    k_tf, k_ml = sum(cli_res["tempofit"][TASK].success), sum(cli_res["memoryless"][TASK].success)
+    assert f"row 'tempofit': {TASK} {k_tf}/2 vs memoryless {k_ml} (" in evidence and "from the start" in evidence
+    assert any(p.startswith(f"memory: wrote {tmp_path / 'mem' / 'memory.json'}") for p in printed)
     assert "| stove_toggle |" in printed[0] and (tmp_path / "cli" / "success.png").exists()
     # --gif: the file when an episode only TempoFit solved, else a line that says none was written
     ml_r, tf_r = cli_res["memoryless"][TASK], cli_res["tempofit"][TASK]

@@ -143,3 +143,43 @@ def save_memory_config(bundle_dir: str | os.PathLike, cfg: TempoFitConfig, evide
     with atomic_path(path, force=force) as tmp:
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
     return path
+
+
+def measured_evidence(results: dict, row: str, *, seed: int, handover: bool, max_steps: dict,
+                      environment: dict | None = None, base: str = "memoryless") -> str:
+    """The ``evidence`` line for ``row`` of an evaluation's ``results`` ({variant: {task:
+    TaskResult}}): per task its successes (and right choices at the memory decision where the
+    task records them) against ``base`` on the same episodes, paired, with the exact sign test;
+    then the seed base, whether the expert led to the decision, the step limits, and where it ran
+    (commit, backend, device) from ``environment`` (``meta["environment"]``)."""
+    import numpy as np
+
+    from tempofit_jax.eval.wilson import format_p, sign_test
+
+    if row not in results:
+        raise ValueError(f"measured_evidence: row {row!r} is not in the results (rows: {list(results)})")
+    parts = []
+    for task, r in results[row].items():
+        s = np.asarray(r.success, bool)
+        text = f"{task} {int(s.sum())}/{s.size}"
+        b = results.get(base, {}).get(task)
+        if b is not None and b.n == r.n:
+            bs = np.asarray(b.success, bool)
+            w, l = int((s & ~bs).sum()), int((bs & ~s).sum())
+            text += f" vs {base} {int(bs.sum())} (+{w} / -{l}, p = {format_p(sign_test(w, l))})"
+            if r.decision and b.decision:
+                d, bd = np.asarray(r.decision) == 1, np.asarray(b.decision) == 1
+                w, l = int((d & ~bd).sum()), int((bd & ~d).sum())
+                text += (f", right at the decision {int(d.sum())} vs {int(bd.sum())} "
+                         f"(+{w} / -{l}, p = {format_p(sign_test(w, l))})")
+        parts.append(text)
+    env = environment or {}
+    where = ", ".join(x for x in (
+        f"commit {env['commit'][:12]}" + (" (dirty)" if env.get("dirty") else "") if env.get("commit") else "",
+        env.get("backend", ""), "/".join(env.get("device_kind", ())),
+        "deterministic" if env.get("deterministic") else "") if x)
+    limits = sorted({v for v in max_steps.values()})
+    return (f"scripts/evaluate.py row {row!r}: " + "; ".join(parts)
+            + f". Seed base {seed}, {'from the expert handover' if handover else 'from the start'}, "
+            + f"step limits {dict(max_steps) if len(limits) > 1 else limits[0] if limits else 'default'}"
+            + (f"; {where}." if where else "."))

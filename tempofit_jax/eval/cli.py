@@ -108,6 +108,12 @@ class EvaluateArgs:
         must be a multiple of it. Multi-host: ``jax.distributed`` is initialized from the standard
         env vars (``tempofit_jax.sharding.initialize_distributed``).
       fsdp: split the params over this many of those devices (1: replicated).
+      save_memory: a row of this run (or ``searched``) whose config to record as the policy's
+        measured memory: ``memory.json`` in ``save_memory_dir`` (default: the policy bundle),
+        written atomically after the run with an evidence line composed from its results
+        (``eval.bundle_memory.measured_evidence``). Checked before anything runs: the row must
+        have TempoFit memory, and an existing file is kept unless ``save_memory_force``.
+      save_memory_dir / save_memory_force: see ``save_memory``.
       gif: write ``episode.gif``: memoryless above ``gif_variant`` on the first test episode that
         only ``gif_variant`` solved, preferring one where it chose right at the task's memory
         decision and memoryless wrong (per task in order; none written, and said so, when no task
@@ -149,6 +155,9 @@ class EvaluateArgs:
     out_dir: Path = Path("eval_out")
     variants: tuple[str, ...] = ("memoryless", "tempofit")
     custom: tuple[str, ...] = ()
+    save_memory: str | None = None
+    save_memory_dir: Path | None = None
+    save_memory_force: bool = False
     tasks: tuple[str, ...] = TASK_NAMES
     episodes: int = 20
     batch: int = 20
@@ -253,6 +262,33 @@ def run_variants(args: EvaluateArgs, bundle) -> dict:
     return variants
 
 
+def check_save_memory(args: EvaluateArgs, bundle, variants: dict) -> Path | None:
+    """Where ``args.save_memory`` will write ``memory.json`` (None: not asked), checked before
+    anything runs: the row must be a TempoFit row of this run (``searched`` needs ``search``,
+    one config for all tasks), the directory must exist, an existing file needs the force flag."""
+    if args.save_memory is None:
+        return None
+    from tempofit_jax.convert.atomic import check_destination
+    from tempofit_jax.eval.bundle_memory import MEMORY_FILE
+
+    row = args.save_memory
+    if row == "searched":
+        if not args.search or args.search_per_task:
+            raise ValueError("EvaluateArgs.save_memory='searched' needs --search with one choice for all tasks "
+                             "(not --search-per-task)")
+    elif row not in variants:
+        raise ValueError(f"EvaluateArgs.save_memory: {row!r} is not a row of this run (rows: {list(variants)})")
+    else:
+        c = variants[row]
+        if not isinstance(c, TempoFitConfig) or not c.enabled:
+            raise ValueError(f"EvaluateArgs.save_memory: row {row!r} has no TempoFit memory to record ({c!r})")
+    dst = args.save_memory_dir if args.save_memory_dir is not None else bundle.path
+    if dst is None or not Path(dst).is_dir():
+        raise ValueError(f"EvaluateArgs.save_memory_dir: {dst!r} is not a directory (default: the policy bundle)")
+    check_destination(Path(dst) / MEMORY_FILE, args.save_memory_force)
+    return Path(dst)
+
+
 def resolve_search_base(args: EvaluateArgs, bundle) -> TempoFitConfig | None:
     """The config the search starts from: None (TempoFit full), the bundle's ``memory.json``
     for ``bundle``, else ``field=value,...`` over TempoFit full; checked before anything compiles."""
@@ -308,6 +344,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         if row is not None and not row.enabled:
             raise ValueError(f"EvaluateArgs.gif_variant={args.gif_variant!r} has no memory; give a row with memory "
                              f"(rows: {rows})")
+    memory_dst = check_save_memory(args, bundle, variants)
     pack = args.pack and args.devices is None  # packed evaluation is single-device
     cfg = EvalConfig(tasks=tuple(args.tasks), episodes=args.episodes, batch=args.batch, seed=args.seed,
                      max_steps=args.max_steps, num_flow_steps=args.num_flow_steps, replan_every=args.replan_every,
@@ -418,6 +455,14 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
             "environment": environment}
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png")
+    if memory_dst is not None:
+        from tempofit_jax.eval.bundle_memory import measured_evidence, save_memory_config
+
+        row = args.save_memory
+        evidence = measured_evidence(results, row, seed=cfg.seed, handover=cfg.handover, max_steps=limits_used,
+                                     environment=environment)
+        path = save_memory_config(memory_dst, variants[row], evidence, depth=depth, force=args.save_memory_force)
+        echo(f"memory: wrote {path} (row `{row}`: {describe(variants[row], depth)})")
 
     if args.gif:
         g = args.gif_variant
