@@ -1,7 +1,9 @@
 """The README's default job: the bundled policy with and without TempoFit on the suite.
 
 ``python -m tempofit_jax.eval.demo`` (or ``tempofit_jax.eval.demo.main()``): a few seeded
-episodes per task on the CPU, a progress bar, the per-task table printed, and in
+episodes per task on the CPU, memoryless against TempoFit with the bundle's measured memory
+(its ``memory.json``; the paper's default where it has none, or with ``--memory paper``), a
+progress bar, the per-task table printed, and in
 ``--out-dir``: ``table.md``, ``results.json``, ``success.png`` and ``episode.gif`` (one
 episode that the memoryless policy fails and TempoFit solves, same seed; if there is none, the
 first episode of the first ambiguous task). ``--episodes 50 --batch 50`` on a GPU is the
