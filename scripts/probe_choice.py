@@ -43,7 +43,8 @@ class Args:
       policy: policy bundle directory.
       out_dir: where the JSON and markdown go.
       tasks: memory tasks with decision options.
-      variants: variant names as in ``evaluate.py`` (the first is the base of the paired columns).
+      variants: variant names as in ``evaluate.py``, ``bundle`` (the bundle's measured memory)
+        included (the first is the base of the paired columns).
       custom: more variants as ``NAME:field=value,...`` specs.
       episodes: expert-led episodes per task.
       batch: episodes recorded per batch.
@@ -93,7 +94,7 @@ def main(a: Args) -> None:
     from tempofit_jax.convert.atomic import atomic_path
     from tempofit_jax.eval import choice_probe as cp
     from tempofit_jax.eval.bundle import demo_holds, load_bundle
-    from tempofit_jax.eval.variants import all_variants, describe, parse_variant_spec, select
+    from tempofit_jax.eval.variants import describe, resolve_rows
     from tempofit_jax.train.runinfo import run_environment, write_json
 
     if a.episodes < 2 or a.samples < 1 or not a.still > 0:
@@ -103,12 +104,8 @@ def main(a: Args) -> None:
     if bad:
         raise ValueError(f"probe_choice: --tasks {bad} have no decision options; choose among {CHOICE_TASKS}")
     b = load_bundle(a.policy)
-    variants = select(all_variants(b.model.depth), a.variants)
-    for spec in a.custom:
-        name, cfg = parse_variant_spec(spec)
-        if name in variants:
-            raise ValueError(f"probe_choice: --custom name {name!r} is already a variant")
-        variants[name] = cfg
+    variants = resolve_rows(a.variants, a.custom, b.model.depth, bundle=b, where="probe_choice: --variants",
+                            custom_where="probe_choice: --custom")
     base = next(iter(variants))
     drivers = {"expert": None, "memoryless": MEMORYLESS, "tempofit": TempoFitConfig(), **variants}
     if a.driver not in drivers:

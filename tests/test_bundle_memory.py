@@ -19,7 +19,7 @@ from tempofit_jax.eval.results import TaskResult
 from tempofit_jax.eval.wilson import format_p, sign_test
 from tempofit_jax.eval.cli import EvaluateArgs, check_save_memory, resolve_search_base, run_variants
 from tempofit_jax.eval.demo import BUNDLED_POLICY, demo_memory
-from tempofit_jax.eval.variants import all_variants
+from tempofit_jax.eval.variants import all_variants, resolve_rows
 
 CFG = TempoFitConfig(layers=(9, 10, 11), capacity=32, write_every=2, load="v", fgtb=False)
 
@@ -125,6 +125,19 @@ def test_tools_take_the_bundles_memory_by_name(bundled, tmp_path):
                 lambda: demo_memory(bare, "bundle")):
         with pytest.raises(ValueError, match=rf"memory was asked for, but .*bundle/{MEMORY_FILE} does not exist"):
             ask()
+    # the shared resolver (probe_choice.py uses it too) names its caller in every error
+    assert resolve_rows(("bundle", "memoryless"), (), 12, bundle=bundled) == {"bundle": CFG,
+                                                                           "memoryless": all_variants(12)["memoryless"]}
+    with pytest.raises(ValueError, match=r"probe_choice: --variants: 'bundle' names .* no bundle was given"):
+        resolve_rows(("bundle",), (), 12, where="probe_choice: --variants")
+    with pytest.raises(ValueError, match=r"probe_choice: --variants 'bundle': the bundle's measured memory"):
+        resolve_rows(("bundle",), (), 12, bundle=bare, where="probe_choice: --variants")
+    with pytest.raises(ValueError, match=r"probe_choice: --custom: the name 'memoryless' .* is already a row"):
+        resolve_rows(("memoryless",), ("memoryless:capacity=4",), 12, custom_where="probe_choice: --custom")
+    with pytest.raises(ValueError, match=r"unknown variant\(s\) \['bundel'\]"):
+        resolve_rows(("bundel",), (), 12, bundle=bundled)
+    with pytest.raises(ValueError, match=r"indices \[12\] outside \[0, 12\)"):
+        resolve_rows((), ("top:layers=11-12",), 12)
     # the search may start from it (the paper's default is a weak start for this policy)
     assert resolve_search_base(EvaluateArgs(search_base="bundle"), bundled) == CFG
     assert resolve_search_base(EvaluateArgs(search_base="capacity=4"), bundled) == TempoFitConfig(capacity=4)

@@ -19,8 +19,7 @@ from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCac
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 from tempofit_jax.eval.search import (LOADS, SUPERSET_MODES, WRITE_STRIDES, check_gate, check_loads,
                                      check_write_strides, layer_windows, search, search_superset)
-from tempofit_jax.eval.variants import (BETAS, CAPACITIES, FrameStacking, all_variants, describe, parse_variant_spec,
-                                        select)
+from tempofit_jax.eval.variants import BETAS, CAPACITIES, FrameStacking, describe, parse_variant_spec, resolve_rows
 from tempofit_jax.eval.results import paired_subgoals
 from tempofit_jax.eval.wilson import format_p, intervals_overlap, sign_test
 from tempofit_jax.determinism import enable_deterministic
@@ -247,19 +246,8 @@ def run_variants(args: EvaluateArgs, bundle) -> dict:
     """name -> config of the run's rows, in order: ``args.variants`` (Table IV names, ``all``,
     ``bundle`` = the bundle's ``memory.json``), then ``args.custom``. Every name is checked and
     layers outside the decoder are refused, before anything compiles."""
-    depth = bundle.model.depth
-    table4 = all_variants(depth)
-    names = list(table4) if tuple(args.variants) == ("all",) else list(args.variants)
-    if "bundle" in names:
-        table4 = {**table4, "bundle": bundle.require_memory("EvaluateArgs.variants 'bundle'")}
-    variants = select(table4, names)
-    for spec in args.custom:
-        name, c = parse_variant_spec(spec)
-        if name in variants:
-            raise ValueError(f"EvaluateArgs.custom: the name {name!r} of {spec!r} is already a row of this run")
-        c.resolved_layers(depth)  # layers outside the decoder are refused before anything compiles
-        variants[name] = c
-    return variants
+    return resolve_rows(args.variants, args.custom, bundle.model.depth, bundle=bundle,
+                        where="EvaluateArgs.variants", custom_where="EvaluateArgs.custom")
 
 
 def check_save_memory(args: EvaluateArgs, bundle, variants: dict) -> Path | None:

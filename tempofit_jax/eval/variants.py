@@ -166,3 +166,26 @@ def parse_variant_spec(spec: str, base: TempoFitConfig | None = None) -> tuple[s
         return name, dataclasses.replace(base, **changes)
     except ValueError as e:
         raise ValueError(f"variant spec {spec!r}: {e}") from None
+
+
+def resolve_rows(names, custom, depth: int, *, bundle=None, where: str = "variants",
+                 custom_where: str = "custom") -> dict:
+    """name -> config of a run's rows, in order: ``names`` (the names of :func:`all_variants`,
+    ``("all",)`` for every one of them, ``bundle`` for the bundle's measured memory,
+    ``eval.bundle_memory``), then the ``custom`` specs (:func:`parse_variant_spec`). Unknown
+    names, a custom name that is already a row, layers outside the decoder and a ``bundle``
+    without ``memory.json`` are errors naming ``where`` / ``custom_where``."""
+    table = all_variants(depth)
+    names = list(table) if tuple(names) == ("all",) else list(names)
+    if "bundle" in names:
+        if bundle is None:
+            raise ValueError(f"{where}: 'bundle' names a policy bundle's measured memory, and no bundle was given")
+        table = {**table, "bundle": bundle.require_memory(f"{where} 'bundle'")}
+    rows = select(table, names)
+    for spec in custom:
+        name, c = parse_variant_spec(spec)
+        if name in rows:
+            raise ValueError(f"{custom_where}: the name {name!r} of {spec!r} is already a row of this run")
+        c.resolved_layers(depth)  # layers outside the decoder are refused before anything compiles
+        rows[name] = c
+    return rows
