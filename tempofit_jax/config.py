@@ -174,6 +174,12 @@ class TempoFitConfig:
                 )
 
     @property
+    def effective_beta(self) -> float:
+        """The recency prior the retrieval applies: ``beta`` with FGTB on, 0 without
+        (``fgtb=False`` is β 0)."""
+        return float(self.beta) if self.fgtb else 0.0
+
+    @property
     def load_sides(self) -> tuple[bool, bool]:
         """(loads the keys, loads the values) of ``load``."""
         return self.load in ("kv", "k"), self.load in ("kv", "v")

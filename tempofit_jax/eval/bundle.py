@@ -18,6 +18,7 @@ from tempofit_jax.config import Pi0Config, TempoFitConfig
 from tempofit_jax.envs import EnvConfig, make_env
 from tempofit_jax.envs.expert import parse_holds
 from tempofit_jax.eval.adapter import Adapter, StatePromptTable, task_tokenizer
+from tempofit_jax.eval.bundle_memory import MEMORY_FILE, load_memory_config
 from tempofit_jax.train.checkpoint import load_params
 from tempofit_jax.train.normalize import NormStats, load_norm_stats
 from tempofit_jax.train.runinfo import model_config_from_json
@@ -43,8 +44,6 @@ class Bundle:
     def require_memory(self, where: str) -> TempoFitConfig:
         """:attr:`memory`, or a ValueError naming ``where`` and the file that is missing."""
         if self.memory is None:
-            from tempofit_jax.eval.bundle_memory import MEMORY_FILE
-
             at = f"{self.path}/{MEMORY_FILE}" if self.path is not None else f"the bundle's {MEMORY_FILE}"
             raise ValueError(f"{where}: the bundle's measured memory was asked for, but {at} does not exist "
                              f"(write one with tempofit_jax.eval.bundle_memory.save_memory_config)")
@@ -110,8 +109,6 @@ def make_bundle(params: dict, model: Pi0Config, norm: NormStats, tokenizer: Suit
 def load_bundle(path: str | os.PathLike, *, dtype: str = "float32") -> Bundle:
     """Load a run directory; a missing file is an error naming it. ``memory.json`` is optional
     (:attr:`Bundle.memory` None without it) and read strictly."""
-    from tempofit_jax.eval.bundle_memory import load_memory_config
-
     path = Path(path)
     missing = [f for f in BUNDLE_FILES if not (path / f).exists()]
     if missing:

@@ -152,26 +152,22 @@ def measured_evidence(results: dict, row: str, *, seed: int, handover: bool, max
     task records them) against ``base`` on the same episodes, paired, with the exact sign test;
     then the seed base, whether the expert led to the decision, the step limits, and where it ran
     (commit, backend, device) from ``environment`` (``meta["environment"]``)."""
-    import numpy as np
-
+    from tempofit_jax.eval.results import paired_decisions, paired_successes
     from tempofit_jax.eval.wilson import format_p, sign_test
 
     if row not in results:
         raise ValueError(f"measured_evidence: row {row!r} is not in the results (rows: {list(results)})")
     parts = []
     for task, r in results[row].items():
-        s = np.asarray(r.success, bool)
-        text = f"{task} {int(s.sum())}/{s.size}"
+        text = f"{task} {sum(map(bool, r.success))}/{r.n}"
         b = results.get(base, {}).get(task)
         if b is not None and b.n == r.n:
-            bs = np.asarray(b.success, bool)
-            w, l = int((s & ~bs).sum()), int((bs & ~s).sum())
-            text += f" vs {base} {int(bs.sum())} (+{w} / -{l}, p = {format_p(sign_test(w, l))})"
+            w, l = paired_successes(b, r)
+            text += f" vs {base} {sum(map(bool, b.success))} (+{w} / -{l}, p = {format_p(sign_test(w, l))})"
             if r.decision and b.decision:
-                d, bd = np.asarray(r.decision) == 1, np.asarray(b.decision) == 1
-                w, l = int((d & ~bd).sum()), int((bd & ~d).sum())
-                text += (f", right at the decision {int(d.sum())} vs {int(bd.sum())} "
-                         f"(+{w} / -{l}, p = {format_p(sign_test(w, l))})")
+                w, l = paired_decisions(b, r)
+                text += (f", right at the decision {sum(d == 1 for d in r.decision)} vs "
+                         f"{sum(d == 1 for d in b.decision)} (+{w} / -{l}, p = {format_p(sign_test(w, l))})")
         parts.append(text)
     env = environment or {}
     where = ", ".join(x for x in (

@@ -22,6 +22,7 @@ from typing import Literal
 from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.eval.harness import EvalConfig, TEST_SEED, RunnerCache, check_hold_commit, check_replan_every, precompile
+from tempofit_jax.eval.bundle_memory import MEMORY_FILE
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
 from tempofit_jax.eval.variants import describe
@@ -112,7 +113,7 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     out.mkdir(parents=True, exist_ok=True)
     envs = {} if envs is None else envs
     echo(f"TempoFit column: {describe(tempofit, bundle.model.depth)} "
-         + {"bundle": f"(the bundle's measured memory, {bundle.path}/memory.json)",
+         + {"bundle": f"(the bundle's measured memory, {bundle.path}/{MEMORY_FILE})",
             "paper": "(the paper's default setting)", "given": "(given by the caller)"}[source])
     results = {"memoryless": {}, "tempofit": {}}
     runners = RunnerCache() if runners is None else runners

@@ -210,22 +210,13 @@ def check_loads(loads, where: str) -> None:
         raise ValueError(f"{where}: loads must be distinct values among {LOADS}, got {loads}")
 
 
-def effective_beta(c: TempoFitConfig) -> float:
-    """The recency prior a config applies: ``beta`` with FGTB on, 0 without (``fgtb=False`` is β 0)."""
-    return float(c.beta) if c.fgtb else 0.0
-
-
 def beta_candidates(cur: TempoFitConfig, betas) -> list[TempoFitConfig]:
     """The β stage's rows: the incumbent, then each β with the bias on (β 0 = no bias). From an
     incumbent without FGTB (e.g. a base with ``fgtb=False``) a β candidate turns the bias on, so
     the stage still tries every β instead of one config under several names; a candidate that
-    applies the incumbent's own recency prior is left out."""
-    rows = [cur]
-    for b in betas:
-        c = dataclasses.replace(cur, beta=float(b), fgtb=True)
-        if effective_beta(c) != effective_beta(cur) or c == cur:
-            rows.append(c)
-    return list(dict.fromkeys(rows))
+    applies the incumbent's own recency prior (``TempoFitConfig.effective_beta``) is left out."""
+    rows = [dataclasses.replace(cur, beta=float(b), fgtb=True) for b in betas]
+    return list(dict.fromkeys([cur] + [c for c in rows if c.effective_beta != cur.effective_beta]))
 
 
 def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer_candidates=None,

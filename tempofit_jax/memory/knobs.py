@@ -159,7 +159,7 @@ def knobs_for(superset: TempoFitConfig, rows, depth: int) -> MemoryKnobs:
             raise ValueError(f"knobs_for: row {b} needs layers {missing} / capacity {c.capacity} beyond the "
                              f"superset's layers {sup_layers} / capacity {superset.capacity}")
         layer_on[b] = [l in layers for l in sup_layers]
-        beta[b] = c.beta if c.fgtb else 0.0
+        beta[b] = c.effective_beta
         capacity[b] = c.capacity
         preserve[b] = c.injection == "residual_norm"
         every[b] = c.write_every
