@@ -13,12 +13,13 @@ import pytest
 from tempofit_jax.config import TempoFitConfig
 from tempofit_jax.convert.atomic import DestinationExistsError
 from tempofit_jax.eval.bundle import BUNDLE_FILES, load_bundle
-from tempofit_jax.eval.bundle_memory import (MEMORY_FILE, load_memory_config, measured_evidence,
+from tempofit_jax.eval.bundle import make_bundle
+from tempofit_jax.eval.bundle_memory import (MEMORY_FILE, load_memory_config, load_memory_record, measured_evidence,
                                              memory_config_from_json, memory_config_to_json, save_memory_config)
 from tempofit_jax.eval.results import TaskResult
 from tempofit_jax.eval.wilson import format_p, sign_test
 from tempofit_jax.eval.cli import EvaluateArgs, check_save_memory, resolve_search_base, run_variants
-from tempofit_jax.eval.demo import BUNDLED_POLICY, demo_memory
+from tempofit_jax.eval.demo import BUNDLED_POLICY, demo_memory, measured_note
 from tempofit_jax.eval.variants import all_variants, resolve_rows
 
 CFG = TempoFitConfig(layers=(9, 10, 11), capacity=32, write_every=2, load="v", fgtb=False)
@@ -47,9 +48,11 @@ def test_round_trip_every_field_and_atomic(tmp_path):
     assert doc["tempofit"]["layers"] == [9, 10, 11] and doc["evidence"] == "measured somewhere"
     got = load_memory_config(d, depth=12)
     assert got == CFG and isinstance(got.layers, tuple)
+    assert load_memory_record(d, depth=12) == (CFG, "measured somewhere")
     # the paper default (layers None: resolved per decoder) round-trips too
     assert memory_config_from_json(memory_config_to_json(TempoFitConfig())) == TempoFitConfig()
     assert load_memory_config(tmp_path) is None  # no file: no recorded memory
+    assert load_memory_record(tmp_path) is None
     # an existing file is kept unless forced; nothing half-written is left beside it
     with pytest.raises(DestinationExistsError, match="memory.json exists"):
         save_memory_config(d, TempoFitConfig(), depth=12)
@@ -102,9 +105,21 @@ def test_not_json_is_an_error_naming_the_file(tmp_path):
 
 def test_the_bundled_policy_records_the_setting_measured_for_it(bundled, tmp_path):
     assert bundled.memory == CFG  # docs/RESULTS.md, session 44: no FGTB on the stove
-    assert "stove_toggle" in json.loads((BUNDLED_POLICY / MEMORY_FILE).read_text())["evidence"]
+    evidence = json.loads((BUNDLED_POLICY / MEMORY_FILE).read_text())["evidence"]
+    assert "stove_toggle" in evidence and bundled.memory_evidence == evidence
     bare = load_bundle(_bare_copy(tmp_path))
-    assert bare.memory is None and bare.model == bundled.model
+    assert bare.memory is None and bare.memory_evidence == "" and bare.model == bundled.model
+    # the evidence goes with a memory only
+    with pytest.raises(ValueError, match="memory_evidence must be a string, and empty without a memory"):
+        make_bundle(bare.params, bare.model, bare.norm, bare.tokenizer, memory_evidence="measured")
+    with pytest.raises(ValueError, match="memory_evidence must be a string"):
+        make_bundle(bare.params, bare.model, bare.norm, bare.tokenizer, memory=CFG, memory_evidence=3)
+    # the main job prints it under its few-episode table when its column is the bundle's memory
+    note = measured_note(bundled, "bundle")
+    assert note is not None and note.endswith(evidence) and "few episodes per task" in note
+    assert measured_note(bundled, "paper") is None and measured_note(bare, "bundle") is None
+    quiet = make_bundle(bare.params, bare.model, bare.norm, bare.tokenizer, memory=CFG)  # no evidence line
+    assert quiet.memory_evidence == "" and measured_note(quiet, "bundle") is None
     # a broken file is refused when the bundle loads, not when a tool first asks for it
     (tmp_path / "bundle" / MEMORY_FILE).write_text(json.dumps(memory_config_to_json(TempoFitConfig(layers=(20,)))))
     with pytest.raises(ValueError, match=r"bundle/memory.json: TempoFitConfig.layers \(20,\) has indices \[20\]"):
@@ -163,10 +178,12 @@ def test_serving_the_bundles_memory(tmp_path):
     srv = make_server(ServeArgs(bundle=str(BUNDLED_POLICY), bundle_memory=True, max_sessions=1))
     meta = srv._metadata  # what every client receives first
     assert meta["tempofit_source"] == "bundle"
+    assert meta["tempofit_evidence"] == load_memory_record(BUNDLED_POLICY)[1] != ""
     assert TempoFitConfig(**{**meta["tempofit"], "layers": tuple(meta["tempofit"]["layers"])}) == CFG
     srv2 = make_server(ServeArgs(bundle=str(BUNDLED_POLICY), max_sessions=1))  # --tempofit.* as given
     meta2 = srv2._metadata
     assert meta2["tempofit_source"] == "args" and meta2["tempofit"]["capacity"] == TempoFitConfig().capacity
+    assert "tempofit_evidence" not in meta2
 
 
 def test_the_evidence_line_pairs_the_row_with_memoryless():

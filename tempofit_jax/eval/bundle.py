@@ -18,7 +18,7 @@ from tempofit_jax.config import Pi0Config, TempoFitConfig
 from tempofit_jax.envs import EnvConfig, make_env
 from tempofit_jax.envs.expert import parse_holds
 from tempofit_jax.eval.adapter import Adapter, StatePromptTable, task_tokenizer
-from tempofit_jax.eval.bundle_memory import MEMORY_FILE, load_memory_config
+from tempofit_jax.eval.bundle_memory import MEMORY_FILE, load_memory_record
 from tempofit_jax.train.checkpoint import load_params
 from tempofit_jax.train.normalize import NormStats, load_norm_stats
 from tempofit_jax.train.runinfo import model_config_from_json
@@ -30,7 +30,8 @@ BUNDLE_FILES = ("params", "model_config.json", "norm_stats.json", "tokenizer.mod
 @dataclasses.dataclass(frozen=True)
 class Bundle:
     """params: plain dict; model: Pi0Config; norm: NormStats; tokenizer; adapter; path;
-    memory: the TempoFit setting recorded for the policy (``memory.json``) or None."""
+    memory: the TempoFit setting recorded for the policy (``memory.json``) or None;
+    memory_evidence: that file's ``evidence`` line (what was measured, where), "" without one."""
 
     params: dict
     model: Pi0Config
@@ -40,6 +41,7 @@ class Bundle:
     path: Path | None = None
     env_defaults: dict = dataclasses.field(default_factory=dict)
     memory: TempoFitConfig | None = None
+    memory_evidence: str = ""
 
     def require_memory(self, where: str) -> TempoFitConfig:
         """:attr:`memory`, or a ValueError naming ``where`` and the file that is missing."""
@@ -96,14 +98,17 @@ def demo_holds(path: str | os.PathLike) -> str:
 
 def make_bundle(params: dict, model: Pi0Config, norm: NormStats, tokenizer: SuiteTokenizer,
                 path: Path | None = None, env_defaults: dict | None = None,
-                memory: TempoFitConfig | None = None) -> Bundle:
+                memory: TempoFitConfig | None = None, memory_evidence: str = "") -> Bundle:
     prompt = StatePromptTable.from_encoder(tokenizer.encode) if model.discrete_state_input else None
     if memory is not None:
         if not isinstance(memory, TempoFitConfig) or not memory.enabled:
             raise ValueError(f"make_bundle: memory must be an enabled TempoFitConfig or None, got {memory!r}")
         memory.resolved_layers(model.depth)
+    if not isinstance(memory_evidence, str) or (memory_evidence and memory is None):
+        raise ValueError(f"make_bundle: memory_evidence must be a string, and empty without a memory; got "
+                         f"{memory_evidence!r} with memory={memory!r}")
     return Bundle(params, model, norm, tokenizer, Adapter(model, norm, prompt=prompt), path,
-                  dict(env_defaults or {}), memory)
+                  dict(env_defaults or {}), memory, memory_evidence)
 
 
 def load_bundle(path: str | os.PathLike, *, dtype: str = "float32") -> Bundle:
@@ -117,6 +122,6 @@ def load_bundle(path: str | os.PathLike, *, dtype: str = "float32") -> Bundle:
     params = load_params(path / "params", dtype=dtype)
     tc = path / "train_config.json"
     env_defaults = env_defaults_from_train_config(json.loads(tc.read_text())) if tc.exists() else {}
-    memory = load_memory_config(path, depth=model.depth)
+    memory, evidence = load_memory_record(path, depth=model.depth) or (None, "")
     return make_bundle(params, model, load_norm_stats(path / "norm_stats.json"),
-                       SuiteTokenizer.load(path / "tokenizer.model"), path, env_defaults, memory)
+                       SuiteTokenizer.load(path / "tokenizer.model"), path, env_defaults, memory, evidence)

@@ -116,8 +116,10 @@ def memory_config_to_json(cfg: TempoFitConfig, evidence: str = "") -> dict:
     return {"format": FORMAT, "tempofit": t, "evidence": evidence}
 
 
-def load_memory_config(bundle_dir: str | os.PathLike, *, depth: int | None = None) -> TempoFitConfig | None:
-    """The bundle's recorded memory, or None when it has no ``memory.json``."""
+def load_memory_record(bundle_dir: str | os.PathLike, *,
+                       depth: int | None = None) -> tuple[TempoFitConfig, str] | None:
+    """(the bundle's recorded memory, its ``evidence`` line), or None when it has no
+    ``memory.json``; read as strictly as :func:`memory_config_from_json`."""
     path = Path(bundle_dir) / MEMORY_FILE
     if not path.exists():
         return None
@@ -125,7 +127,13 @@ def load_memory_config(bundle_dir: str | os.PathLike, *, depth: int | None = Non
         doc = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
-    return memory_config_from_json(doc, str(path), depth=depth)
+    return memory_config_from_json(doc, str(path), depth=depth), doc.get("evidence", "")
+
+
+def load_memory_config(bundle_dir: str | os.PathLike, *, depth: int | None = None) -> TempoFitConfig | None:
+    """The bundle's recorded memory, or None when it has no ``memory.json``."""
+    record = load_memory_record(bundle_dir, depth=depth)
+    return None if record is None else record[0]
 
 
 def save_memory_config(bundle_dir: str | os.PathLike, cfg: TempoFitConfig, evidence: str = "", *,

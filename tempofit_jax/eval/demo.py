@@ -87,6 +87,16 @@ def demo_memory(bundle, choice: str) -> tuple[TempoFitConfig, str]:
     raise ValueError(f"DemoArgs.memory must be 'auto', 'bundle' or 'paper', got {choice!r}")
 
 
+def measured_note(bundle, source: str) -> str | None:
+    """The line the main job prints under its table when its TempoFit column is the bundle's
+    measured memory with an ``evidence`` line: what that setting gave at scale, so that a table
+    of a few episodes per task is read beside it. None otherwise."""
+    if source != "bundle" or not bundle.memory_evidence:
+        return None
+    return (f"This table has few episodes per task. The bundle's {MEMORY_FILE} records what its memory "
+            f"measured at scale: {bundle.memory_evidence}")
+
+
 def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, envs=None, echo=print,
              eval_config: EvalConfig | None = None, runners: RunnerCache | None = None):
     """Evaluate memoryless vs TempoFit; write the outputs; return the Results.
@@ -153,9 +163,14 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     limits = cfg.step_limits(envs)
     table = markdown_table(results, limits=limits)
     echo(table)
-    (out / "table.md").write_text(table)
+    note = measured_note(bundle, source)
+    if note is not None:
+        echo(note)
+    (out / "table.md").write_text(table if note is None else f"{table}\n{note}\n")
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
-            "tempofit": dataclasses.asdict(tempofit), "tempofit_source": source, "memoryless": dataclasses.asdict(MEMORYLESS),
+            "tempofit": dataclasses.asdict(tempofit), "tempofit_source": source,
+            "tempofit_evidence": bundle.memory_evidence if source == "bundle" else None,
+            "memoryless": dataclasses.asdict(MEMORYLESS),
             "control_task": CONTROL_TASK, "eval_config": dataclasses.asdict(cfg), "max_steps": limits,
             "environment": run_environment()}
     write_json(results, out / "results.json", meta=meta)

@@ -123,6 +123,8 @@ def make_server(args: ServeArgs) -> PolicyServer:
         if args.bundle_memory:
             tempofit = b.require_memory("ServeArgs.bundle_memory")
     meta.update(tempofit=dataclasses.asdict(tempofit), tempofit_source="bundle" if args.bundle_memory else "args")
+    if args.bundle_memory:
+        meta.update(tempofit_evidence=b.memory_evidence)
     if args.skip_absent_cameras:
         full = cfg.camera_names
         cfg, robot, tempofit = skip_absent_cameras(cfg, robot, tempofit)
