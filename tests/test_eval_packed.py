@@ -130,6 +130,8 @@ def test_cli_search_packs_every_candidate_into_one_rollout_and_reports_its_choic
                        ({"search_write_every": (1, 0)}, "write_strides must be ints >= 1"),
                        ({"search_loads": ("v", "v")}, r"search_loads: loads must be distinct values"),
                        ({"search_gate": 1.5}, r"search_gate: gate must be None or a number in \(0, 1\), got 1.5"),
+                       ({"search_confirm": True}, r"search_confirm tests .* needs --search and --search-gate ALPHA "
+                                                  r"\(got search=True, search_gate=None\)"),
                        ({"search_superset": "all"}, r"search_superset must be one of \('one', 'layers'\), got 'all'"),
                        ({"gif": True, "gif_variant": "hi32v"}, r"gif_variant='hi32v'; the row\(s\) \['hi32v'\] are not"),
                        ({"gif": True, "variants": ("tempofit",)}, r"the row\(s\) \['memoryless'\] are not in this run"),

@@ -12,7 +12,8 @@ from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig
 import pytest
 
 from tempofit_jax.eval.results import TaskResult, pooled_subgoal_frac
-from tempofit_jax.eval.search import beta_candidates, check_gate, layer_windows, paired_gain, search
+from tempofit_jax.eval.search import (CONFIRM_SEED, beta_candidates, check_gate, confirm_seeds, layer_windows,
+                                     paired_gain, search)
 from tempofit_jax.eval.wilson import sign_test
 
 DEPTH = 12
@@ -324,6 +325,87 @@ def test_the_gate_moves_a_stage_only_on_paired_evidence():
     by_success = search(bundle, cfg, evaluate_fn=small, score="success", **kw)
     assert next(t for t in by_success.trials if t.config.layers == (0, 1)).per_episode == \
         tuple([1.0] * 2 + [0.0] * 18)
+
+
+def _seeded_evaluate(outcomes, calls):
+    """Each config's 20 episodes: ``outcomes(c, seed)`` -> per-episode subgoal counts of 3 (3 =
+    success); ``calls`` gets (seed, configs, pack, superset) of every evaluation."""
+    def evaluate_fn(bundle, variants, cfg, *, envs=None, runners=None, pack=False, superset=None):
+        calls.append((cfg.seed, tuple(variants.values()), pack, superset))
+        return {name: {t: TaskResult(t, tuple(x == 3 for x in g), tuple([50] * len(g)), tuple(g), 3)
+                       for t in cfg.tasks}
+                for name, c in variants.items() for g in [outcomes(c, cfg.seed)]}
+    return evaluate_fn
+
+
+@pytest.mark.parametrize("pack", [False, True])
+def test_confirmation_tests_the_stage_s_best_once_on_fresh_episodes(pack):
+    """With confirm, the stage's best is tested against the incumbent on a fresh confirmation
+    set, at p <= α with no split: a real lead the Bonferroni split refuses (+7 / -0, p = 0.016)
+    is taken; a lead that was the validation episodes' noise (gone on fresh ones) is refused,
+    where the split alone would take it (+12 / -0). Never on the test seed."""
+    bundle = types.SimpleNamespace(model=types.SimpleNamespace(depth=DEPTH))
+    cfg = EvalConfig(tasks=("stove_toggle",), episodes=20, seed=CONFIRM_SEED)  # a test seed in the way
+    start = tuple([3] * 6 + [1] * 14)
+    lead_layers = (0, 1)
+
+    def outcomes(lead_val, lead_fresh):  # successes of the lead window on validation / fresh seeds
+        def f(c, seed):
+            if c.resolved_layers(DEPTH) != lead_layers:
+                return start
+            lead = lead_val if seed == VAL_SEED else lead_fresh
+            return tuple([3] * (6 + lead) + [1] * (14 - lead))
+        return f
+
+    kw = dict(envs={}, betas=(0.5,), capacities=(8,), write_strides=(1,), loads=("kv",), score="success",
+              pack=pack)
+    m = len(layer_windows(DEPTH))  # the layer stage's challengers
+    assert sign_test(7, 0) > 0.1 / m and sign_test(7, 0) <= 0.1 < sign_test(3, 0)
+
+    # a real lead of +7 everywhere: the split refuses it, the confirmation takes it
+    real = outcomes(7, 7)
+    assert search(bundle, cfg, evaluate_fn=_seeded_evaluate(real, []), gate=0.1, **kw).chosen.layers == \
+        default_memory_layers(DEPTH)
+    calls = []
+    res = search(bundle, cfg, evaluate_fn=_seeded_evaluate(real, calls), gate=0.1, confirm=True, **kw)
+    assert res.chosen.layers == lead_layers and res.confirm
+    # one confirmation, of exactly the incumbent and the best, on a seed base that is neither the
+    # validation nor the test seed (CONFIRM_SEED is the test seed here, so the next one)
+    confirm_calls = [c for c in calls if c[0] != VAL_SEED]
+    assert [seed for seed, *_ in confirm_calls] == [CONFIRM_SEED + 1] * (1 if pack else 2)
+    confirmed_cfgs = [c for _, cs, _, _ in confirm_calls for c in cs]
+    assert [c.resolved_layers(DEPTH) for c in confirmed_cfgs] == [default_memory_layers(DEPTH), lead_layers]
+    if pack:  # on the search's one superset, as the stage's rows
+        assert len({sup for *_, sup in calls}) == 1 and all(p for *_, p, _ in calls)
+    ct = [t for t in res.trials if t.stage == "layers:confirm"]
+    assert [t.seed for t in ct] == [CONFIRM_SEED + 1] * 2 and paired_gain(ct[1], ct[0])[:2] == (7, 0)
+    # the windows (the start is the first) and the β stage's one row; confirmation re-runs not counted
+    assert res.candidates == len({t.config for t in res.trials if t.stage != "layers:confirm"}) == m + 1
+    js = res.to_json()
+    assert js["confirm"] is True and [t.get("seed") for t in js["trials"] if t["stage"] == "layers:confirm"] == \
+        [CONFIRM_SEED + 1] * 2 and all("seed" not in t for t in js["trials"] if t["stage"] == "layers")
+
+    # a lead of +12 on the validation episodes only: the split takes it, the confirmation refuses
+    noise = outcomes(12, 0)
+    assert sign_test(12, 0) <= 0.1 / m
+    assert search(bundle, cfg, evaluate_fn=_seeded_evaluate(noise, []), gate=0.1, **kw).chosen.layers == lead_layers
+    refused = search(bundle, cfg, evaluate_fn=_seeded_evaluate(noise, []), gate=0.1, confirm=True, **kw)
+    assert refused.chosen.layers == default_memory_layers(DEPTH)
+    # a fresh lead too small for α (+3 / -0, p = 0.25) is refused as well
+    assert search(bundle, cfg, evaluate_fn=_seeded_evaluate(outcomes(12, 3), []), gate=0.1, confirm=True,
+                  **kw).chosen.layers == default_memory_layers(DEPTH)
+    # nothing to confirm where the incumbent stays best: no confirmation set is run
+    calls = []
+    flat = search(bundle, cfg, evaluate_fn=_seeded_evaluate(lambda c, s: start, calls), gate=0.1, confirm=True, **kw)
+    assert flat.chosen.layers == default_memory_layers(DEPTH) and {s for s, *_ in calls} == {VAL_SEED}
+    with pytest.raises(ValueError, match="confirm=True tests a stage's best candidate at the gate's level"):
+        search(bundle, cfg, evaluate_fn=None, confirm=True, **kw)
+
+
+def test_confirmation_seeds_skip_the_validation_and_test_seeds():
+    assert confirm_seeds(3, avoid=()) == [CONFIRM_SEED, CONFIRM_SEED + 1, CONFIRM_SEED + 2]
+    assert confirm_seeds(2, avoid=(CONFIRM_SEED, CONFIRM_SEED + 2)) == [CONFIRM_SEED + 1, CONFIRM_SEED + 3]
+    assert VAL_SEED not in confirm_seeds(4, avoid=()) and TEST_SEED not in confirm_seeds(4, avoid=())
 
 
 def test_the_layer_stage_starts_from_the_start_s_own_layers():

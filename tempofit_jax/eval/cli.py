@@ -103,6 +103,9 @@ class EvaluateArgs:
       search_gate: None (each stage takes its best candidate) or α in (0, 1): a stage changes the
         config only if its best candidate beats the incumbent paired on the validation episodes
         (more better than worse, sign test p ≤ α / challengers). The choice for small budgets.
+      search_confirm: with ``search_gate``, test each stage's best candidate once against the
+        incumbent on a fresh confirmation set (p ≤ α, no split over the challengers) instead of
+        on the validation episodes it was chosen on (``eval.search``: two rows per stage).
       devices: split each batch's episodes over this many devices (None: one device); ``batch``
         must be a multiple of it. Multi-host: ``jax.distributed`` is initialized from the standard
         env vars (``tempofit_jax.sharding.initialize_distributed``).
@@ -183,6 +186,7 @@ class EvaluateArgs:
     search_gate: float | None = None
     search_per_task: bool = False
     search_joint_load: bool = False
+    search_confirm: bool = False
     gif: bool = False
     gif_variant: str = "tempofit"
     devices: int | None = None
@@ -313,6 +317,10 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     check_write_strides(args.search_write_every, "EvaluateArgs.search_write_every")
     check_loads(args.search_loads, "EvaluateArgs.search_loads")
     check_gate(args.search_gate, "EvaluateArgs.search_gate")
+    if args.search_confirm and (not args.search or args.search_gate is None):
+        raise ValueError(f"EvaluateArgs.search_confirm tests the search's choices at the gate's level on fresh "
+                         f"episodes; it needs --search and --search-gate ALPHA (got search={args.search}, "
+                         f"search_gate={args.search_gate})")
     if args.search_superset not in SUPERSET_MODES:
         raise ValueError(f"EvaluateArgs.search_superset must be one of {SUPERSET_MODES}, got {args.search_superset!r}")
     if args.search_episodes is not None and (isinstance(args.search_episodes, bool) or args.search_episodes < 1):
@@ -374,7 +382,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                           evaluate_fn=functools.partial(evaluate, run_workers=args.run_workers),
                           progress=lambda s: (sbar.update(1), sbar.set_postfix_str(s)), pack=pack, superset=sup,
                           score=args.search_score, superset_mode=args.search_superset, gate=args.search_gate,
-                          joint_load=args.search_joint_load)
+                          joint_load=args.search_joint_load, confirm=args.search_confirm)
 
         if args.search_per_task:
             sr = {t: search_on((t,)) for t in cfg.tasks}
@@ -421,9 +429,10 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         lines += ["", ctrl]
 
     def search_line(r, where, n_tasks):
-        return (f"Search{where} (validation seed base {VAL_SEED}, {len(r.trials)} configs tried on "
+        return (f"Search{where} (validation seed base {VAL_SEED}, {r.candidates} configs tried on "
                 f"{r.trials[0].n // n_tasks} episodes per task, "
-                f"score: {r.score}{'' if r.gate is None else f', gate α = {r.gate:g}'}) chose "
+                f"score: {r.score}{'' if r.gate is None else f', gate α = {r.gate:g}'}"
+                f"{'' if not r.confirm else ', each change tested on fresh confirmation episodes'}) chose "
                 f"{describe(r.chosen, depth)}")
 
     if isinstance(sr, dict):

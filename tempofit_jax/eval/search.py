@@ -58,6 +58,20 @@ than worse (by subgoals met, by success with ``score="success"``, by the right c
 (Bonferroni: the chance that noise alone moves a stage is at most α). Every trial keeps its per-episode scores (``Trial.per_episode``, in
 ``search.json``), so any gate can be applied to a finished search afterwards.
 
+**Confirmation** (``confirm=True``, ``--search-confirm``, with a gate): the Bonferroni split asks a
+lot of a stage with many challengers (32 rows: p ≤ 0.003 at α 0.1), and the stage's best is
+chosen on the very episodes that test it. With confirmation the stage's best candidate (by the
+score, on the validation episodes) is instead tested once, against the incumbent, on episodes
+it was not chosen on: a fresh confirmation set per stage (seed bases from ``CONFIRM_SEED`` on,
+never the validation or the test seeds). It replaces the incumbent only if it is better there
+in more episodes than worse, sign test p ≤ α (one test, so no split). Selection and test use
+disjoint episodes, so the chance that noise alone moves a stage is still at most α, while a
+real lead needs far fewer episodes to show. Session 44's stove search is the case: its best
+challengers led the default by +22 / −8 (p = 0.016) where the split needed 0.004. The cost is
+two rows per stage on the confirmation episodes (the incumbent and the challenger, packed on
+the stage's superset); the confirmation trials go into ``search.json`` as stage
+``"<stage>:confirm"`` with their seed base.
+
 Packed (``pack=True``), the candidates run as rows of compiled superset rollouts
 (``MemoryKnobs``). ``superset_mode`` says which:
 
@@ -90,6 +104,7 @@ from tempofit_jax.memory.knobs import superset_config
 WRITE_STRIDES = (1, 2, 4)  # the strides the span stage tries with every capacity
 LOADS = ("kv", "v", "k")  # the sides the load stage tries (TempoFitConfig.load; "kv" = the paper)
 SUPERSET_MODES = ("one", "layers")  # see the module docstring
+CONFIRM_SEED = 30_000  # the first seed base of the confirmation sets (module docstring)
 
 
 def layer_windows(depth: int, widths=(2, 3, 4), stride: int = 2) -> list[tuple[int, ...]]:
@@ -125,6 +140,7 @@ class Trial:
     # at the memory decision), the episodes of every task in task order
     per_episode: tuple[float, ...] = ()
     right_frac: float | None = None  # share of episodes right at the memory decision (None: not recorded)
+    seed: int | None = None  # the seed base its episodes came from (None: the validation seeds)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,14 +150,21 @@ class SearchResult:
     score: str  # "subgoals", "success" or "decision": what chose it (SCORES)
     base: TempoFitConfig  # where the search started (its layers resolved)
     gate: float | None = None  # the sign-test level a stage's change had to pass (None: argmax)
+    confirm: bool = False  # the gate was applied on fresh confirmation episodes (module docstring)
+
+    @property
+    def candidates(self) -> int:
+        """Configs tried on the validation episodes (confirmation re-runs not counted)."""
+        return len({t.config for t in self.trials if not t.stage.endswith(":confirm")})
 
     def to_json(self) -> dict:
         return {"chosen": dataclasses.asdict(self.chosen), "score": self.score,
-                "base": dataclasses.asdict(self.base), "gate": self.gate,
+                "base": dataclasses.asdict(self.base), "gate": self.gate, "confirm": self.confirm,
                 "trials": [{"stage": t.stage, "config": dataclasses.asdict(t.config), "rate": t.rate,
                             "subgoal_frac": t.subgoal_frac, "right_frac": t.right_frac,
                             "mean_length": t.mean_length, "episodes": t.n,
-                            "per_episode": list(t.per_episode)}
+                            "per_episode": list(t.per_episode),
+                            **({} if t.seed is None else {"seed": t.seed})}
                            for t in self.trials]}
 
 
@@ -184,6 +207,25 @@ def gated_choice(trials: list[Trial], incumbent: Trial, score: str, gate: float 
     return best if wins > losses and p <= gate / m else incumbent
 
 
+def confirm_seeds(n: int, avoid) -> list[int]:
+    """``n`` confirmation seed bases, from ``CONFIRM_SEED`` up, skipping the validation seed base
+    and every base in ``avoid`` (the run's test seed)."""
+    taken = {VAL_SEED, *avoid}
+    out, s = [], CONFIRM_SEED
+    while len(out) < n:
+        if s not in taken:
+            out.append(s)
+        s += 1
+    return out
+
+
+def confirmed(challenger: Trial, incumbent: Trial, gate: float) -> bool:
+    """Whether ``challenger`` beats ``incumbent`` on the confirmation episodes both ran: more
+    episodes better than worse, sign test p ≤ ``gate`` (one test: no split)."""
+    wins, losses, p = paired_gain(challenger, incumbent)
+    return wins > losses and p <= gate
+
+
 def check_gate(gate, where: str) -> None:
     """A gate is None or a float in (0, 1)."""
     if gate is not None and (isinstance(gate, bool) or not isinstance(gate, (int, float)) or not 0 < gate < 1):
@@ -224,7 +266,8 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
            envs: dict | None = None, progress=None,
            evaluate_fn=evaluate, runners=None, pack: bool = False,
            superset: TempoFitConfig | None = None, score: str = "subgoals",
-           superset_mode: str = "one", gate: float | None = None, joint_load: bool = False) -> SearchResult:
+           superset_mode: str = "one", gate: float | None = None, joint_load: bool = False,
+           confirm: bool = False) -> SearchResult:
     """Coordinate search on validation episodes; see the module docstring.
 
     ``cfg.seed`` is replaced by ``VAL_SEED`` (validation episodes), so the test set is never
@@ -240,18 +283,23 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     only, no load stage). Loads are knobs too. ``joint_load``: try them with every window in the
     layer stage instead (module docstring).
     ``gate``: None (each stage takes its best candidate) or α: a stage changes the config only
-    on paired evidence (module docstring).
+    on paired evidence (module docstring). ``confirm``: that evidence comes from fresh
+    confirmation episodes, one test per stage (module docstring; needs a gate).
     """
     if score not in SCORES:
         raise ValueError(f"search: score must be one of {SCORES}, got {score!r}")
     check_write_strides(write_strides, "search")
     check_loads(loads, "search")
     check_gate(gate, "search")
+    if confirm and gate is None:
+        raise ValueError("search: confirm=True tests a stage's best candidate at the gate's level on fresh "
+                         "episodes; give gate=α too")
     if superset_mode not in SUPERSET_MODES:
         raise ValueError(f"search: superset_mode must be one of {SUPERSET_MODES}, got {superset_mode!r}")
     if superset is not None and superset_mode != "one":
         raise ValueError(f"search: a given superset is shared by the whole search (superset_mode='one'), "
                          f"got superset_mode={superset_mode!r}")
+    stage_seeds = iter(confirm_seeds(4, avoid=(cfg.seed,)))  # at most 4 stages; never the test seed
     if cfg.seed != VAL_SEED:
         cfg = dataclasses.replace(cfg, seed=VAL_SEED)
     base = TempoFitConfig() if base is None else base
@@ -263,7 +311,7 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
 
     sup = (superset or search_superset(base, depth, capacities)) if pack and superset_mode == "one" else None
 
-    def record(stage, c, res):
+    def trial(stage, c, res, seed=None):
         p = pooled(res)
         frac = pooled_subgoal_frac(res)
         if score == "subgoals" and frac is None:
@@ -283,34 +331,52 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
             per_ep = right_ep
         else:
             per_ep = tuple(float(x) for r in res.values() for x in r.success)
-        cache[c] = Trial(stage, c, p.rate, p.mean_length, p.n, frac, per_ep, right)
-        trials.append(cache[c])
+        t = Trial(stage, c, p.rate, p.mean_length, p.n, frac, per_ep, right, seed)
+        trials.append(t)
         if progress is not None:
             graded = ("" if frac is None else f", subgoals {frac:.3f}") + ("" if right is None else f", right {right:.3f}")
             stride = "" if c.write_every == 1 else f" k={c.write_every}"
             side = "" if c.load == "kv" else f" load={c.load}"
             progress(f"{stage}: {c.layers}{side} β={c.beta:g} C={c.capacity}{stride} -> "
                      f"{100 * p.rate:.1f}%{graded}")
+        return t
+
+    def record(stage, c, res):
+        cache[c] = trial(stage, c, res)
+
+    def evaluate_group(g, ecfg, on_result):
+        """Evaluate configs ``g`` on the episodes of ``ecfg``; ``on_result(c, results)`` for each,
+        as each rollout finishes (packed: one superset for the search, or one per layer set)."""
+        if not (pack and g):
+            for c in g:
+                on_result(c, evaluate_fn(bundle, {"cand": c}, ecfg, envs=envs, runners=runners)["cand"])
+            return
+        if superset_mode == "one":
+            groups = [(sup, g)]
+        else:  # one superset per layer set, as small as its rows allow
+            by_layers: dict[tuple[int, ...], list[TempoFitConfig]] = {}
+            for c in g:
+                by_layers.setdefault(c.resolved_layers(depth), []).append(c)
+            groups = [(superset_config(part, depth), part) for part in by_layers.values()]
+        for sup_g, part in groups:
+            res = evaluate_fn(bundle, {f"cand{i}": c for i, c in enumerate(part)}, ecfg, envs=envs,
+                              runners=runners, pack=True, superset=sup_g)
+            for i, c in enumerate(part):
+                on_result(c, res[f"cand{i}"])
 
     def run_stage(stage, configs, incumbent):
-        new = list(dict.fromkeys(c for c in configs if c not in cache))
-        if pack and new:
-            if superset_mode == "one":
-                groups = [(sup, new)]
-            else:  # one superset per layer set, as small as its rows allow
-                by_layers: dict[tuple[int, ...], list[TempoFitConfig]] = {}
-                for c in new:
-                    by_layers.setdefault(c.resolved_layers(depth), []).append(c)
-                groups = [(superset_config(g, depth), g) for g in by_layers.values()]
-            for sup_g, g in groups:  # recorded (and reported) as each rollout finishes
-                res = evaluate_fn(bundle, {f"cand{i}": c for i, c in enumerate(g)}, cfg, envs=envs,
-                                  runners=runners, pack=True, superset=sup_g)
-                for i, c in enumerate(g):
-                    record(stage, c, res[f"cand{i}"])
-        else:
-            for c in new:
-                record(stage, c, evaluate_fn(bundle, {"cand": c}, cfg, envs=envs, runners=runners)["cand"])
-        return gated_choice([cache[c] for c in configs], cache[incumbent], score, gate).config
+        evaluate_group(list(dict.fromkeys(c for c in configs if c not in cache)), cfg,
+                       lambda c, r: record(stage, c, r))
+        if not confirm:
+            return gated_choice([cache[c] for c in configs], cache[incumbent], score, gate).config
+        best = _best([cache[c] for c in configs], score)
+        if best.config == incumbent:
+            return incumbent
+        seed = next(stage_seeds)  # a fresh set for this stage's one test
+        got = {}
+        evaluate_group([incumbent, best.config], dataclasses.replace(cfg, seed=seed),
+                       lambda c, r: got.__setitem__(c, trial(f"{stage}:confirm", c, r, seed)))
+        return best.config if confirmed(got[best.config], got[incumbent], gate) else incumbent
 
     cur = start = dataclasses.replace(base, layers=base.resolved_layers(depth))
     # the start's own layers first: the incumbent of the layer stage, and the winner of ties
@@ -325,4 +391,4 @@ def search(bundle, cfg: EvalConfig, *, base: TempoFitConfig | None = None, layer
     cur = run_stage("beta", beta_candidates(cur, betas), cur)
     spans = [(cur.capacity, cur.write_every)] + [(c, k) for k in write_strides for c in capacities]
     cur = run_stage("span", [dataclasses.replace(cur, capacity=c, write_every=k) for c, k in spans], cur)
-    return SearchResult(cur, tuple(trials), score, start, gate)
+    return SearchResult(cur, tuple(trials), score, start, gate, confirm)
