@@ -175,3 +175,28 @@ def test_split_by_scene_across_two_runs(tmp_path, counts):
 def _sign_p(a, b):  # two-sided exact sign test, re-derived
     n, k = a + b, min(a, b)
     return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n) if n else 1.0
+
+
+def test_scene_report_splits_every_task_that_hides_a_fact(env, counts):
+    """The report scripts/evaluate.py appends to its table (and results.json's meta.scenes): the
+    same split as split_by_value on the recomputed scenes, paired against memoryless; tasks
+    whose ambiguity is in time are left out."""
+    from tempofit_jax.eval.scenes import scene_report
+
+    three = counts == 3
+    stove = TaskResult("stove_toggle", (True,) * 24, (130,) * 24)
+    res = {"memoryless": {"two_in_bin": _result(three), "stove_toggle": stove},
+           "mem": {"two_in_bin": _result(np.zeros(24)), "stove_toggle": stove}}
+    text, out = scene_report(res, {"two_in_bin": env}, SEED, 24, {"two_in_bin": 340})
+    assert list(out) == ["two_in_bin"] and out["two_in_bin"]["key"] == "n_cubes"
+    want = split_by_value(res, "two_in_bin", counts, base="memoryless", limit=340)
+    assert out["two_in_bin"]["split"] == want
+    assert want["mem"][3]["only_base"] == int(three.sum()) and want["mem"][4]["only_base"] == 0
+    assert "paired against `memoryless`" in text and split_table(want, "two_in_bin", "n_cubes") in text
+    json.dumps(out)  # it goes into results.json as it is
+    # without the memoryless row: unpaired counts
+    text, out = scene_report({"mem": res["mem"]}, {"two_in_bin": env}, SEED, 24)
+    assert "unpaired" in text and all("p" not in r for r in out["two_in_bin"]["split"]["mem"].values())
+    assert scene_report({"memoryless": {"stove_toggle": stove}}, {}, SEED, 24) == ("", {})
+    with pytest.raises(ValueError, match=r"scene_report: no env for task 'two_in_bin' \(envs: \[\]\)"):
+        scene_report(res, {}, SEED, 24)

@@ -17,6 +17,7 @@ from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_hold_commit, check_count, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
+from tempofit_jax.eval.scenes import scene_report
 from tempofit_jax.eval.search import (LOADS, SUPERSET_MODES, WRITE_STRIDES, check_gate, check_loads,
                                      check_write_strides, layer_windows, search, search_superset)
 from tempofit_jax.eval.variants import BETAS, CAPACITIES, FrameStacking, describe, parse_variant_spec, resolve_rows
@@ -116,6 +117,11 @@ class EvaluateArgs:
         (``eval.bundle_memory.measured_evidence``). Checked before anything runs: the row must
         have TempoFit memory, and an existing file is kept unless ``save_memory_force``.
       save_memory_dir / save_memory_force: see ``save_memory``.
+      split_by_scene: in a packed run, split every task that hides a discrete fact of its scene
+        (``two_in_bin``'s cube count, the drawer, the cup, the pad, the button order:
+        ``eval.scenes.SCENE_KEYS``) by that fact, each row paired against memoryless, in the
+        table and in ``results.json`` (``meta.scenes``). A memory's effect can sit in one value
+        alone: session 45's ``two_in_bin`` loss was all in its four-cube scenes.
       gif: write ``episode.gif``: memoryless above ``gif_variant`` on the first test episode that
         only ``gif_variant`` solved, preferring one where it chose right at the task's memory
         decision and memoryless wrong (per task in order; none written, and said so, when no task
@@ -187,6 +193,7 @@ class EvaluateArgs:
     search_per_task: bool = False
     search_joint_load: bool = False
     search_confirm: bool = False
+    split_by_scene: bool = True
     gif: bool = False
     gif_variant: str = "tempofit"
     devices: int | None = None
@@ -427,6 +434,11 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     ctrl = control_summary(results)
     if ctrl:
         lines += ["", ctrl]
+    scenes = {}
+    if args.split_by_scene and pack:  # the scenes are recomputed from the packed per-episode keys
+        scene_text, scenes = scene_report(results, envs, cfg.seed, cfg.episodes, limits_used)
+        if scene_text:
+            lines += ["", scene_text]
 
     def search_line(r, where, n_tasks):
         return (f"Search{where} (validation seed base {VAL_SEED}, {r.candidates} configs tried on "
@@ -449,7 +461,7 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                                 if per_task_row(n) else {})}
                          for n, c in variants.items()},
             "eval_config": dataclasses.asdict(cfg), "packed": pack, "max_steps": limits_used,
-            "environment": environment}
+            "environment": environment, **({"scenes": scenes} if scenes else {})}
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png")
     if memory_dst is not None:

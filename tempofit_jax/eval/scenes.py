@@ -182,3 +182,35 @@ def split_table(split: dict, task: str, key: str) -> str:
             cells.append(cell)
         lines.append(f"| {val} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def scene_report(results: Results, envs: dict, seed: int, episodes: int, limits: dict | None = None,
+                 base: str | None = "memoryless") -> tuple[str, dict]:
+    """Every task of ``results`` that hides a discrete fact (:data:`SCENE_KEYS`), split by it:
+    (markdown, ``{task: {"key", "split"}}``). ``envs[task]`` recomputes the scenes of the packed
+    evaluation with seed base ``seed`` and ``episodes`` episodes per task (:func:`scene_values`);
+    ``limits`` ({task: step limit}) adds how the failures ended; ``base`` (when it is a row of
+    the task) pairs every other row against it. Tasks without such a fact are left out; ("", {})
+    when none is left."""
+    tasks = list(dict.fromkeys(t for per in results.values() for t in per))
+    blocks, out = [], {}
+    for task in tasks:
+        key = SCENE_KEYS.get(task)
+        if key is None:
+            continue
+        if task not in envs:
+            raise ValueError(f"scene_report: no env for task {task!r} (envs: {sorted(envs)})")
+        values = scene_values(envs[task], seed, episodes, key)
+        has_base = base is not None and task in results.get(base, {})
+        split = split_by_value(results, task, values, base=base if has_base else None,
+                               limit=None if limits is None else limits.get(task))
+        out[task] = {"key": key, "split": split}
+        blocks.append(split_table(split, task, key))
+    if not blocks:
+        return "", {}
+    head = ("Successes by what the scene hid (the fact a frame loses once the task hides it), "
+            + (f"paired against `{base}` on the same episodes, two-sided exact sign test p."
+               if base is not None and any(base in results and t in results[base] for t in out)
+               else "unpaired."))
+    return head + "\n\n" + "\n\n".join(blocks), out
+
