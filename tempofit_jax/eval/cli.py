@@ -11,12 +11,14 @@ from typing import Literal
 import numpy as np
 
 from tempofit_jax.config import TempoFitConfig
+from tempofit_jax.convert.atomic import check_destination
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.envs.tasks import TASKS
 from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_hold_commit, check_count, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
+from tempofit_jax.eval.bundle_memory import MEMORY_FILE, measured_evidence, save_memory_config
 from tempofit_jax.eval.scenes import scene_report
 from tempofit_jax.eval.search import (LOADS, SUPERSET_MODES, WRITE_STRIDES, check_gate, check_loads,
                                      check_write_strides, layer_windows, search, search_superset)
@@ -267,9 +269,6 @@ def check_save_memory(args: EvaluateArgs, bundle, variants: dict) -> Path | None
     one config for all tasks), the directory must exist, an existing file needs the force flag."""
     if args.save_memory is None:
         return None
-    from tempofit_jax.convert.atomic import check_destination
-    from tempofit_jax.eval.bundle_memory import MEMORY_FILE
-
     row = args.save_memory
     if row == "searched":
         if not args.search or args.search_per_task:
@@ -465,8 +464,6 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png")
     if memory_dst is not None:
-        from tempofit_jax.eval.bundle_memory import measured_evidence, save_memory_config
-
         row = args.save_memory
         evidence = measured_evidence(results, row, seed=cfg.seed, handover=cfg.handover, max_steps=limits_used,
                                      environment=environment)

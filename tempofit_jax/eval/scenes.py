@@ -193,7 +193,7 @@ def scene_report(results: Results, envs: dict, seed: int, episodes: int, limits:
     the task) pairs every other row against it. Tasks without such a fact are left out; ("", {})
     when none is left."""
     tasks = list(dict.fromkeys(t for per in results.values() for t in per))
-    blocks, out = [], {}
+    blocks, out, paired = [], {}, False
     for task in tasks:
         key = SCENE_KEYS.get(task)
         if key is None:
@@ -202,6 +202,7 @@ def scene_report(results: Results, envs: dict, seed: int, episodes: int, limits:
             raise ValueError(f"scene_report: no env for task {task!r} (envs: {sorted(envs)})")
         values = scene_values(envs[task], seed, episodes, key)
         has_base = base is not None and task in results.get(base, {})
+        paired |= has_base
         split = split_by_value(results, task, values, base=base if has_base else None,
                                limit=None if limits is None else limits.get(task))
         out[task] = {"key": key, "split": split}
@@ -209,8 +210,6 @@ def scene_report(results: Results, envs: dict, seed: int, episodes: int, limits:
     if not blocks:
         return "", {}
     head = ("Successes by what the scene hid (the fact a frame loses once the task hides it), "
-            + (f"paired against `{base}` on the same episodes, two-sided exact sign test p."
-               if base is not None and any(base in results and t in results[base] for t in out)
+            + (f"paired against `{base}` on the same episodes, two-sided exact sign test p." if paired
                else "unpaired."))
     return head + "\n\n" + "\n\n".join(blocks), out
-
