@@ -106,6 +106,10 @@ def main(a: Args) -> None:
     b = load_bundle(a.policy)
     variants = resolve_rows(a.variants, a.custom, b.model.depth, bundle=b, where="probe_choice: --variants",
                             custom_where="probe_choice: --custom")
+    if "bundle" in variants and b.memory_overrides(a.tasks):
+        raise ValueError(f"probe_choice: --variants bundle: the bundle's memory.json runs its own entries on "
+                         f"{sorted(b.memory_overrides(a.tasks))}, and a probe row is one setting on every "
+                         f"task; give that task's setting with --custom")
     base = next(iter(variants))
     drivers = {"expert": None, "memoryless": MEMORYLESS, "tempofit": TempoFitConfig(), **variants}
     if a.driver not in drivers:

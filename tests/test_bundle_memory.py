@@ -10,15 +10,16 @@ import json
 import numpy as np
 import pytest
 
-from tempofit_jax.config import TempoFitConfig
+from tempofit_jax.config import MEMORYLESS, TempoFitConfig
 from tempofit_jax.convert.atomic import DestinationExistsError
 from tempofit_jax.eval.bundle import BUNDLE_FILES, load_bundle
 from tempofit_jax.eval.bundle import make_bundle
-from tempofit_jax.eval.bundle_memory import (MEMORY_FILE, load_memory_config, load_memory_record, measured_evidence,
-                                             memory_config_from_json, memory_config_to_json, save_memory_config)
+from tempofit_jax.eval.bundle_memory import (MEMORY_FILE, MemoryRecord, TaskMemory, load_memory_config,
+                                             load_memory_record, measured_evidence, memory_config_from_json,
+                                             memory_config_to_json, save_memory_config, set_task_memory)
 from tempofit_jax.eval.results import TaskResult
 from tempofit_jax.eval.wilson import format_p, sign_test
-from tempofit_jax.eval.cli import EvaluateArgs, check_save_memory, resolve_search_base, run_variants
+from tempofit_jax.eval.cli import EvaluateArgs, check_save_memory, resolve_search_base, run_per_task, run_variants
 from tempofit_jax.eval.demo import BUNDLED_POLICY, demo_memory, measured_note
 from tempofit_jax.eval.variants import all_variants, resolve_rows
 
@@ -48,7 +49,7 @@ def test_round_trip_every_field_and_atomic(tmp_path):
     assert doc["tempofit"]["layers"] == [9, 10, 11] and doc["evidence"] == "measured somewhere"
     got = load_memory_config(d, depth=12)
     assert got == CFG and isinstance(got.layers, tuple)
-    assert load_memory_record(d, depth=12) == (CFG, "measured somewhere")
+    assert load_memory_record(d, depth=12) == MemoryRecord(CFG, "measured somewhere", {})
     # the paper default (layers None: resolved per decoder) round-trips too
     assert memory_config_from_json(memory_config_to_json(TempoFitConfig())) == TempoFitConfig()
     assert load_memory_config(tmp_path) is None  # no file: no recorded memory
@@ -178,7 +179,7 @@ def test_serving_the_bundles_memory(tmp_path):
     srv = make_server(ServeArgs(bundle=str(BUNDLED_POLICY), bundle_memory=True, max_sessions=1))
     meta = srv._metadata  # what every client receives first
     assert meta["tempofit_source"] == "bundle"
-    assert meta["tempofit_evidence"] == load_memory_record(BUNDLED_POLICY)[1] != ""
+    assert meta["tempofit_evidence"] == load_memory_record(BUNDLED_POLICY).evidence != ""
     assert TempoFitConfig(**{**meta["tempofit"], "layers": tuple(meta["tempofit"]["layers"])}) == CFG
     srv2 = make_server(ServeArgs(bundle=str(BUNDLED_POLICY), max_sessions=1))  # --tempofit.* as given
     meta2 = srv2._metadata
@@ -231,3 +232,121 @@ def test_save_memory_is_checked_before_anything_runs(bundled, tmp_path):
     with pytest.raises(DestinationExistsError, match="memory.json exists"):
         check_save_memory(EvaluateArgs(save_memory="bundle"), bundled, rows)
     assert check_save_memory(EvaluateArgs(save_memory="bundle", save_memory_force=True), bundled, rows) == BUNDLED_POLICY
+
+
+ENTRY = "two_in_bin: memoryless 136 vs 123 of 192 (made up for the test)"
+
+
+def test_per_task_entries_round_trip_and_are_added_atomically(tmp_path):
+    d = tmp_path / "b"
+    d.mkdir()
+    with pytest.raises(FileNotFoundError, match="set_task_memory: .*memory.json does not exist"):
+        set_task_memory(d, "two_in_bin", None, ENTRY)
+    save_memory_config(d, CFG, "the bundle's own", depth=12)
+    set_task_memory(d, "two_in_bin", None, ENTRY, depth=12)
+    other = TempoFitConfig(capacity=8)
+    set_task_memory(d, "two_drawers", other, "drawers measured", depth=12)
+    doc = json.loads((d / MEMORY_FILE).read_text())
+    assert doc["tasks"]["two_in_bin"] == {"tempofit": None, "evidence": ENTRY}
+    assert set(doc["tasks"]["two_drawers"]["tempofit"]) == {f.name for f in dataclasses.fields(TempoFitConfig)}
+    rec = load_memory_record(d, depth=12)
+    assert rec == MemoryRecord(CFG, "the bundle's own", {"two_in_bin": TaskMemory(None, ENTRY),
+                                                         "two_drawers": TaskMemory(other, "drawers measured")})
+    # what each task runs: its entry (memoryless for null), else the bundle's setting
+    assert rec.for_task("two_in_bin") == MEMORYLESS and rec.for_task("two_drawers") == other
+    assert rec.for_task("stove_toggle") == CFG
+    with pytest.raises(ValueError, match=r"for_task: unknown task 'stove'"):
+        rec.for_task("stove")
+    # an entry there is kept unless forced; forcing replaces that one entry only
+    with pytest.raises(DestinationExistsError, match=r"has an entry for 'two_in_bin' already"):
+        set_task_memory(d, "two_in_bin", other, "again", depth=12)
+    set_task_memory(d, "two_in_bin", TempoFitConfig(enabled=False), "memoryless again", depth=12, force=True)
+    rec2 = load_memory_record(d, depth=12)
+    assert rec2.tasks["two_in_bin"] == TaskMemory(None, "memoryless again")  # disabled is written as null
+    assert rec2.tasks["two_drawers"] == rec.tasks["two_drawers"] and rec2.config == CFG
+    # what cannot be read back is never written, and nothing is left beside the file
+    for task, cfg, ev, match in [("stove", None, "x", r"tasks.stove: unknown task"),
+                                 ("stove_toggle", None, " ", r"tasks.stove_toggle.evidence must say what measured"),
+                                 ("stove_toggle", CFG, "x", r"tasks.stove_toggle.tempofit is the bundle's own"),
+                                 ("stove_toggle", TempoFitConfig(layers=(12,)), "x", r"indices \[12\] outside")]:
+        with pytest.raises(ValueError, match=match):
+            set_task_memory(d, task, cfg, ev, depth=12)
+    assert load_memory_record(d, depth=12) == rec2 and sorted(p.name for p in d.iterdir()) == [MEMORY_FILE]
+    with pytest.raises(ValueError, match="cfg must be a TempoFitConfig or None"):
+        set_task_memory(d, "stove_toggle", {"capacity": 8}, "x", depth=12)
+    # save_memory_config writes a whole file, entries included
+    save_memory_config(d, CFG, "", depth=12, force=True, tasks={"two_in_bin": TaskMemory(None, ENTRY)})
+    assert load_memory_record(d).tasks == {"two_in_bin": TaskMemory(None, ENTRY)}
+    with pytest.raises(ValueError, match="tasks must map task names to TaskMemory"):
+        memory_config_to_json(CFG, tasks={"two_in_bin": None})
+
+
+@pytest.mark.parametrize("entry, match", [
+    ("x", r"tasks.two_in_bin must be an object with exactly the keys tempofit"),
+    ({"tempofit": None}, r"tasks.two_in_bin must be an object with exactly the keys"),
+    ({"tempofit": None, "evidence": "e", "note": 1}, r"tasks.two_in_bin must be an object with exactly"),
+    ({"tempofit": None, "evidence": 3}, r"tasks.two_in_bin.evidence must say what measured"),
+    ({"tempofit": None, "evidence": ""}, r"tasks.two_in_bin.evidence must say what measured"),
+    ({"tempofit": {**memory_config_to_json(CFG)["tempofit"], "enabled": False}, "evidence": "e"},
+     r"tasks.two_in_bin.tempofit.enabled is false; write memoryless on a task as \"tempofit\": null"),
+    ({"tempofit": {"capacity": 8}, "evidence": "e"}, r"tasks.two_in_bin: missing TempoFitConfig fields"),
+    ({"tempofit": memory_config_to_json(CFG)["tempofit"], "evidence": "e"}, r"is the bundle's own setting"),
+])
+def test_a_bad_task_entry_is_an_error_naming_the_file_and_task(tmp_path, entry, match):
+    doc = {**memory_config_to_json(CFG, "e"), "tasks": {"two_in_bin": entry}}
+    (tmp_path / MEMORY_FILE).write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=match) as e:
+        load_memory_config(tmp_path, depth=12)
+    assert str(tmp_path / MEMORY_FILE) in str(e.value)
+    (tmp_path / MEMORY_FILE).write_text(json.dumps({**doc, "tasks": ["two_in_bin"]}))
+    with pytest.raises(ValueError, match=r"tasks must be an object of task -> \{tempofit, evidence\}"):
+        load_memory_config(tmp_path, depth=12)
+
+
+def test_every_tool_runs_a_tasks_entry_on_that_task(bundled, tmp_path):
+    from tempofit_jax.eval.demo import demo_task_memory
+
+    d = _bare_copy(tmp_path)
+    save_memory_config(d, CFG, "the bundle's own", depth=12)
+    set_task_memory(d, "two_in_bin", None, ENTRY, depth=12)
+    b = load_bundle(d)
+    assert b.memory == CFG and b.memory_tasks == {"two_in_bin": TaskMemory(None, ENTRY)}
+    assert b.memory_for("two_in_bin", "here") == MEMORYLESS and b.memory_for("stove_toggle", "here") == CFG
+    assert b.memory_overrides(("stove_toggle", "two_in_bin")) == {"two_in_bin": {"bundle": MEMORYLESS}}
+    assert b.memory_overrides(("stove_toggle",)) == {} == bundled.memory_overrides(("two_in_bin",))
+    # evaluate: the row `bundle` keeps the bundle's setting; the run's per_task gives the entries
+    rows = run_variants(EvaluateArgs(variants=("memoryless", "bundle")), b)
+    assert rows["bundle"] == CFG
+    assert run_per_task(b.memory_overrides(("two_in_bin",)), {"two_in_bin": CFG, "stove_toggle": CFG}) == {
+        "two_in_bin": {"bundle": MEMORYLESS, "searched": CFG}, "stove_toggle": {"searched": CFG}}
+    # ... and refuses to record `bundle` as one setting where it ran an entry
+    with pytest.raises(ValueError, match=r"row 'bundle' runs the memory.json entries of \['two_in_bin'\]"):
+        check_save_memory(EvaluateArgs(tasks=("two_in_bin",), save_memory="bundle", save_memory_dir=tmp_path),
+                          b, rows)
+    assert check_save_memory(EvaluateArgs(tasks=("stove_toggle",), save_memory="bundle", save_memory_dir=tmp_path),
+                             b, rows) == tmp_path
+    # the main job: the column runs the entry on its task, and its note gives the entry's evidence
+    assert demo_task_memory(b, CFG, "bundle", ("stove_toggle", "two_in_bin")) == {"two_in_bin": {"tempofit": MEMORYLESS}}
+    assert demo_task_memory(b, TempoFitConfig(), "paper", ("two_in_bin",)) == {}
+    note = measured_note(b, "bundle")
+    assert "the bundle's own" in note and note.endswith(f"On two_in_bin it runs memoryless instead "
+                                                        f"({MEMORY_FILE} tasks.two_in_bin): {ENTRY}")
+    with pytest.raises(ValueError, match=r"memory_tasks \['two_in_bin'\] depart from a bundle memory"):
+        make_bundle(b.params, b.model, b.norm, b.tokenizer, memory_tasks=b.memory_tasks)
+    with pytest.raises(ValueError, match=r"memory_tasks must map tasks to TaskMemory"):
+        make_bundle(b.params, b.model, b.norm, b.tokenizer, memory=CFG, memory_tasks={"two_in_bin": None})
+    # serving: --memory-task picks a task's entry; without it the metadata names the entries
+    from tempofit_jax.serving.launch import ServeArgs, make_server
+
+    meta = make_server(ServeArgs(bundle=str(d), bundle_memory=True, memory_task="two_in_bin", max_sessions=1))._metadata
+    assert meta["tempofit"]["enabled"] is False and meta["tempofit_task"] == "two_in_bin"
+    assert meta["tempofit_evidence"] == ENTRY and meta["tempofit_tasks"] == {"two_in_bin": None}
+    meta = make_server(ServeArgs(bundle=str(d), bundle_memory=True, max_sessions=1))._metadata
+    assert meta["tempofit"]["capacity"] == 32 and meta["tempofit_evidence"] == "the bundle's own"
+    assert meta["tempofit_task"] is None and meta["tempofit_tasks"] == {"two_in_bin": None}
+    meta = make_server(ServeArgs(bundle=str(d), bundle_memory=True, memory_task="stove_toggle", max_sessions=1))._metadata
+    assert meta["tempofit"]["capacity"] == 32 and meta["tempofit_evidence"] == "the bundle's own"
+    with pytest.raises(ValueError, match=r"ServeArgs.memory_task='two_in_bin' picks a task's entry .* needs --bundle-memory"):
+        make_server(ServeArgs(bundle=str(d), memory_task="two_in_bin"))
+    with pytest.raises(ValueError, match=r"for_task: unknown task 'bin'"):
+        make_server(ServeArgs(bundle=str(d), bundle_memory=True, memory_task="bin"))

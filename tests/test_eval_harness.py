@@ -315,3 +315,41 @@ def test_bad_handover_configs_are_refused():
         EvalConfig(handover=True).rollout_kwargs()
     with pytest.raises(ValueError, match="handover must be a bool"):
         EvalConfig(handover=1)
+
+
+def test_a_tasks_memory_entry_runs_on_that_task(bundle, env, cache, tmp_path):
+    """A bundle whose memory.json says memoryless on this task: the evaluate row `bundle` and
+    the main job's TempoFit column run the memoryless policy there, on the compiled rollouts the
+    bundle without the entry uses (the file changes no compile)."""
+    from tempofit_jax.eval.bundle_memory import TaskMemory
+
+    mb = dataclasses.replace(bundle, memory=TF, memory_evidence="own",
+                             memory_tasks={TASK: TaskMemory(None, "memoryless here, measured")})
+    res = evaluate(bundle, {"memoryless": MEMORYLESS, "tf": TF}, CFG, envs={TASK: env}, runners=cache)
+    cache.get(bundle, env, MEMORYLESS, CFG)  # the memoryless rows alone run this one (the module's first test)
+    n = len(cache)
+    printed = []
+    cli_args = EvaluateArgs(out_dir=tmp_path / "cli", variants=("memoryless", "bundle"), tasks=(TASK,),
+                            episodes=2, batch=2, max_steps=10, num_flow_steps=2, replan_every=CFG.replan_every,
+                            progress=False, pack=False, deterministic=False)
+    got, _ = cli_run(cli_args, bundle=mb, envs={TASK: env}, echo=printed.append, runners=cache)
+    assert got["bundle"][TASK] == got["memoryless"][TASK] == res["memoryless"][TASK]
+    assert f"- `bundle`: L=1 C=8 β=0.25 kk residual_norm; on `{TASK}` memoryless (memory.json tasks)" in printed[0]
+    meta = json.loads((tmp_path / "cli" / "results.json").read_text())["meta"]
+    assert meta["variants"]["bundle"]["per_task"][TASK]["enabled"] is False
+    assert meta["variants"]["bundle"]["capacity"] == TF.capacity
+    args = DemoArgs(out_dir=tmp_path / "demo", tasks=(TASK,), episodes=2, batch=2, progress=False, gif=False,
+                    memory="bundle")
+    out = run_demo(mb, args, envs={TASK: env}, echo=printed.append, eval_config=CFG, runners=cache)
+    assert out["tempofit"][TASK] == out["memoryless"][TASK] == res["memoryless"][TASK]
+    assert any(p.startswith("TempoFit column: L=1 C=8") and p.endswith(f"; on {TASK} memoryless (memory.json "
+                                                                        f"tasks.{TASK})") for p in printed)
+    demo_meta = json.loads((tmp_path / "demo" / "results.json").read_text())["meta"]
+    assert demo_meta["tempofit_per_task"][TASK]["enabled"] is False and demo_meta["tempofit_source"] == "bundle"
+    assert "memoryless here, measured" in (tmp_path / "demo" / "table.md").read_text()
+    # without the entry the same two runs give TempoFit's outcomes in its column
+    plain = dataclasses.replace(mb, memory_tasks={})
+    out2 = run_demo(plain, dataclasses.replace(args, out_dir=tmp_path / "demo2"), envs={TASK: env},
+                    echo=printed.append, eval_config=CFG, runners=cache)
+    assert out2["tempofit"][TASK] == res["tf"][TASK] and out2["memoryless"][TASK] == res["memoryless"][TASK]
+    assert len(cache) == n  # no new compile: the memory record is not part of a rollout

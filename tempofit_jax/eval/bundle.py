@@ -18,7 +18,7 @@ from tempofit_jax.config import Pi0Config, TempoFitConfig
 from tempofit_jax.envs import EnvConfig, make_env
 from tempofit_jax.envs.expert import parse_holds
 from tempofit_jax.eval.adapter import Adapter, StatePromptTable, task_tokenizer
-from tempofit_jax.eval.bundle_memory import MEMORY_FILE, load_memory_record
+from tempofit_jax.eval.bundle_memory import MEMORY_FILE, MemoryRecord, TaskMemory, load_memory_record
 from tempofit_jax.train.checkpoint import load_params
 from tempofit_jax.train.normalize import NormStats, load_norm_stats
 from tempofit_jax.train.runinfo import model_config_from_json
@@ -31,7 +31,9 @@ BUNDLE_FILES = ("params", "model_config.json", "norm_stats.json", "tokenizer.mod
 class Bundle:
     """params: plain dict; model: Pi0Config; norm: NormStats; tokenizer; adapter; path;
     memory: the TempoFit setting recorded for the policy (``memory.json``) or None;
-    memory_evidence: that file's ``evidence`` line (what was measured, where), "" without one."""
+    memory_evidence: that file's ``evidence`` line (what was measured, where), "" without one;
+    memory_tasks: its per-task entries (task -> ``bundle_memory.TaskMemory``), where a task
+    runs another setting or none (:meth:`memory_for`)."""
 
     params: dict
     model: Pi0Config
@@ -42,6 +44,7 @@ class Bundle:
     env_defaults: dict = dataclasses.field(default_factory=dict)
     memory: TempoFitConfig | None = None
     memory_evidence: str = ""
+    memory_tasks: dict = dataclasses.field(default_factory=dict)
 
     def require_memory(self, where: str) -> TempoFitConfig:
         """:attr:`memory`, or a ValueError naming ``where`` and the file that is missing."""
@@ -50,6 +53,17 @@ class Bundle:
             raise ValueError(f"{where}: the bundle's measured memory was asked for, but {at} does not exist "
                              f"(write one with tempofit_jax.eval.bundle_memory.save_memory_config)")
         return self.memory
+
+    def memory_for(self, task: str, where: str) -> TempoFitConfig:
+        """The bundle's measured memory on ``task``: its ``memory.json`` entry for the task
+        (``MEMORYLESS`` where that is null), else :attr:`memory`; an error naming ``where``
+        without a file."""
+        return MemoryRecord(self.require_memory(where), self.memory_evidence, self.memory_tasks).for_task(task)
+
+    def memory_overrides(self, tasks, row: str = "bundle") -> dict:
+        """{task: {row: setting}} for the ``tasks`` whose ``memory.json`` entry departs from the
+        bundle's setting (``harness.evaluate``'s ``per_task``); {} without entries."""
+        return {t: {row: self.memory_for(t, f"row {row!r}")} for t in tasks if t in self.memory_tasks}
 
     @property
     def supersample(self) -> int:
@@ -98,7 +112,8 @@ def demo_holds(path: str | os.PathLike) -> str:
 
 def make_bundle(params: dict, model: Pi0Config, norm: NormStats, tokenizer: SuiteTokenizer,
                 path: Path | None = None, env_defaults: dict | None = None,
-                memory: TempoFitConfig | None = None, memory_evidence: str = "") -> Bundle:
+                memory: TempoFitConfig | None = None, memory_evidence: str = "",
+                memory_tasks: dict | None = None) -> Bundle:
     prompt = StatePromptTable.from_encoder(tokenizer.encode) if model.discrete_state_input else None
     if memory is not None:
         if not isinstance(memory, TempoFitConfig) or not memory.enabled:
@@ -107,8 +122,19 @@ def make_bundle(params: dict, model: Pi0Config, norm: NormStats, tokenizer: Suit
     if not isinstance(memory_evidence, str) or (memory_evidence and memory is None):
         raise ValueError(f"make_bundle: memory_evidence must be a string, and empty without a memory; got "
                          f"{memory_evidence!r} with memory={memory!r}")
+    memory_tasks = dict(memory_tasks or {})
+    if memory_tasks:
+        if memory is None:
+            raise ValueError(f"make_bundle: memory_tasks {sorted(memory_tasks)} depart from a bundle memory, "
+                             f"and memory is None")
+        bad = {t: e for t, e in memory_tasks.items() if not isinstance(e, TaskMemory)}
+        if bad:
+            raise ValueError(f"make_bundle: memory_tasks must map tasks to TaskMemory, got {bad!r}")
+        for e in memory_tasks.values():
+            if e.config is not None:
+                e.config.resolved_layers(model.depth)
     return Bundle(params, model, norm, tokenizer, Adapter(model, norm, prompt=prompt), path,
-                  dict(env_defaults or {}), memory, memory_evidence)
+                  dict(env_defaults or {}), memory, memory_evidence, memory_tasks)
 
 
 def load_bundle(path: str | os.PathLike, *, dtype: str = "float32") -> Bundle:
@@ -122,6 +148,7 @@ def load_bundle(path: str | os.PathLike, *, dtype: str = "float32") -> Bundle:
     params = load_params(path / "params", dtype=dtype)
     tc = path / "train_config.json"
     env_defaults = env_defaults_from_train_config(json.loads(tc.read_text())) if tc.exists() else {}
-    memory, evidence = load_memory_record(path, depth=model.depth) or (None, "")
+    record = load_memory_record(path, depth=model.depth) or MemoryRecord(None)
     return make_bundle(params, model, load_norm_stats(path / "norm_stats.json"),
-                       SuiteTokenizer.load(path / "tokenizer.model"), path, env_defaults, memory, evidence)
+                       SuiteTokenizer.load(path / "tokenizer.model"), path, env_defaults, record.config,
+                       record.evidence, record.tasks)

@@ -16,9 +16,19 @@ default cannot change a recorded setting) and a free-text ``evidence`` line::
 
     {"format": 1, "tempofit": {"enabled": true, "layers": [9, 10, 11], ...}, "evidence": "..."}
 
-It is read strictly: a missing or unknown field, a wrong type, ``enabled`` false, or layers
-outside the bundle's decoder are errors naming the file and the field. It is written
-atomically (:func:`save_memory_config`), never half.
+A setting measured for a policy may still cost it one task, so the file may also hold
+per-task entries, each with its own evidence line; ``"tempofit": null`` there means memoryless
+on that task (the other tasks keep the setting above)::
+
+    {..., "tasks": {"two_in_bin": {"tempofit": null, "evidence": "..."}}}
+
+Every tool that takes the bundle's memory by name runs a task's entry on that task
+(:meth:`MemoryRecord.for_task`, ``Bundle.memory_for``); ``set_task_memory`` adds one.
+
+It is read strictly: a missing or unknown field, a wrong type, ``enabled`` false, layers
+outside the bundle's decoder, an unknown task, or a task entry without evidence or the same as
+the bundle's setting are errors naming the file and the field. It is written atomically
+(:func:`save_memory_config`, :func:`set_task_memory`), never half.
 """
 
 from __future__ import annotations
@@ -28,11 +38,41 @@ import json
 import os
 from pathlib import Path
 
-from tempofit_jax.config import TempoFitConfig
+from tempofit_jax.config import MEMORYLESS, TempoFitConfig
+from tempofit_jax.envs.config import TASK_NAMES
 
 MEMORY_FILE = "memory.json"
 FORMAT = 1
 _FIELDS = {f.name: f for f in dataclasses.fields(TempoFitConfig)}
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskMemory:
+    """One task's entry: ``config`` the TempoFit setting on that task, None for memoryless;
+    ``evidence`` what measured it."""
+
+    config: TempoFitConfig | None
+    evidence: str
+
+
+@dataclasses.dataclass(frozen=True)
+class MemoryRecord:
+    """What a ``memory.json`` holds: the bundle's setting (``config``), its ``evidence`` line,
+    and the per-task entries (``tasks``, task -> :class:`TaskMemory`; empty for most files)."""
+
+    config: TempoFitConfig
+    evidence: str = ""
+    tasks: dict = dataclasses.field(default_factory=dict)
+
+    def for_task(self, task: str) -> TempoFitConfig:
+        """The setting the bundle's memory runs on ``task``: its entry's (``MEMORYLESS`` where
+        the entry is null), else the bundle's."""
+        if task not in TASK_NAMES:
+            raise ValueError(f"MemoryRecord.for_task: unknown task {task!r}; tasks: {list(TASK_NAMES)}")
+        entry = self.tasks.get(task)
+        if entry is None:
+            return self.config
+        return MEMORYLESS if entry.config is None else entry.config
 
 
 def _check_value(where: str, key: str, value, default):
@@ -66,19 +106,8 @@ def _check_value(where: str, key: str, value, default):
     return value
 
 
-def memory_config_from_json(d, where: str = MEMORY_FILE, *, depth: int | None = None) -> TempoFitConfig:
-    """The ``TempoFitConfig`` a ``memory.json`` document records, checked field by field
-    (``depth``: the decoder's, to refuse layers outside it)."""
-    if not isinstance(d, dict):
-        raise ValueError(f"{where}: expected a JSON object, got {type(d).__name__}")
-    if d.get("format") != FORMAT:
-        raise ValueError(f"{where}: format must be {FORMAT}, got {d.get('format')!r}")
-    unknown_top = sorted(set(d) - {"format", "tempofit", "evidence"})
-    if unknown_top:
-        raise ValueError(f"{where}: unknown keys {unknown_top} (expected format, tempofit, evidence)")
-    if not isinstance(d.get("evidence", ""), str):
-        raise ValueError(f"{where}: evidence must be a string, got {d['evidence']!r}")
-    t = d.get("tempofit")
+def _config_from_obj(t, where: str, depth: int | None) -> TempoFitConfig:
+    """The enabled ``TempoFitConfig`` a ``tempofit`` object records, checked field by field."""
     if not isinstance(t, dict):
         raise ValueError(f"{where}: tempofit must be an object of TempoFitConfig fields, got {t!r}")
     unknown = sorted(set(t) - set(_FIELDS))
@@ -105,21 +134,74 @@ def memory_config_from_json(d, where: str = MEMORY_FILE, *, depth: int | None = 
     return cfg
 
 
-def memory_config_to_json(cfg: TempoFitConfig, evidence: str = "") -> dict:
-    """The ``memory.json`` document of ``cfg`` (every field written out)."""
+def memory_record_from_json(d, where: str = MEMORY_FILE, *, depth: int | None = None) -> MemoryRecord:
+    """The :class:`MemoryRecord` a ``memory.json`` document holds, checked field by field
+    (``depth``: the decoder's, to refuse layers outside it)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {type(d).__name__}")
+    if d.get("format") != FORMAT:
+        raise ValueError(f"{where}: format must be {FORMAT}, got {d.get('format')!r}")
+    unknown_top = sorted(set(d) - {"format", "tempofit", "evidence", "tasks"})
+    if unknown_top:
+        raise ValueError(f"{where}: unknown keys {unknown_top} (expected format, tempofit, evidence, tasks)")
+    if not isinstance(d.get("evidence", ""), str):
+        raise ValueError(f"{where}: evidence must be a string, got {d['evidence']!r}")
+    cfg = _config_from_obj(d.get("tempofit"), where, depth)
+    tasks = d.get("tasks", {})
+    if not isinstance(tasks, dict):
+        raise ValueError(f"{where}: tasks must be an object of task -> {{tempofit, evidence}}, got {tasks!r}")
+    entries = {}
+    for task, e in tasks.items():
+        at = f"{where}: tasks.{task}"
+        if task not in TASK_NAMES:
+            raise ValueError(f"{at}: unknown task; tasks: {list(TASK_NAMES)}")
+        if not isinstance(e, dict) or set(e) != {"tempofit", "evidence"}:
+            raise ValueError(f"{at} must be an object with exactly the keys tempofit (null for memoryless, or "
+                             f"every TempoFitConfig field) and evidence, got {e!r}")
+        if not isinstance(e["evidence"], str) or not e["evidence"].strip():
+            raise ValueError(f"{at}.evidence must say what measured this task's setting (a non-empty string), "
+                             f"got {e['evidence']!r}")
+        if isinstance(e["tempofit"], dict) and e["tempofit"].get("enabled") is False:
+            raise ValueError(f"{at}.tempofit.enabled is false; write memoryless on a task as \"tempofit\": null")
+        tc = None if e["tempofit"] is None else _config_from_obj(e["tempofit"], at, depth)
+        if tc == cfg:
+            raise ValueError(f"{at}.tempofit is the bundle's own setting; leave the task out instead")
+        entries[task] = TaskMemory(tc, e["evidence"])
+    return MemoryRecord(cfg, d.get("evidence", ""), entries)
+
+
+def memory_config_from_json(d, where: str = MEMORY_FILE, *, depth: int | None = None) -> TempoFitConfig:
+    """The bundle's ``TempoFitConfig`` a ``memory.json`` document records (its per-task entries
+    checked too; :func:`memory_record_from_json` returns them)."""
+    return memory_record_from_json(d, where, depth=depth).config
+
+
+def _tempofit_obj(cfg: TempoFitConfig) -> dict:
+    t = dataclasses.asdict(cfg)
+    t["layers"] = None if cfg.layers is None else list(cfg.layers)
+    return t
+
+
+def memory_config_to_json(cfg: TempoFitConfig, evidence: str = "", tasks: dict | None = None) -> dict:
+    """The ``memory.json`` document of ``cfg`` (every field written out), with the per-task
+    entries ``tasks`` (task -> :class:`TaskMemory`) where given."""
     if not isinstance(cfg, TempoFitConfig) or not cfg.enabled:
         raise ValueError(f"memory_config_to_json: cfg must be an enabled TempoFitConfig, got {cfg!r}")
     if not isinstance(evidence, str):
         raise ValueError(f"memory_config_to_json: evidence must be a string, got {evidence!r}")
-    t = dataclasses.asdict(cfg)
-    t["layers"] = None if cfg.layers is None else list(cfg.layers)
-    return {"format": FORMAT, "tempofit": t, "evidence": evidence}
+    doc = {"format": FORMAT, "tempofit": _tempofit_obj(cfg), "evidence": evidence}
+    if tasks:
+        bad = {t: e for t, e in tasks.items() if not isinstance(e, TaskMemory)}
+        if bad:
+            raise ValueError(f"memory_config_to_json: tasks must map task names to TaskMemory, got {bad!r}")
+        doc["tasks"] = {t: {"tempofit": None if e.config is None else _tempofit_obj(e.config),
+                            "evidence": e.evidence} for t, e in sorted(tasks.items())}
+    return doc
 
 
-def load_memory_record(bundle_dir: str | os.PathLike, *,
-                       depth: int | None = None) -> tuple[TempoFitConfig, str] | None:
-    """(the bundle's recorded memory, its ``evidence`` line), or None when it has no
-    ``memory.json``; read as strictly as :func:`memory_config_from_json`."""
+def load_memory_record(bundle_dir: str | os.PathLike, *, depth: int | None = None) -> MemoryRecord | None:
+    """The bundle's :class:`MemoryRecord`, or None when it has no ``memory.json``; read as
+    strictly as :func:`memory_record_from_json`."""
     path = Path(bundle_dir) / MEMORY_FILE
     if not path.exists():
         return None
@@ -127,30 +209,58 @@ def load_memory_record(bundle_dir: str | os.PathLike, *,
         doc = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
-    return memory_config_from_json(doc, str(path), depth=depth), doc.get("evidence", "")
+    return memory_record_from_json(doc, str(path), depth=depth)
 
 
 def load_memory_config(bundle_dir: str | os.PathLike, *, depth: int | None = None) -> TempoFitConfig | None:
     """The bundle's recorded memory, or None when it has no ``memory.json``."""
     record = load_memory_record(bundle_dir, depth=depth)
-    return None if record is None else record[0]
+    return None if record is None else record.config
 
 
-def save_memory_config(bundle_dir: str | os.PathLike, cfg: TempoFitConfig, evidence: str = "", *,
-                       depth: int | None = None, force: bool = False) -> Path:
-    """Write ``memory.json`` into ``bundle_dir`` atomically; an existing file is kept unless
-    ``force`` (``DestinationExistsError`` names it). Returns the path."""
+def _write(where: str, path: Path, doc: dict, depth: int | None, force: bool) -> Path:
     from tempofit_jax.convert.atomic import atomic_path
 
-    bundle_dir = Path(bundle_dir)
-    if not bundle_dir.is_dir():
-        raise FileNotFoundError(f"save_memory_config: bundle directory {bundle_dir} does not exist")
-    doc = memory_config_to_json(cfg, evidence)
-    memory_config_from_json(doc, "save_memory_config", depth=depth)  # what is written reads back
-    path = bundle_dir / MEMORY_FILE
+    memory_record_from_json(doc, where, depth=depth)  # what is written reads back
     with atomic_path(path, force=force) as tmp:
         tmp.write_text(json.dumps(doc, indent=1) + "\n")
     return path
+
+
+def save_memory_config(bundle_dir: str | os.PathLike, cfg: TempoFitConfig, evidence: str = "", *,
+                       depth: int | None = None, force: bool = False, tasks: dict | None = None) -> Path:
+    """Write ``memory.json`` into ``bundle_dir`` atomically (with the per-task entries ``tasks``
+    where given); an existing file is kept unless ``force`` (``DestinationExistsError`` names
+    it). Returns the path."""
+    bundle_dir = Path(bundle_dir)
+    if not bundle_dir.is_dir():
+        raise FileNotFoundError(f"save_memory_config: bundle directory {bundle_dir} does not exist")
+    return _write("save_memory_config", bundle_dir / MEMORY_FILE, memory_config_to_json(cfg, evidence, tasks),
+                  depth, force)
+
+
+def set_task_memory(bundle_dir: str | os.PathLike, task: str, cfg: TempoFitConfig | None, evidence: str, *,
+                    depth: int | None = None, force: bool = False) -> Path:
+    """Add ``task``'s entry (``cfg``, None or ``MEMORYLESS`` for memoryless there) to the
+    bundle's existing ``memory.json``, atomically; an entry already there for the task is kept
+    unless ``force``. The bundle's own setting and the other entries stay as they are."""
+    from tempofit_jax.convert.atomic import DestinationExistsError
+
+    path = Path(bundle_dir) / MEMORY_FILE
+    record = load_memory_record(bundle_dir, depth=depth)
+    if record is None:
+        raise FileNotFoundError(f"set_task_memory: {path} does not exist; a task's entry departs from the "
+                                f"bundle's setting, so write that first (save_memory_config)")
+    if cfg is not None and (not isinstance(cfg, TempoFitConfig)):
+        raise ValueError(f"set_task_memory: cfg must be a TempoFitConfig or None (memoryless), got {cfg!r}")
+    if cfg is not None and not cfg.enabled:
+        cfg = None
+    if task in record.tasks and not force:
+        raise DestinationExistsError(f"set_task_memory: {path} has an entry for {task!r} already "
+                                     f"({record.tasks[task]}); pass force=True to replace it")
+    tasks = {**record.tasks, task: TaskMemory(cfg, evidence)}
+    doc = memory_config_to_json(record.config, record.evidence, tasks)
+    return _write(f"set_task_memory({task!r})", path, doc, depth, force=True)
 
 
 def measured_evidence(results: dict, row: str, *, seed: int, handover: bool, max_steps: dict,

@@ -40,7 +40,8 @@ class EvaluateArgs:
       variants: names from the paper's Table IV rows (see ``eval.variants.paper_variants``) and
         the frame-stacking baselines ``framestack_2`` / ``framestack_4``, or ``all``; ``bundle``
         is the TempoFit setting measured for the policy, from its ``memory.json``
-        (``eval.bundle_memory``; an error where the bundle has none; not part of ``all``).
+        (``eval.bundle_memory``; an error where the bundle has none; not part of ``all``); on a
+        task with its own entry in the file (``tasks``) the row runs that entry.
       custom: extra TempoFit rows beyond the named ones, each ``NAME:field=value,...`` over the
         fields of ``TempoFitConfig`` on top of TempoFit full (``eval.variants.parse_variant_spec``),
         e.g. ``span64:capacity=32,write_every=2`` or ``mid:layers=4-7,beta=0.5``. They pack with
@@ -89,7 +90,8 @@ class EvaluateArgs:
       search_base: the config the search starts from, as ``field=value,...`` over TempoFit
         full (the ``--custom`` syntax without the name), e.g. ``capacity=32,write_every=4`` to
         search layers and β at a long span, or ``bundle``: the bundle's measured memory
-        (``memory.json``). None: TempoFit full.
+        (``memory.json``'s own setting; its per-task entries are not searched from). None:
+        TempoFit full.
       search_score: what the search maximises on the validation episodes: ``subgoals`` (the
         mean fraction of ordered subgoals met; ties to success), ``success`` (pooled success) or
         ``decision`` (the share right at the memory decision; with ``--handover``, see
@@ -255,6 +257,15 @@ def step_limits(args: EvaluateArgs) -> dict[str, dict]:
     return {t: {} for t in args.tasks}
 
 
+def run_per_task(bundle_per_task: dict, chosen_per_task: dict | None) -> dict:
+    """``harness.evaluate``'s ``per_task``: the row ``bundle``'s ``memory.json`` entries and the
+    per-task search's choices (the row ``searched``), task by task."""
+    out = {t: dict(o) for t, o in bundle_per_task.items()}
+    for t, c in (chosen_per_task or {}).items():
+        out.setdefault(t, {})["searched"] = c
+    return out
+
+
 def run_variants(args: EvaluateArgs, bundle) -> dict:
     """name -> config of the run's rows, in order: ``args.variants`` (Table IV names, ``all``,
     ``bundle`` = the bundle's ``memory.json``), then ``args.custom``. Every name is checked and
@@ -280,6 +291,10 @@ def check_save_memory(args: EvaluateArgs, bundle, variants: dict) -> Path | None
         c = variants[row]
         if not isinstance(c, TempoFitConfig) or not c.enabled:
             raise ValueError(f"EvaluateArgs.save_memory: row {row!r} has no TempoFit memory to record ({c!r})")
+        if row == "bundle" and bundle.memory_overrides(args.tasks):
+            raise ValueError(f"EvaluateArgs.save_memory: row 'bundle' runs the memory.json entries of "
+                             f"{sorted(bundle.memory_overrides(args.tasks))} on those tasks, so it is not one "
+                             f"setting to record; give a row that is")
     dst = args.save_memory_dir if args.save_memory_dir is not None else bundle.path
     if dst is None or not Path(dst).is_dir():
         raise ValueError(f"EvaluateArgs.save_memory_dir: {dst!r} is not a directory (default: the policy bundle)")
@@ -375,6 +390,8 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
         sup = search_superset(start, depth, caps + (start.capacity,))
     sr = None
     chosen_per_task = None  # {task: the search's choice there}, with search_per_task
+    # the row `bundle` runs each task's memory.json entry where it has one
+    bundle_per_task = bundle.memory_overrides(cfg.tasks) if "bundle" in variants else {}
     if args.search:
         sbar = tqdm(desc="search (validation seeds)", disable=not args.progress)
         scfg = cfg if args.search_episodes is None else dataclasses.replace(cfg, episodes=args.search_episodes)
@@ -417,17 +434,22 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
                        progress=lambda s: (bar.update(1), bar.set_postfix_str(s)), pack=pack, superset=sup,
                        on_task=write_partial, on_batch=write_partial,
                        compile_scope="task" if args.compile_per_task else "all", run_workers=args.run_workers,
-                       per_task=None if chosen_per_task is None else
-                       {t: {"searched": c} for t, c in chosen_per_task.items()})
+                       per_task=run_per_task(bundle_per_task, chosen_per_task) or None)
     bar.close()
 
     lines = [markdown_table(results, limits=limits_used), "", "Variants:", ""]
     def per_task_row(n):  # the searched row of a per-task search runs each task's own choice
         return chosen_per_task is not None and n == "searched"
 
-    lines += [f"- `{n}`: " + ("per task: " + "; ".join(f"`{t}` {describe(x, depth)}" for t, x in chosen_per_task.items())
-                              if per_task_row(n) else describe(c, depth))
-              for n, c in variants.items()]
+    def row_line(n, c):
+        if per_task_row(n):
+            return "per task: " + "; ".join(f"`{t}` {describe(x, depth)}" for t, x in chosen_per_task.items())
+        if n == "bundle" and bundle_per_task:
+            return describe(c, depth) + "; on " + "; ".join(
+                f"`{t}` {describe(o['bundle'], depth)}" for t, o in bundle_per_task.items()) + f" ({MEMORY_FILE} tasks)"
+        return describe(c, depth)
+
+    lines += [f"- `{n}`: {row_line(n, c)}" for n, c in variants.items()]
     if cfg.handover:
         lines += ["", handover_summary(results)]
     ctrl = control_summary(results)
@@ -457,7 +479,9 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
             "variants": {n: {"type": type(c).__name__, **dataclasses.asdict(c),
                              **({"per_task": {t: dataclasses.asdict(x) for t, x in chosen_per_task.items()}}
-                                if per_task_row(n) else {})}
+                                if per_task_row(n) else {}),
+                             **({"per_task": {t: dataclasses.asdict(o["bundle"]) for t, o in bundle_per_task.items()}}
+                                if n == "bundle" and bundle_per_task else {})}
                          for n, c in variants.items()},
             "eval_config": dataclasses.asdict(cfg), "packed": pack, "max_steps": limits_used,
             "environment": environment, **({"scenes": scenes} if scenes else {})}
@@ -477,7 +501,10 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
             e = first_disagreement(ml_r.success, g_r.success, ml_r.decision, g_r.decision)
             if e is None:
                 continue
-            row = chosen_per_task[task] if per_task_row(g) else variants[g]
+            row = (chosen_per_task[task] if per_task_row(g) else
+                   bundle_per_task[task]["bundle"] if g == "bundle" and task in bundle_per_task else variants[g])
+            if not row.enabled:  # this task's memory.json entry is memoryless: nothing to show on it
+                continue
             r = runners.get(bundle, envs[task], row, cfg)
             ok_ml, _, ml = r.replay(e, wipe=True, seed=cfg.seed)  # only the batch that holds e
             ok_tf, _, tf = r.replay(e, seed=cfg.seed)

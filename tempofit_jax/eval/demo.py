@@ -91,10 +91,21 @@ def measured_note(bundle, source: str) -> str | None:
     """The line the main job prints under its table when its TempoFit column is the bundle's
     measured memory with an ``evidence`` line: what that setting gave at scale, so that a table
     of a few episodes per task is read beside it. None otherwise."""
-    if source != "bundle" or not bundle.memory_evidence:
+    if source != "bundle" or not (bundle.memory_evidence or bundle.memory_tasks):
         return None
-    return (f"This table has few episodes per task. The bundle's {MEMORY_FILE} records what its memory "
-            f"measured at scale: {bundle.memory_evidence}")
+    text = "This table has few episodes per task."
+    if bundle.memory_evidence:
+        text += f" The bundle's {MEMORY_FILE} records what its memory measured at scale: {bundle.memory_evidence}"
+    for t, e in bundle.memory_tasks.items():
+        text += (f" On {t} it runs {describe(e.config or MEMORYLESS, bundle.model.depth)} instead "
+                 f"({MEMORY_FILE} tasks.{t}): {e.evidence}")
+    return text
+
+
+def demo_task_memory(bundle, tempofit: TempoFitConfig, source: str, tasks) -> dict:
+    """{task: its TempoFit column's setting} where that is not ``tempofit``: the bundle's
+    per-task ``memory.json`` entries, when the column is the bundle's memory (``source``)."""
+    return bundle.memory_overrides(tasks, "tempofit") if source == "bundle" else {}
 
 
 def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, envs=None, echo=print,
@@ -122,15 +133,19 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     envs = {} if envs is None else envs
-    echo(f"TempoFit column: {describe(tempofit, bundle.model.depth)} "
+    depth = bundle.model.depth
+    own = {t: o["tempofit"] for t, o in demo_task_memory(bundle, tempofit, source, cfg.tasks).items()}
+    echo(f"TempoFit column: {describe(tempofit, depth)} "
          + {"bundle": f"(the bundle's measured memory, {bundle.path}/{MEMORY_FILE})",
-            "paper": "(the paper's default setting)", "given": "(given by the caller)"}[source])
+            "paper": "(the paper's default setting)", "given": "(given by the caller)"}[source]
+         + "".join(f"; on {t} {describe(c, depth)} ({MEMORY_FILE} tasks.{t})" for t, c in own.items()))
     results = {"memoryless": {}, "tempofit": {}}
     runners = RunnerCache() if runners is None else runners
     by_task = {}
     for task in cfg.tasks:
         envs[task] = envs.get(task) or bundle.make_env(task)
-        by_task[task] = runners.get(bundle, envs[task], tempofit, cfg)  # one compile: both variants
+        c = own.get(task, tempofit)  # a memoryless entry: the column runs the memoryless twin
+        by_task[task] = runners.get(bundle, envs[task], c if c.enabled else tempofit, cfg)  # one compile: both
     # With the GIF on, every task runs its recording rollout: the GIF's episode is picked from
     # the outcomes, and its frames come from the evaluation itself (no third compile, no rerun).
     if compile_workers > 1:
@@ -143,12 +158,12 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     with ThreadPoolExecutor(max_workers=2 if args.concurrent_variants else 1) as pool:
         for task in cfg.tasks:
             r = by_task[task]
-            runs = [pool.submit(r.run, seed=cfg.seed, record_all=args.gif),
-                    pool.submit(r.run, wipe=True, seed=cfg.seed, record_all=args.gif)]
-            results["tempofit"][task], tf = runs[0].result()
-            bar.update(1)
-            results["memoryless"][task], ml = runs[1].result()
-            bar.update(1)
+            off = not own.get(task, tempofit).enabled  # memoryless on this task: one run serves both columns
+            runs = ([] if off else [pool.submit(r.run, seed=cfg.seed, record_all=args.gif)]) + [
+                pool.submit(r.run, wipe=True, seed=cfg.seed, record_all=args.gif)]
+            results["memoryless"][task], ml = runs[-1].result()
+            results["tempofit"][task], tf = (results["memoryless"][task], ml) if off else runs[0].result()
+            bar.update(2)
             bar.set_postfix(task=task)
             del runs
             if args.gif and pick is None:
@@ -170,6 +185,7 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     meta = {"policy": str(args.policy), "episodes_per_task": cfg.episodes, "seed": cfg.seed,
             "tempofit": dataclasses.asdict(tempofit), "tempofit_source": source,
             "tempofit_evidence": bundle.memory_evidence if source == "bundle" else None,
+            "tempofit_per_task": {t: dataclasses.asdict(c) for t, c in own.items()},
             "memoryless": dataclasses.asdict(MEMORYLESS),
             "control_task": CONTROL_TASK, "eval_config": dataclasses.asdict(cfg), "max_steps": limits,
             "environment": run_environment()}

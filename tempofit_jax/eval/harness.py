@@ -452,23 +452,29 @@ def split_packable(variants: dict, depth: int, superset: TempoFitConfig | None =
 
 
 class RunnerCache:
-    """Explicit cache of ``TaskRunner`` s (compiled rollouts) keyed by (bundle, env, config,
-    eval config without its seed), so callers that evaluate the same pairs again (search on
-    validation seeds then test seeds, the GIF, tests) do not recompile; pass the seed to
-    ``TaskRunner.run``. Pass one around; nothing is cached globally."""
+    """Explicit cache of ``TaskRunner`` s (compiled rollouts) keyed by (the bundle's params and
+    adapter, env, config, eval config without its seed), so callers that evaluate the same pairs
+    again (search on validation seeds then test seeds, the GIF, tests) do not recompile; pass
+    the seed to ``TaskRunner.run``. Two bundles that differ only in what a rollout does not read
+    (the recorded ``memory.json``) share their rollouts. Pass one around; nothing is cached
+    globally. A cached runner holds its bundle, so the ids in the keys stay its own."""
 
     def __init__(self):
         self._runners: dict = {}
 
+    @staticmethod
+    def _bundle_key(bundle) -> tuple:
+        return id(bundle.params), id(bundle.adapter), bundle.model
+
     def get(self, bundle, env, tempofit: TempoFitConfig, cfg: EvalConfig) -> "TaskRunner":
-        key = (id(bundle), id(env), tempofit, dataclasses.replace(cfg, seed=0))
+        key = (self._bundle_key(bundle), id(env), tempofit, dataclasses.replace(cfg, seed=0))
         if key not in self._runners:
             self._runners[key] = TaskRunner(bundle, env, tempofit, cfg)
         return self._runners[key]
 
     def get_packed(self, bundle, env, superset: TempoFitConfig, cfg: EvalConfig) -> PackedTaskRunner:
         # the episode count is an argument of PackedTaskRunner.run, not part of the compile
-        key = ("packed", id(bundle), id(env), superset, dataclasses.replace(cfg, seed=0, episodes=1))
+        key = ("packed", self._bundle_key(bundle), id(env), superset, dataclasses.replace(cfg, seed=0, episodes=1))
         if key not in self._runners:
             self._runners[key] = PackedTaskRunner(bundle, env, superset, cfg)
         return self._runners[key]

@@ -52,6 +52,10 @@ class ServeArgs:
     bundle_memory: bool = False
     """Serve the TempoFit setting measured for the bundle (its memory.json, tempofit_jax.eval.bundle_memory)
     instead of --tempofit.*; an error with --checkpoint / --random-init or where the bundle has none."""
+    memory_task: str | None = None
+    """With --bundle-memory: serve the setting the bundle's memory.json records for this suite task
+    (its tasks entry, memoryless where that is null; the bundle's setting where it has none). Without
+    it a bundle with task entries serves its own setting and names the entries in the metadata."""
     skip_absent_cameras: bool = True
     """Leave the cameras the robot does not have (LIBERO's right wrist) out of the prefix: the same
     actions, one SigLIP pass and its tokens less per step (serving.loading.skip_absent_cameras)."""
@@ -85,6 +89,9 @@ def make_server(args: ServeArgs) -> PolicyServer:
         raise ValueError("--checkpoint / --random-init need --config and --tokenizer")
     if not explicit and args.bundle is None:
         raise ValueError("pass --bundle, --checkpoint or --random-init")
+    if args.memory_task is not None and not args.bundle_memory:
+        raise ValueError(f"ServeArgs.memory_task={args.memory_task!r} picks a task's entry of the bundle's "
+                         f"memory.json; it needs --bundle-memory")
     if explicit and args.bundle_memory:
         raise ValueError("ServeArgs.bundle_memory reads a bundle's memory.json; it cannot go with "
                          "--checkpoint / --random-init (give the setting as --tempofit.* there)")
@@ -121,10 +128,15 @@ def make_server(args: ServeArgs) -> PolicyServer:
         robot = libero_like("bundle", cfg.camera_names, norm.state.dim, norm.actions.dim)
         meta.update(model="bundle", source=str(args.bundle))
         if args.bundle_memory:
-            tempofit = b.require_memory("ServeArgs.bundle_memory")
+            tempofit = (b.require_memory("ServeArgs.bundle_memory") if args.memory_task is None
+                        else b.memory_for(args.memory_task, "ServeArgs.memory_task"))
     meta.update(tempofit=dataclasses.asdict(tempofit), tempofit_source="bundle" if args.bundle_memory else "args")
     if args.bundle_memory:
-        meta.update(tempofit_evidence=b.memory_evidence)
+        entry = b.memory_tasks.get(args.memory_task)
+        meta.update(tempofit_evidence=b.memory_evidence if entry is None else entry.evidence,
+                    tempofit_task=args.memory_task,
+                    tempofit_tasks={t: None if e.config is None else dataclasses.asdict(e.config)
+                                    for t, e in b.memory_tasks.items()})
     if args.skip_absent_cameras:
         full = cfg.camera_names
         cfg, robot, tempofit = skip_absent_cameras(cfg, robot, tempofit)
