@@ -350,3 +350,32 @@ def test_every_tool_runs_a_tasks_entry_on_that_task(bundled, tmp_path):
         make_server(ServeArgs(bundle=str(d), memory_task="two_in_bin"))
     with pytest.raises(ValueError, match=r"for_task: unknown task 'bin'"):
         make_server(ServeArgs(bundle=str(d), bundle_memory=True, memory_task="bin"))
+
+
+def test_save_memory_task_is_checked_before_anything_runs(bundled, tmp_path):
+    d = tmp_path / "d"
+    d.mkdir()
+    rows = run_variants(EvaluateArgs(variants=("memoryless", "bundle", "tempofit")), bundled)
+    ask = lambda **kw: check_save_memory(EvaluateArgs(**{"tasks": ("two_in_bin",), "save_memory": "memoryless",
+                                                         "save_memory_task": "two_in_bin", "save_memory_dir": d, **kw}),
+                                         bundled, rows)
+    with pytest.raises(ValueError, match=r"save_memory_task='two_in_bin': .*memory.json does not exist; a task's entry goes into"):
+        ask()
+    save_memory_config(d, CFG, "own")
+    assert ask() == d and ask(save_memory="tempofit") == d and ask(save_memory="searched", search=True) == d
+    for kw, match in [
+        (dict(tasks=("stove_toggle",)), r"save_memory_task='two_in_bin': not a task of this run"),
+        (dict(save_memory="bundle"), r"the row `bundle` is the setting the entry departs from"),
+        (dict(save_memory="searched"), r"--save-memory searched needs --search"),
+        (dict(save_memory="hi"), r"save_memory: 'hi' is not a row of this run"),
+        (dict(save_memory=None), r"save_memory_task='two_in_bin' names the task .* give --save-memory too"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            ask(**kw)
+    with pytest.raises(ValueError, match=r"add the row `bundle`"):
+        check_save_memory(EvaluateArgs(tasks=("two_in_bin",), save_memory="memoryless", save_memory_task="two_in_bin",
+                                       save_memory_dir=d), bundled, {"memoryless": rows["memoryless"]})
+    set_task_memory(d, "two_in_bin", None, ENTRY)
+    with pytest.raises(DestinationExistsError, match=r"has an entry for 'two_in_bin' already; pass --save-memory-force"):
+        ask()
+    assert ask(save_memory_force=True) == d

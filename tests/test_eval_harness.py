@@ -352,4 +352,18 @@ def test_a_tasks_memory_entry_runs_on_that_task(bundle, env, cache, tmp_path):
     out2 = run_demo(plain, dataclasses.replace(args, out_dir=tmp_path / "demo2"), envs={TASK: env},
                     echo=printed.append, eval_config=CFG, runners=cache)
     assert out2["tempofit"][TASK] == res["tf"][TASK] and out2["memoryless"][TASK] == res["memoryless"][TASK]
+    # --save-memory memoryless --save-memory-task: the entry, its evidence paired against `bundle`
+    from tempofit_jax.eval.bundle_memory import load_memory_record, save_memory_config
+
+    (tmp_path / "mem").mkdir()
+    save_memory_config(tmp_path / "mem", TF, "own")
+    got, _ = cli_run(dataclasses.replace(cli_args, out_dir=tmp_path / "cli2", save_memory="memoryless",
+                                         save_memory_task=TASK, save_memory_dir=tmp_path / "mem"),
+                     bundle=plain, envs={TASK: env}, echo=printed.append, runners=cache)
+    assert got["bundle"][TASK] == res["tf"][TASK]
+    rec = load_memory_record(tmp_path / "mem")
+    assert rec.config == TF and rec.evidence == "own" and rec.tasks[TASK].config is None
+    k_ml, k_b = sum(res["memoryless"][TASK].success), sum(res["tf"][TASK].success)
+    assert rec.tasks[TASK].evidence.startswith(f"scripts/evaluate.py row 'memoryless': {TASK} {k_ml}/2 vs bundle {k_b} (")
+    assert printed[-1].startswith(f"memory: wrote {tmp_path / 'mem' / 'memory.json'} tasks.{TASK} (row `memoryless`")
     assert len(cache) == n  # no new compile: the memory record is not part of a rollout

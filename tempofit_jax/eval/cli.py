@@ -11,14 +11,15 @@ from typing import Literal
 import numpy as np
 
 from tempofit_jax.config import TempoFitConfig
-from tempofit_jax.convert.atomic import check_destination
+from tempofit_jax.convert.atomic import DestinationExistsError, check_destination
 from tempofit_jax.envs.config import EVAL_REPLAN_EVERY, TASK_NAMES
 from tempofit_jax.envs.tasks import TASKS
 from tempofit_jax.eval.demo import BUNDLED_POLICY, CONTROL_TASK
 from tempofit_jax.eval.gif import first_disagreement, write_comparison_gif
 from tempofit_jax.eval.harness import TEST_SEED, VAL_SEED, EvalConfig, RunnerCache, check_hold_commit, check_count, check_replan_every, evaluate
 from tempofit_jax.eval.report import bar_plot, markdown_table, write_json
-from tempofit_jax.eval.bundle_memory import MEMORY_FILE, measured_evidence, save_memory_config
+from tempofit_jax.eval.bundle_memory import (MEMORY_FILE, load_memory_record, measured_evidence, save_memory_config,
+                                             set_task_memory)
 from tempofit_jax.eval.scenes import scene_report
 from tempofit_jax.eval.search import (LOADS, SUPERSET_MODES, WRITE_STRIDES, check_gate, check_loads,
                                      check_write_strides, layer_windows, search, search_superset)
@@ -121,6 +122,11 @@ class EvaluateArgs:
         (``eval.bundle_memory.measured_evidence``). Checked before anything runs: the row must
         have TempoFit memory, and an existing file is kept unless ``save_memory_force``.
       save_memory_dir / save_memory_force: see ``save_memory``.
+      save_memory_task: record ``save_memory``'s row as this task's entry of the existing
+        ``memory.json`` instead (its ``tasks``; ``bundle_memory.set_task_memory``): the row may
+        then be ``memoryless`` too (null: memoryless on the task). The run must have the row
+        ``bundle``, the setting the entry departs from: the evidence line pairs the row against
+        it on this task. An entry there already needs ``save_memory_force``.
       split_by_scene: in a packed run, split every task that hides a discrete fact of its scene
         (``two_in_bin``'s cube count, the drawer, the cup, the pad, the button order:
         ``eval.scenes.SCENE_KEYS``) by that fact, each row paired against memoryless, in the
@@ -170,6 +176,7 @@ class EvaluateArgs:
     save_memory: str | None = None
     save_memory_dir: Path | None = None
     save_memory_force: bool = False
+    save_memory_task: str | None = None
     tasks: tuple[str, ...] = TASK_NAMES
     episodes: int = 20
     batch: int = 20
@@ -279,8 +286,13 @@ def check_save_memory(args: EvaluateArgs, bundle, variants: dict) -> Path | None
     anything runs: the row must be a TempoFit row of this run (``searched`` needs ``search``,
     one config for all tasks), the directory must exist, an existing file needs the force flag."""
     if args.save_memory is None:
+        if args.save_memory_task is not None:
+            raise ValueError(f"EvaluateArgs.save_memory_task={args.save_memory_task!r} names the task whose entry "
+                             f"--save-memory ROW records; give --save-memory too")
         return None
     row = args.save_memory
+    if args.save_memory_task is not None:
+        return _check_save_task_memory(args, bundle, variants)
     if row == "searched":
         if not args.search or args.search_per_task:
             raise ValueError("EvaluateArgs.save_memory='searched' needs --search with one choice for all tasks "
@@ -300,6 +312,34 @@ def check_save_memory(args: EvaluateArgs, bundle, variants: dict) -> Path | None
         raise ValueError(f"EvaluateArgs.save_memory_dir: {dst!r} is not a directory (default: the policy bundle)")
     check_destination(Path(dst) / MEMORY_FILE, args.save_memory_force)
     return Path(dst)
+
+
+def _check_save_task_memory(args: EvaluateArgs, bundle, variants: dict) -> Path:
+    row, task = args.save_memory, args.save_memory_task
+    where = f"EvaluateArgs.save_memory_task={task!r}"
+    if task not in args.tasks:
+        raise ValueError(f"{where}: not a task of this run (tasks: {list(args.tasks)})")
+    if "bundle" not in variants:
+        raise ValueError(f"{where}: a task's entry departs from the bundle's memory, and its evidence pairs the "
+                         f"row against it; add the row `bundle` (--variants ... bundle)")
+    if row == "bundle":
+        raise ValueError(f"{where}: the row `bundle` is the setting the entry departs from; give another row")
+    if row == "searched":
+        if not args.search:
+            raise ValueError(f"{where}: --save-memory searched needs --search")
+    elif row not in variants:
+        raise ValueError(f"EvaluateArgs.save_memory: {row!r} is not a row of this run (rows: {list(variants)})")
+    elif not isinstance(variants[row], TempoFitConfig):
+        raise ValueError(f"{where}: row {row!r} is not a TempoFit setting ({variants[row]!r})")
+    dst = Path(args.save_memory_dir if args.save_memory_dir is not None else bundle.path or "")
+    if not (dst / MEMORY_FILE).is_file():
+        raise ValueError(f"{where}: {dst / MEMORY_FILE} does not exist; a task's entry goes into the bundle's "
+                         f"memory.json (default: the policy bundle's, or --save-memory-dir)")
+    record = load_memory_record(dst, depth=bundle.model.depth)
+    if task in record.tasks and not args.save_memory_force:
+        raise DestinationExistsError(f"{where}: {dst / MEMORY_FILE} has an entry for {task!r} already; "
+                                     f"pass --save-memory-force to replace it")
+    return dst
 
 
 def resolve_search_base(args: EvaluateArgs, bundle) -> TempoFitConfig | None:
@@ -487,7 +527,16 @@ def run(args: EvaluateArgs, *, bundle=None, envs=None, echo=print, runners: Runn
             "environment": environment, **({"scenes": scenes} if scenes else {})}
     write_json(results, out / "results.json", meta=meta)
     bar_plot(results, out / "success.png")
-    if memory_dst is not None:
+    if memory_dst is not None and args.save_memory_task is not None:
+        row, task = args.save_memory, args.save_memory_task
+        c = chosen_per_task[task] if per_task_row(row) else variants[row]
+        evidence = measured_evidence({n: {task: results[n][task]} for n in (row, "bundle")}, row, seed=cfg.seed,
+                                     handover=cfg.handover, max_steps={task: limits_used[task]},
+                                     environment=environment, base="bundle")
+        path = set_task_memory(memory_dst, task, c if c.enabled else None, evidence, depth=depth,
+                               force=args.save_memory_force)
+        echo(f"memory: wrote {path} tasks.{task} (row `{row}`: {describe(c, depth)})")
+    elif memory_dst is not None:
         row = args.save_memory
         evidence = measured_evidence(results, row, seed=cfg.seed, handover=cfg.handover, max_steps=limits_used,
                                      environment=environment)
