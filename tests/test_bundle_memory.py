@@ -326,8 +326,8 @@ def test_every_tool_runs_a_tasks_entry_on_that_task(bundled, tmp_path):
     assert check_save_memory(EvaluateArgs(tasks=("stove_toggle",), save_memory="bundle", save_memory_dir=tmp_path),
                              b, rows) == tmp_path
     # the main job: the column runs the entry on its task, and its note gives the entry's evidence
-    assert demo_task_memory(b, CFG, "bundle", ("stove_toggle", "two_in_bin")) == {"two_in_bin": {"tempofit": MEMORYLESS}}
-    assert demo_task_memory(b, TempoFitConfig(), "paper", ("two_in_bin",)) == {}
+    assert demo_task_memory(b, "bundle", ("stove_toggle", "two_in_bin")) == {"two_in_bin": MEMORYLESS}
+    assert demo_task_memory(b, "paper", ("two_in_bin",)) == {} == demo_task_memory(b, "bundle", ("stove_toggle",))
     note = measured_note(b, "bundle")
     assert "the bundle's own" in note and note.endswith(f"On two_in_bin it runs memoryless instead "
                                                         f"({MEMORY_FILE} tasks.two_in_bin): {ENTRY}")

@@ -102,10 +102,11 @@ def measured_note(bundle, source: str) -> str | None:
     return text
 
 
-def demo_task_memory(bundle, tempofit: TempoFitConfig, source: str, tasks) -> dict:
-    """{task: its TempoFit column's setting} where that is not ``tempofit``: the bundle's
-    per-task ``memory.json`` entries, when the column is the bundle's memory (``source``)."""
-    return bundle.memory_overrides(tasks, "tempofit") if source == "bundle" else {}
+def demo_task_memory(bundle, source: str, tasks) -> dict:
+    """{task: its TempoFit column's own setting}: the bundle's per-task ``memory.json`` entries
+    among ``tasks``, when the column is the bundle's memory (``source``); else {}."""
+    return {t: bundle.memory_for(t, "DemoArgs.memory") for t in tasks if t in bundle.memory_tasks} \
+        if source == "bundle" else {}
 
 
 def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, envs=None, echo=print,
@@ -134,7 +135,7 @@ def run_demo(bundle, args: DemoArgs, *, tempofit: TempoFitConfig | None = None, 
     out.mkdir(parents=True, exist_ok=True)
     envs = {} if envs is None else envs
     depth = bundle.model.depth
-    own = {t: o["tempofit"] for t, o in demo_task_memory(bundle, tempofit, source, cfg.tasks).items()}
+    own = demo_task_memory(bundle, source, cfg.tasks)
     echo(f"TempoFit column: {describe(tempofit, depth)} "
          + {"bundle": f"(the bundle's measured memory, {bundle.path}/{MEMORY_FILE})",
             "paper": "(the paper's default setting)", "given": "(given by the caller)"}[source]
