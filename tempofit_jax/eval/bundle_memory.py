@@ -251,9 +251,9 @@ def set_task_memory(bundle_dir: str | os.PathLike, task: str, cfg: TempoFitConfi
     if record is None:
         raise FileNotFoundError(f"set_task_memory: {path} does not exist; a task's entry departs from the "
                                 f"bundle's setting, so write that first (save_memory_config)")
-    if cfg is not None and (not isinstance(cfg, TempoFitConfig)):
+    if cfg is not None and not isinstance(cfg, TempoFitConfig):
         raise ValueError(f"set_task_memory: cfg must be a TempoFitConfig or None (memoryless), got {cfg!r}")
-    if cfg is not None and not cfg.enabled:
+    if cfg is not None and not cfg.enabled:  # memoryless is written as null
         cfg = None
     if task in record.tasks and not force:
         raise DestinationExistsError(f"set_task_memory: {path} has an entry for {task!r} already "

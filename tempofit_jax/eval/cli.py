@@ -303,14 +303,20 @@ def check_save_memory(args: EvaluateArgs, bundle, variants: dict) -> Path | None
         c = variants[row]
         if not isinstance(c, TempoFitConfig) or not c.enabled:
             raise ValueError(f"EvaluateArgs.save_memory: row {row!r} has no TempoFit memory to record ({c!r})")
-        if row == "bundle" and bundle.memory_overrides(args.tasks):
+        entries = sorted(bundle.memory_overrides(args.tasks)) if row == "bundle" else []
+        if entries:
             raise ValueError(f"EvaluateArgs.save_memory: row 'bundle' runs the memory.json entries of "
-                             f"{sorted(bundle.memory_overrides(args.tasks))} on those tasks, so it is not one "
-                             f"setting to record; give a row that is")
+                             f"{entries} on those tasks, so it is not one setting to record; give a row that is")
+    dst = _memory_dir(args, bundle)
+    check_destination(dst / MEMORY_FILE, args.save_memory_force)
+    return dst
+
+
+def _memory_dir(args: EvaluateArgs, bundle) -> Path:
+    """The directory ``--save-memory`` writes into: ``save_memory_dir``, else the bundle's."""
     dst = args.save_memory_dir if args.save_memory_dir is not None else bundle.path
     if dst is None or not Path(dst).is_dir():
         raise ValueError(f"EvaluateArgs.save_memory_dir: {dst!r} is not a directory (default: the policy bundle)")
-    check_destination(Path(dst) / MEMORY_FILE, args.save_memory_force)
     return Path(dst)
 
 
@@ -331,11 +337,11 @@ def _check_save_task_memory(args: EvaluateArgs, bundle, variants: dict) -> Path:
         raise ValueError(f"EvaluateArgs.save_memory: {row!r} is not a row of this run (rows: {list(variants)})")
     elif not isinstance(variants[row], TempoFitConfig):
         raise ValueError(f"{where}: row {row!r} is not a TempoFit setting ({variants[row]!r})")
-    dst = Path(args.save_memory_dir if args.save_memory_dir is not None else bundle.path or "")
-    if not (dst / MEMORY_FILE).is_file():
+    dst = _memory_dir(args, bundle)
+    record = load_memory_record(dst, depth=bundle.model.depth)
+    if record is None:
         raise ValueError(f"{where}: {dst / MEMORY_FILE} does not exist; a task's entry goes into the bundle's "
                          f"memory.json (default: the policy bundle's, or --save-memory-dir)")
-    record = load_memory_record(dst, depth=bundle.model.depth)
     if task in record.tasks and not args.save_memory_force:
         raise DestinationExistsError(f"{where}: {dst / MEMORY_FILE} has an entry for {task!r} already; "
                                      f"pass --save-memory-force to replace it")
